@@ -92,11 +92,34 @@ def test_runner_protocol_and_walls_hold():
 def test_float32_default_and_float64_scope():
     state, params = _tiny_dam()
     assert state.position.dtype == jnp.float32 and params.alpha.dtype == jnp.float32
+    jstep = jax.jit(step)
+    s32 = state
+    for _ in range(30):
+        s32 = jstep(s32, params)
     with precision("float64"):
         s64, p64 = _tiny_dam()
         assert s64.position.dtype == jnp.float64 and p64.sound_speed.dtype == jnp.float64
-        s64 = jax.jit(step)(s64, p64)
-        assert s64.velocity.dtype == jnp.float64
+        start64 = s64
+        for _ in range(30):
+            s64 = jstep(s64, p64)
+        assert s64.velocity.dtype == jnp.float64 and s64.time.dtype == jnp.float64
+        frame = s64.frame()
+        assert frame["position"].dtype == jnp.float64
+        x64 = np.asarray(frame["position"])
+        # Mixed precisions are refused, not promoted half-way (a float32 state with float64 params).
+        with pytest.raises(ParameterError, match="params.dt must have the state's dtype float32"):
+            jax.jit(step)(s32, p64)
+    x32 = np.asarray(s32.frame()["position"], np.float64)
+    # Same start, same physics: the two runs differ at float32 round-off (~1e-7 of the 1.5 m tank, grown over
+    # 30 steps), neither identical (a silently float32 "float64" run) nor by more than 1e-4.
+    diff = float(np.max(np.abs(x64 - x32)))
+    assert 0.0 < diff < 1e-4, diff
+    # A float64 state used outside its scope would be truncated to float32 by JAX: refused (even though the
+    # jitted step was compiled for these shapes inside the scope), for the step and the frame.
+    with pytest.raises(ParameterError, match="precision must be 'float64'"):
+        jstep(start64, p64)
+    with pytest.raises(ParameterError, match="precision must be 'float64'"):
+        s64.frame()
 
 
 # --------------------------------------------------------------------------- gradients

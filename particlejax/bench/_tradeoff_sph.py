@@ -9,9 +9,11 @@
   over [0, t_end] against 16 pi^2 nu, with particlejax.sph.verification's setup
   (``TAYLOR_GREEN_SETUP``: transport velocity, summation density, jittered lattice).
 
-When ``particlejax.sph.verification`` exposes ``dam_break_error`` /
-``taylor_green_error`` (spacing, kernel, precision) they are used instead of the
-local recipes below, so that the benchmark measures what the verification checks.
+Precision: every float64 row is built, stepped *and read* (frames, kinetic
+energy) inside ``particlejax.core.precision("float64")``; ``sph.model.step`` and
+``State.frame`` refuse a float64 state outside that scope (``ParameterError``)
+instead of letting JAX truncate it to float32.  Each row records the dtype its
+positions actually had (``dtype``).
 """
 
 from __future__ import annotations
@@ -38,14 +40,15 @@ def _dam_break(n: int, kernel: str, dtype: str, t_max: float, g: float = 9.81, a
         n_steps = int(math.ceil(t_end / float(params.dt)))
         chunk = 50
         final, obs, wall, realloc = advance(sph_model.step, state, params, n_steps, chunk=chunk, observe=_frame, observe_at="chunk")
+        pos0 = np.asarray(state.frame()["position"], float)[None]  # inside the scope: a float64 frame needs x64
+        got = str(final.position.dtype)
     T = np.concatenate([[0.0], np.asarray(obs["time"], float)]) * math.sqrt(2 * g / a)
-    pos0 = np.asarray(state.frame()["position"], float)[None]
     Z = front_position(np.concatenate([pos0, np.asarray(obs["position"], float)]), state.config.dx, a)
     Te, Ze = martin_moyce(2.25)
     sel = Te <= min(t_max, T[-1])
     rel = np.abs(np.interp(Te[sel], T, Z) - Ze[sel]) / Ze[sel]
     steps = int(math.ceil(n_steps / chunk)) * chunk
-    return float(np.mean(rel)), state.position.shape[0] * steps, wall, int(state.config.n_fluid)
+    return float(np.mean(rel)), state.position.shape[0] * steps, wall, int(state.config.n_fluid), got
 
 
 def _taylor_green(n: int, kernel: str, dtype: str, t_end: float):
@@ -55,11 +58,12 @@ def _taylor_green(n: int, kernel: str, dtype: str, t_end: float):
         chunk = max(1, n_steps // 10)
         final, obs, wall, _ = advance(sph_model.step, state, params, n_steps, chunk=chunk, observe=_frame, observe_at="chunk")
         ke0 = float(_frame(state, params)["ke"])
+        got = str(final.position.dtype)
     t = np.concatenate([[0.0], np.asarray(obs["time"], float)])
     ke = np.concatenate([[ke0], np.asarray(obs["ke"], float)])
     fit = -np.polyfit(t, np.log(ke), 1)[0]
     steps = int(math.ceil(n_steps / chunk)) * chunk
-    return abs(fit - rate) / rate, n * n * steps, wall
+    return abs(fit - rate) / rate, n * n * steps, wall, got
 
 
 def _taylor_green_setup(kernel: str) -> dict:
@@ -71,43 +75,19 @@ def _taylor_green_setup(kernel: str) -> dict:
     return {**setup, "kernel": kernel}
 
 
-def _external(name: str):
-    try:
-        from particlejax.sph import verification as V
-    except ImportError:  # pragma: no cover
-        return None
-    return getattr(V, name, None)
-
-
-def _try_external(fn, n: int, kernel: str, dtype: str):
-    """The SPH package's own error function, if it exists and speaks the expected dict; else None (local recipe)."""
-    if fn is None:
-        return None
-    try:
-        out = fn(n, kernel=kernel, precision=dtype)
-        return out if all(k in out for k in ("error", "work", "wall_s")) else None
-    except (TypeError, KeyError):
-        return None
-
-
 def dam_break_table(quick: bool) -> dict:
     t_max = 1.0 if quick else 2.0
     runs = [(8, "wendland", "float32")] if quick else (
         [(n, "wendland", "float32") for n in (10, 14, 20)] + [(14, "cubic_spline", "float32"), (10, "wendland", "float64")])
-    ext = _external("dam_break_error")
     rows = []
     for n, kernel, dtype in runs:
-        got = _try_external(ext, n, kernel, dtype)
-        if got is not None:
-            err, work, wall, n_fluid = got["error"], got["work"], got["wall_s"], got.get("n_fluid", 2 * n * n)
-        else:
-            err, work, wall, n_fluid = _dam_break(n, kernel, dtype, t_max)
-        rows.append({"setting": n, "variant": f"{kernel} {dtype}", "front_error": err, "n_fluid": n_fluid, "work": work, "wall_s": wall})
+        err, work, wall, n_fluid, got = _dam_break(n, kernel, dtype, t_max)
+        rows.append({"setting": n, "variant": f"{kernel} {dtype}", "front_error": err, "n_fluid": n_fluid, "dtype": got, "work": work, "wall_s": wall})
     notes = (f"column a x 2a in a 5a tank, free-slip walls, c0 = 10 sqrt(2 g 2a), delta-SPH 0.1, alpha 0.02, h = 1.3 dx; "
              f"particles per a = setting; error = mean |Z - Z_MM|/Z_MM over Martin & Moyce points with T <= {t_max:g}; "
              "the experiment's own scatter (few %) is a floor; work counts fluid + wall particles")
     return make_table("SPH dam break vs Martin & Moyce: particles per column width", "a/dx", ("front_error",), rows,
-                      work_unit="particle-steps", notes=notes, group="variant", extra_columns=("n_fluid",))
+                      work_unit="particle-steps", notes=notes, group="variant", extra_columns=("n_fluid", "dtype"))
 
 
 def taylor_green_table(quick: bool) -> dict:
@@ -116,21 +96,16 @@ def taylor_green_table(quick: bool) -> dict:
         [(n, "wendland", "float32") for n in (16, 24, 32)]
         + [(24, k, "float32") for k in ("cubic_spline", "gaussian")]
         + [(n, "wendland", "float64") for n in (16, 32)])
-    ext = _external("taylor_green_error")
     rows = []
     for n, kernel, dtype in runs:
-        got = _try_external(ext, n, kernel, dtype)
-        if got is not None:
-            err, work, wall = got["error"], got["work"], got["wall_s"]
-        else:
-            err, work, wall = _taylor_green(n, kernel, dtype, t_end)
-        rows.append({"setting": n, "variant": f"{kernel} {dtype}", "decay_rate_error": err, "work": work, "wall_s": wall})
+        err, work, wall, got = _taylor_green(n, kernel, dtype, t_end)
+        rows.append({"setting": n, "variant": f"{kernel} {dtype}", "decay_rate_error": err, "dtype": got, "work": work, "wall_s": wall})
     setup = _taylor_green_setup("wendland")
     notes = (f"Taylor-Green Re = 100 on [0,1]^2 with n x n particles, the setup of particlejax.sph.verification "
              f"(transport velocity, summation density, h = {setup.get('h_factor')} dx, lattice jittered by {setup.get('perturb', 0)} dx); "
              f"KE decay rate (least-squares slope of log KE) over [0, {t_end:g}] against 16 pi^2 nu")
     return make_table("SPH Taylor-Green decay rate: particles per side", "n", ("decay_rate_error",), rows, work_unit="particle-steps",
-                      notes=notes, group="variant")
+                      notes=notes, group="variant", extra_columns=("dtype",))
 
 
 SWEEPS = {

@@ -145,6 +145,7 @@ class State:
 
     # --- runner protocol -------------------------------------------------
     def frame(self) -> dict:
+        check_precision(self)
         nf = self.config.n_fluid
         v = self.velocity[:nf]
         return {
@@ -161,6 +162,7 @@ class State:
         return jnp.asarray(self.nbrs.did_buffer_overflow, bool)
 
     def reallocated(self) -> "State":
+        check_precision(self)
         nbrs = _grow(self.neighbor_fns, self.nbrs, self.position)
         return replace(self, nbrs=nbrs)
 
@@ -212,6 +214,35 @@ class State:
 
 
 WALL_ENTRY_FRACTION = 0.25  # a fluid particle this close (in dx) to a wall particle has entered the wall
+
+
+def check_precision(state: "State", params: "Params | None" = None) -> None:
+    """Refuse a float64 state (or parameters) used outside a ``precision("float64")`` scope, and mixed precisions.
+
+    Outside the scope JAX silently truncates every float64 constant and new array to float32, so a float64
+    state would be stepped partly in float32 (the origin added in :meth:`State.frame`, the time-step limits,
+    the neighbour rebuild) -- results that look like float64 but are not.  Runs at trace time (dtypes are
+    static): no cost in the compiled step.
+    """
+    dtype = jnp.dtype(state.position.dtype)
+    if dtype == jnp.float64 and jax.dtypes.canonicalize_dtype(jnp.float64) != jnp.float64:
+        from particlejax.core import ParameterError
+
+        raise ParameterError(
+            "precision must be 'float64' while a float64 SPH state is used: this state was built inside "
+            "`with particlejax.core.precision(\"float64\")` but is stepped (or framed) outside it, where JAX "
+            "would truncate it to float32; step it inside the same scope"
+        )
+    if params is not None:
+        for name in ("dt", "sound_speed", "reference_density"):
+            pd = jnp.dtype(getattr(params, name).dtype)
+            if pd != dtype:
+                from particlejax.core import ParameterError
+
+                raise ParameterError(
+                    f"params.{name} must have the state's dtype {dtype.name}; got {pd.name}: build the scene and "
+                    "its parameters in the same precision scope (Scene.build returns both)"
+                )
 
 
 def wall_distance(state: "State"):
@@ -543,6 +574,7 @@ def _delta_only(x, rho, mass, idx, params, cfg):
 
 def step(state: State, params: Params) -> State:
     """One kick-drift-kick step (module level so compiled chunks are reused)."""
+    check_precision(state, params)
     cfg = state.config
     nf = cfg.n_fluid
     dt = time_step(state, params)
@@ -579,6 +611,7 @@ def step(state: State, params: Params) -> State:
 
 def initialise_forces(state: State, params: Params) -> State:
     """Density, pressure, walls and accelerations at the initial positions (before the first step)."""
+    check_precision(state, params)
     cfg = state.config
     nf = cfg.n_fluid
     nbrs = state.nbrs
