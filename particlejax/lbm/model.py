@@ -32,6 +32,7 @@ SIDES = ("left", "right", "bottom", "top")
 # inward normal of each side (x, y)
 _NORMALS = {"left": (1, 0), "right": (-1, 0), "bottom": (0, 1), "top": (0, -1)}
 COLLISIONS = ("bgk", "trt")
+BACKENDS = ("xla", "native", "auto")  # see particlejax.lbm.native
 TRT_MAGIC_HALFWAY = 3.0 / 16.0  # Lambda that puts bounce-back walls exactly halfway (Ginzburg 2008)
 
 
@@ -118,6 +119,9 @@ class Params:
     sc_wall_density: density whose psi solid nodes carry in the single-component
       Shan-Chen force (wetting: near rho_liquid wets, near rho_vapour does not).
     collision: "bgk" or "trt" (static).
+    backend: "xla" (the jitted JAX step, default), "native" (the fused C++
+      kernel of :mod:`particlejax.lbm.native`, CPU) or "auto" (native where it
+      applies and builds, else XLA) (static).
     """
 
     tau: jax.Array
@@ -130,6 +134,7 @@ class Params:
     sc_coupling: jax.Array
     sc_wall_density: Any = 1.0
     collision: str = static_field("bgk")
+    backend: str = static_field("xla")
 
 
 def make_params(
@@ -144,12 +149,15 @@ def make_params(
     magic: float = TRT_MAGIC_HALFWAY,
     sc_coupling: float = 0.0,
     sc_wall_density: float = 1.0,
+    backend: str = "xla",
     dtype=None,
 ) -> Params:
     """Validated :class:`Params`.  tau <= 1/2 (zero or negative viscosity) is refused."""
     _check_tau(tau)
     if collision not in COLLISIONS:
         raise ParameterError(f"collision must be one of {COLLISIONS}; got {collision!r}")
+    if backend not in BACKENDS:
+        raise ParameterError(f"backend must be one of {BACKENDS}; got {backend!r}")
     check_range("magic", magic, 0.0, None, low_inclusive=False)
     check_range("outlet_density", outlet_density, 0.0, None, low_inclusive=False)
     for name, vec in (("wall_velocity", wall_velocity), ("inlet_velocity", inlet_velocity)):
@@ -174,6 +182,7 @@ def make_params(
         sc_coupling=jnp.asarray(sc_coupling, dtype),
         sc_wall_density=jnp.asarray(sc_wall_density, dtype),
         collision=collision,
+        backend=backend,
     )
 
 
@@ -578,7 +587,22 @@ def _zou_he(f, side: str, rho_or_u, *, kind: str, fluid):
 
 
 def step(state: State, params: Params) -> State:
-    """One lattice Boltzmann time step: collide (with forcing) and stream, boundaries applied."""
+    """One lattice Boltzmann time step: collide (with forcing) and stream, boundaries applied.
+
+    ``params.backend`` picks the implementation: "xla" (this module's jitted
+    step), "native" (the fused C++ kernel, :mod:`particlejax.lbm.native`) or
+    "auto"; both compute the same maths (equal to roundoff, tested).
+    """
+    if params.backend != "xla":
+        from particlejax.lbm import native
+
+        if native.use_native(state, params):
+            return native.advance(state, params, 1)
+    return _step_xla(state, params)
+
+
+def _step_xla(state: State, params: Params) -> State:
+    """The XLA step (also the reference of the native kernel's backward pass)."""
     geo = state.geometry
     f = state.f
     # The moments, the force, u and the collision form one expression that XLA
