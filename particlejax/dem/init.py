@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Sequence
@@ -95,6 +96,7 @@ def init(
     allow_unstable_dt: bool = False,
     wall_friction: bool = True,
     position_resolution: float = 1e-4,
+    meshes=None,
 ) -> DEMState:
     """A validated DEM state.
 
@@ -128,6 +130,10 @@ def init(
         precision, as a fraction of the smallest radius (overlaps are differences of
         coordinates, so they are resolved no finer than that): float32 accepts coordinates up
         to ~840 smallest radii from the origin with the default 1e-4.
+      meshes: triangle-mesh walls (3D only): a :class:`particlejax.dem.mesh.MeshSpec` or a list
+        of them (:func:`~particlejax.dem.mesh.load_mesh` for STL/OBJ, ``mesh_wall``, ``box_mesh``,
+        ``grid_mesh``), each with its prescribed velocity and angular velocity; their shear
+        history follows ``friction`` and ``wall_friction`` like the plane walls'.
       min_neighbours: smallest neighbour-table width (default 8 in 2D, 16 in 3D: a dense
         packing's coordination plus skin), so that a pour does not reallocate (and
         recompile) several times while it densifies; 0 sizes the table to the start.
@@ -178,7 +184,11 @@ def init(
     if rotation:
         inertia = (0.4 if dim == 3 else 0.5) * mass * radius**2  # J = 2/5 m R^2 (sphere), 1/2 m R^2 (disc)
 
+    mesh_specs = _mesh_specs(meshes, dim, rolling_params is not None)
     walls_np = None if walls is None else np.asarray(walls.point)
+    if mesh_specs:
+        mesh_points = np.concatenate([s.vertices for s in mesh_specs])
+        walls_np = mesh_points if walls_np is None else np.concatenate([walls_np, mesh_points])
     r_np = np.asarray(radius)
     if periodic:
         if box is None:
@@ -277,9 +287,37 @@ def init(
         config=config,
         rolling=jnp.zeros((3 if dim == 3 else 1, n, m)) if rolling_params is not None else None,
         wall_rolling=jnp.zeros((3 if dim == 3 else 1, n, walls.count)) if (rolling_params is not None and walls is not None) else None,
+        meshes=None,
     )
+    if mesh_specs:
+        from particlejax.dem import mesh as mesh_mod
+
+        mesh_walls = mesh_mod.make_mesh_walls(mesh_specs, position, radius, float(skin), bool(friction and wall_friction))
+        mesh_mod.check_initial_overlap(mesh_walls, position, radius, max_initial_overlap)
+        state = dataclasses.replace(state, meshes=mesh_walls)
     check_time_step(state, full_params, allow_unstable_dt)
     return state
+
+
+def _mesh_specs(meshes, dim: int, rolling: bool) -> list:
+    """The list of MeshSpec given to ``init`` (validated), empty without meshes."""
+    if meshes is None:
+        return []
+    from particlejax.dem.mesh import MeshSpec
+
+    specs = [meshes] if isinstance(meshes, MeshSpec) else list(meshes)
+    if not specs:
+        return []
+    for s in specs:
+        if not isinstance(s, MeshSpec):
+            raise ParameterError(f"meshes must be MeshSpec objects (particlejax.dem.mesh.load_mesh / mesh_wall); got {type(s).__name__}")
+    if dim != 3:
+        raise ParameterError(f"meshes (triangle-mesh walls) need dim = 3 (spheres); got dim = {dim}: 2D polyline walls are not "
+                             "implemented, use plane walls (make_walls) in 2D")
+    if rolling:
+        raise ParameterError("meshes with rolling resistance (DEMParams(rolling=...)) are not implemented: "
+                             "drop rolling resistance or use plane walls")
+    return specs
 
 
 def check_time_step(state: DEMState, params, allow_unstable_dt: bool = False) -> float:

@@ -6,7 +6,8 @@ force kernel works coordinate by coordinate (much faster on CPU, no slower on GP
 
 What a scene does not use is not traced: ``angular_velocity``/``inertia`` are
 ``None`` without rotation, ``shear``/``wall_shear`` are ``None`` without
-friction (no shear history), ``walls`` is ``None`` without walls.
+friction (no shear history), ``walls`` is ``None`` without walls, ``meshes``
+(triangle-mesh walls, ``mesh.py``) is ``None`` without meshes.
 """
 
 from __future__ import annotations
@@ -139,6 +140,7 @@ class DEMState:
     wall_rolling: jax.Array | None = None  # (3 | 1, N, W)
     bonds: Bonds | None = None
     servo: Any = None  # particlejax.dem.servo.Servo: stress-controlled box walls
+    meshes: Any = None  # particlejax.dem.mesh.MeshWalls: triangle-mesh walls (3D)
 
     # -- runner protocol -------------------------------------------------
     def frame(self) -> dict[str, jax.Array]:
@@ -153,16 +155,32 @@ class DEMState:
         if self.servo is not None:
             out["observables/wall_stress"] = self.servo.stress
             out["observables/wall_point"] = self.walls.point
+        if self.meshes is not None:
+            out["observables/mesh_centre"] = self.meshes.centre
         return out
 
     def overflowed(self) -> jax.Array:
-        return self.overflow | (self.neighbors.did_buffer_overflow != 0)
+        out = self.overflow | (self.neighbors.did_buffer_overflow != 0)
+        if self.meshes is not None:
+            out = out | self.meshes.overflow
+        return out
 
     def reallocated(self, overflowed: "DEMState | None" = None) -> "DEMState":
         """A copy with larger neighbour buffers (history carried over by neighbour id).
 
         With ``overflowed`` (the state whose list overflowed) only the buffer that
         was too small grows."""
+        meshes = self.meshes
+        if meshes is not None:
+            from particlejax.dem.mesh import grown as grown_mesh
+
+            mesh_full = overflowed is None or bool(overflowed.meshes.overflow)
+            if mesh_full:
+                if overflowed is not None:  # size by what the overflowing chunk needed
+                    meshes = dataclasses.replace(meshes, max_count=jnp.maximum(meshes.max_count, overflowed.meshes.max_count))
+                meshes = grown_mesh(meshes, self.position, self.radius)
+            if overflowed is not None and not bool(overflowed.neighbors.did_buffer_overflow != 0) and not bool(overflowed.overflow):
+                return dataclasses.replace(self, meshes=meshes, overflow=jnp.zeros((), bool))
         code = None if overflowed is None else overflowed.neighbors.error.code
         grown = nbr.grow(self.neighbors, self.position, error_code=code)
         shear = None
@@ -171,7 +189,8 @@ class DEMState:
         rolling = None
         if self.rolling is not None:
             rolling = remap_history(self.rolling, self.neighbors.idx, grown.idx)
-        return dataclasses.replace(self, neighbors=grown, shear=shear, rolling=rolling, overflow=jnp.zeros((), bool))
+        return dataclasses.replace(self, neighbors=grown, shear=shear, rolling=rolling, meshes=meshes,
+                                   overflow=jnp.zeros((), bool))
 
     def health(self) -> dict[str, jax.Array]:
         # A particle that moves more than half its radius in one step skips contacts: the
@@ -188,6 +207,8 @@ class DEMState:
             out["shear force history"] = self.shear
         if self.rolling is not None:
             out["rolling moment history"] = self.rolling
+        if self.meshes is not None and self.meshes.history is not None:
+            out["mesh shear force history"] = self.meshes.history
         if self.bonds is not None:
             out["bond shear force"] = self.bonds.shear_force
             out["bond bending moment"] = self.bonds.bend_moment

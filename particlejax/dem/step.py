@@ -2,7 +2,7 @@
 
 ``step(state, params) -> state`` is pure and module-level; everything static
 (dimension, contact law, which physics are on) comes from ``state.config``,
-so a scene without friction, rotation or walls traces none of that code.
+so a scene without friction, rotation, walls or meshes traces none of that code.
 """
 
 from __future__ import annotations
@@ -193,6 +193,7 @@ class ForceResult(NamedTuple):
     rolling: jax.Array | None
     wall_rolling: jax.Array | None
     bonds: object | None
+    mesh_history: jax.Array | None = None
 
 
 def compute_forces(state: DEMState, params) -> ForceResult:
@@ -215,6 +216,14 @@ def compute_forces(state: DEMState, params) -> ForceResult:
         force = force + wall_force
         if torque is not None:
             torque = torque + wall_torque
+    mesh_history = None
+    if state.meshes is not None:
+        from particlejax.dem.mesh import mesh_contacts
+
+        mesh_force, mesh_torque, mesh_history = mesh_contacts(state, contact, state.meshes.history)
+        force = force + mesh_force
+        if torque is not None:
+            torque = torque + mesh_torque
     force, torque = force.T, (None if torque is None else torque.T)
     bonds = state.bonds
     if bonds is not None:
@@ -225,7 +234,7 @@ def compute_forces(state: DEMState, params) -> ForceResult:
         b_force, b_torque, bonds = bond_forces(state, bond)
         force = force + b_force
         torque = torque + b_torque
-    return ForceResult(force, torque, shear, wall_shear, roll, wall_roll, bonds)
+    return ForceResult(force, torque, shear, wall_shear, roll, wall_roll, bonds, mesh_history)
 
 
 def forces(state: DEMState, params):
@@ -276,6 +285,12 @@ def step(state: DEMState, params) -> DEMState:
     config = state.config
     neighbors, shear, rolling = _update_neighbours(state)
     state = dataclasses.replace(state, neighbors=neighbors, shear=shear, rolling=rolling)
+    meshes = state.meshes
+    if meshes is not None:
+        from particlejax.dem.mesh import update_candidates
+
+        meshes = update_candidates(meshes, state.position, state.radius)
+        state = dataclasses.replace(state, meshes=meshes)
 
     result = compute_forces(state, params)
     force, torque, shear, wall_shear = result.force, result.torque, result.shear, result.wall_shear
@@ -310,6 +325,10 @@ def step(state: DEMState, params) -> DEMState:
         walls, servo = servo_update(state, full_params)
     if walls is not None:
         walls = dataclasses.replace(walls, point=walls.point + walls.velocity * state.dt)
+    if meshes is not None:
+        from particlejax.dem.mesh import advance
+
+        meshes = advance(dataclasses.replace(meshes, history=result.mesh_history), state.dt)
     return dataclasses.replace(
         state,
         position=position,
@@ -324,6 +343,7 @@ def step(state: DEMState, params) -> DEMState:
         wall_rolling=result.wall_rolling,
         bonds=result.bonds,
         servo=servo,
+        meshes=meshes,
         time=state.time + state.dt,
         step_count=state.step_count + 1,
         overflow=state.overflow | (neighbors.did_buffer_overflow != 0),
@@ -362,11 +382,17 @@ def energy(state: DEMState, params) -> dict[str, jax.Array]:
         gap = jnp.einsum("nd,wd->nw", state.position, state.walls.normal) - jnp.sum(state.walls.point * state.walls.normal, axis=1)
         w_overlap = jnp.maximum(state.radius[:, None] - gap, 0.0)
         elastic = elastic + jnp.sum(_normal_energy(params, w_overlap, jnp.broadcast_to(state.radius[:, None], gap.shape)))
+    if state.meshes is not None:
+        from particlejax.dem.mesh import mesh_elastic_energy
+
+        elastic = elastic + mesh_elastic_energy(state, params)
     if state.shear is not None and isinstance(params, LinearContact):
         k_s = jnp.where(params.shear_stiffness > 0, params.shear_stiffness, 1.0)
         spring = 0.5 * jnp.sum(dot(state.shear, state.shear)) / (2.0 * k_s)
         if state.wall_shear is not None:
             spring = spring + jnp.sum(dot(state.wall_shear, state.wall_shear)) / (2.0 * k_s)
+        if state.meshes is not None and state.meshes.history is not None:
+            spring = spring + jnp.sum(dot(state.meshes.history, state.meshes.history)) / (2.0 * k_s)
         elastic = elastic + jnp.where(params.shear_stiffness > 0, spring, 0.0)
     bond = split(full_params)[2]
     if state.bonds is not None and bond is not None:
