@@ -9,8 +9,10 @@ Prints particle-steps per second, compile time, neighbour rebuild count and the
 settled mean height, and writes JSON.  When LAMMPS is installed
 (``pip install 'lammps[mpi]'`` in a venv; /tmp/peers-venv/bin/lmp is found by
 itself, else ``--lammps PATH/TO/lmp``) it runs in.drop in the same script
-(1 MPI rank, and 2 ranks when 2 cores are available) and prints the ratios and
-both settled heights.  One core: ``taskset -c 0 python benchmarks/dem_drop.py``
+(1 MPI rank, and 2 ranks when 2 cores are available), and when LIGGGHTS is
+(``apt-get install liggghts``; ``--liggghts PATH``) it runs the same protocol
+from benchmarks/peers/liggghts/in.drop; it prints the ratios and the settled
+heights.  One core: ``taskset -c 0 python benchmarks/dem_drop.py``
 (writes results/dem_drop_1core.json); two cores: ``python benchmarks/dem_drop.py``.
 """
 
@@ -107,12 +109,16 @@ def find_lammps() -> str | None:
     return shutil.which("lmp")
 
 
+def find_liggghts() -> str | None:
+    """A LIGGGHTS binary on PATH (Debian's ``apt-get install liggghts`` gives /usr/bin/liggghts)."""
+    return shutil.which("liggghts")
+
+
 def run_lammps(lmp: str, n_steps: int, ranks: int = 1):
     """in.drop with LAMMPS (``ranks`` MPI processes when > 1): loop time, rebuilds and the mean height."""
     src = PEERS / "lammps" / "in.drop"
     if not src.exists():
         return {"error": f"{src} not found"}
-    text = src.read_text().replace("run             10000", f"run             {n_steps}")
     bindir = Path(lmp).resolve().parent
     env = dict(os.environ)
     env["LD_LIBRARY_PATH"] = f"{bindir.parent / 'lib'}:{env.get('LD_LIBRARY_PATH', '')}"
@@ -122,6 +128,17 @@ def run_lammps(lmp: str, n_steps: int, ranks: int = 1):
         if not mpirun.exists():
             return {"error": f"no mpirun next to {lmp} for {ranks} ranks"}
         cmd = [str(mpirun), "-np", str(ranks), lmp]
+    return _run_peer(cmd, src.read_text(), n_steps, env, ranks)
+
+
+def run_liggghts(binary: str, n_steps: int):
+    """benchmarks/peers/liggghts/in.drop (the same protocol in LIGGGHTS syntax), one process."""
+    return _run_peer([binary], (HERE / "peers" / "liggghts" / "in.drop").read_text(), n_steps, dict(os.environ), 1)
+
+
+def _run_peer(cmd: list[str], text: str, n_steps: int, env: dict, ranks: int):
+    """Runs a LAMMPS-family input with ``run 10000`` replaced by ``n_steps``; parses its log."""
+    text = re.sub(r"^run\s+10000\s*$", f"run             {n_steps}", text, flags=re.M)
     with tempfile.TemporaryDirectory() as tmp:
         inp = Path(tmp) / "in.drop"
         inp.write_text(text)
@@ -160,6 +177,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=10000)
     ap.add_argument("--lammps", default=find_lammps(),
                     help="path to a LAMMPS lmp binary (default: /tmp/peers-venv/bin/lmp, else lmp on PATH); 'none' skips it")
+    ap.add_argument("--liggghts", default=find_liggghts(),
+                    help="path to a LIGGGHTS binary (default: liggghts on PATH); 'none' skips it")
     ap.add_argument("--json", default=None,
                     help="output (default benchmarks/results/dem_drop.json, dem_drop_1core.json on one core)")
     args = ap.parse_args(argv)
@@ -172,6 +191,8 @@ def main(argv=None) -> int:
         peers["lammps_1rank"] = run_lammps(lmp, args.steps, 1)
         if cores >= 2:
             peers["lammps_2ranks"] = run_lammps(lmp, args.steps, 2)
+    if args.liggghts not in (None, "", "none"):
+        peers["liggghts_1proc"] = run_liggghts(args.liggghts, args.steps)
     print(f"DEM drop (in.drop protocol), {ours['particles']} spheres, {args.steps} steps, {cores} core(s), "
           f"{jax.devices()[0].platform}; shared machine, load average {os.getloadavg()[0]:.1f} at the end: timings are noisy")
     print(f"{'code':<20} {'particle-steps/s':>17} {'per CPU-s':>10} {'wall [s]':>9} {'rebuilds':>9} {'mean z':>7} {'ratio':>7}")
@@ -190,15 +211,15 @@ def main(argv=None) -> int:
         print(f"{name:<20} {peer['particle_steps_per_s']:>17.3e} {peer.get('particle_steps_per_cpu_s') or float('nan'):>10.3e} "
               f"{peer['loop_s']:>9.2f} {str(peer['rebuilds']):>9} {height:>7.3f} {ratio:>7.3f} (per CPU-s: {cpu_ratio:.3f})")
     if not peers:
-        print("LAMMPS: not installed (reference on this machine: ~10 M particle-steps/s, mean height 3.68)")
-    print("ratio = particlejax / LAMMPS particle-steps per second (wall clock, same machine, same moment)")
+        print("LAMMPS/LIGGGHTS: not installed (reference on this machine: ~10 M particle-steps/s, mean height 3.68)")
+    print("ratio = particlejax / peer particle-steps per second (wall clock, same machine, same moment)")
     print(f"compile + first 1000 steps: {ours['compile_plus_1000_steps_s']:.2f} s, "
           f"neighbour capacity {ours['neighbour_capacity']}, reallocations {ours['reallocations']}")
     out = {"benchmark": "dem_drop", "cores": cores, "device": jax.devices()[0].device_kind,
            "load_average_1min_at_end": os.getloadavg()[0],
            "notes": "shared 2-core machine with other jobs running: wall-clock timings are noisy; "
                     "particle_steps_per_cpu_s divides by the process CPU time instead",
-           "particlejax": ours, "lammps": peers or None, "ratio_particlejax_over_lammps": ratios or None,
+           "particlejax": ours, "peers": peers or None, "ratio_particlejax_over_peer": ratios or None,
            "reference": {"lammps_particle_steps_per_s": 1.0e7, "lammps_mean_height": 3.68,
                          "liggghts_mean_height": 3.72, "yade_mean_height": 3.69}}
     Path(json_path).parent.mkdir(parents=True, exist_ok=True)
