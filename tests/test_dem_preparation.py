@@ -30,11 +30,13 @@ def prepared():
         state, params, steps, history, wall_stress = example.prepare(args)
         ufr = unbalanced_force_ratio(state, params)
         p = float(mean_stress_and_modulus(state, params.contact)[0])
-    return args, state, params, steps, history, wall_stress, ufr, p
+        # float64 arrays used outside the precision scope would be truncated: evaluate inside it
+        critical_dt = float(dem.critical_time_step(state, params))
+    return args, state, params, steps, history, wall_stress, ufr, p, critical_dt
 
 
 def test_quick_example_preparation_converges_to_the_seating_stress(prepared):
-    args, state, params, steps, history, wall_stress, ufr, p = prepared
+    args, state, params, steps, history, wall_stress, ufr, p, critical_dt = prepared
     assert abs(p - args.seating) <= 0.01 * args.seating  # the install_stress tolerance
     # the wall stresses are the boundary tractions of the same equilibrium: each within 3 % of the target
     # (80 discs: ~8 wall contacts per side, so single contacts weigh ~10 %; isotropic on average)
@@ -45,7 +47,7 @@ def test_quick_example_preparation_converges_to_the_seating_stress(prepared):
     assert np.all(np.abs(np.array(history[-3:]) - args.seating) <= 0.02 * args.seating)
     assert 0.12 < analysis.porosity(state) < 0.25  # dense random disc packing
     assert state.bonds.count >= state.n_particles  # coordination of bonds >= 2
-    assert float(state.dt) < float(dem.critical_time_step(state, params))
+    assert float(state.dt) < critical_dt
 
 
 def test_install_stress_refuses_bad_settings():
