@@ -238,12 +238,11 @@ def _ffi(planes, solid, moving, pvec, steps: int, has_solid: bool):
     dtype = jnp.result_type(planes[0])
     name = TARGETS[str(jnp.dtype(dtype))]
     shape = planes[0].shape
-    ny, nx = shape
     plane = jax.ShapeDtypeStruct(shape, dtype)
-    scratch = jax.ShapeDtypeStruct((9, ny, nx) if steps > 1 else (1,), dtype)
-    call = jax.ffi.ffi_call(name, (plane,) * 9 + (scratch,), vmap_method="sequential")
+    # in place: inside a while loop / scan the state stays in the same buffers (no copies)
+    call = jax.ffi.ffi_call(name, (plane,) * 9, vmap_method="sequential", input_output_aliases={i: i for i in range(9)})
     out = call(*planes, solid, moving, pvec, steps=np.int64(steps), has_solid=np.int64(bool(has_solid)))
-    return tuple(out[:9])
+    return tuple(out)
 
 
 def _param_vector(tau, magic, body_force, gravity, wall_velocity, trt: bool, dtype):

@@ -8,16 +8,20 @@
 //   halfway bounce-back where x + e_i is solid: f_opp(i)(x) = f*_i(x) + 6 w_opp rho (e_opp . u_wall)
 //   (Ladd 1994; the wall term only where that solid node moves); solid nodes hold zeros.
 //
-// Storage: nine separate planes (structure of arrays), two buffers (ping-pong). One step reads
-// nine planes and writes nine: 72 B per cell in float32. The bounce-back needs no extra pass over
-// the populations: a push towards a solid node lands in that node's own slot (which nothing else
-// writes), and a sparse fix-up pass, which scans only the 1-byte solid mask, moves it back into the
-// fluid node's opposite slot and then zeroes the solid slots.
+// Storage: nine separate planes (structure of arrays), updated in place. One step reads nine
+// planes and writes nine: 72 B per cell in float32 (the ideal). Each thread sweeps its block of
+// rows in order and copies a row into a small buffer (in cache) just before the row above pushes
+// into it, so the writes land on cache lines that were just read (no write-allocate traffic) and
+// XLA can keep the state in the same buffers across a while loop (no copies: the results alias
+// the arguments). The bounce-back needs no extra pass over the populations: a push towards a
+// solid node lands in that node's own slot (which nothing else writes), and a sparse fix-up pass,
+// which scans only the 1-byte solid mask, moves it back into the fluid node's opposite slot and
+// then zeroes the solid slots.
 //
 // XLA FFI handler (jax.ffi): arguments h_0..h_8 (ny, nx), solid (ny, nx) pred, moving (ny, nx) pred,
-// params [tau, magic, bfx, bfy, gx, gy, uwx, uwy, trt]; results h_0..h_8 (ny, nx) and a scratch
-// buffer (9, ny, nx) (used when steps > 1); attribute steps (int64): steps advanced in one call.
-// Threads: OpenMP over rows (static schedule), as many as the process's CPU affinity allows.
+// params [tau, magic, bfx, bfy, gx, gy, uwx, uwy, trt]; results h_0..h_8 (aliased to the
+// arguments); attributes steps (int64, steps advanced in one call) and has_solid (int64).
+// Threads: OpenMP, one block of rows per thread, as many as the process's CPU affinity allows.
 
 #include <cstdint>
 #include <cstring>
@@ -101,20 +105,21 @@ __attribute__((always_inline)) inline void collide(T h0, T h1, T h2, T h3, T h4,
 #undef PJX_PAIR
 }
 
-// Collide row y of `src` and push it into `dst` (periodic wrap in x and y).
+// Collide row y, whose pre-step values are in the nine row buffers `src`, and push it into the
+// planes `dst` (rows y - 1, y, y + 1; periodic wrap in x and y).
 template <typename T, bool FORCE>
 void push_row(T* const* src, T* const* dst, int64_t nx, int64_t ny, int64_t y, const Coef<T>& c) {
   const int64_t yn = (y + 1 == ny) ? 0 : y + 1;
   const int64_t ys = (y == 0) ? ny - 1 : y - 1;
-  const T* __restrict a0 = src[0] + y * nx;
-  const T* __restrict a1 = src[1] + y * nx;
-  const T* __restrict a2 = src[2] + y * nx;
-  const T* __restrict a3 = src[3] + y * nx;
-  const T* __restrict a4 = src[4] + y * nx;
-  const T* __restrict a5 = src[5] + y * nx;
-  const T* __restrict a6 = src[6] + y * nx;
-  const T* __restrict a7 = src[7] + y * nx;
-  const T* __restrict a8 = src[8] + y * nx;
+  const T* __restrict a0 = src[0];
+  const T* __restrict a1 = src[1];
+  const T* __restrict a2 = src[2];
+  const T* __restrict a3 = src[3];
+  const T* __restrict a4 = src[4];
+  const T* __restrict a5 = src[5];
+  const T* __restrict a6 = src[6];
+  const T* __restrict a7 = src[7];
+  const T* __restrict a8 = src[8];
   // destination rows: y + e_y of each direction
   T* __restrict b0 = dst[0] + y * nx;
   T* __restrict b1 = dst[1] + y * nx;
@@ -163,7 +168,7 @@ void push_row(T* const* src, T* const* dst, int64_t nx, int64_t ny, int64_t y, c
 // Bounce-back fix-up of row y: for each fluid node x with a solid neighbour s = x + e_i, the push
 // left f*_i(x) in dst_i(s); move it to dst_opp(i)(x) and add the moving-wall term.
 template <typename T>
-void bounce_row(T* const* src, T* const* dst, const uint8_t* solid, const uint8_t* moving, int64_t nx, int64_t ny,
+void bounce_row(T* const* dst, const uint8_t* solid, const uint8_t* moving, int64_t nx, int64_t ny,
                 int64_t y, T uwx, T uwy, uint8_t* near) {
   const int64_t yn = (y + 1 == ny) ? 0 : y + 1;
   const int64_t ys = (y == 0) ? ny - 1 : y - 1;
@@ -193,9 +198,14 @@ void bounce_row(T* const* src, T* const* dst, const uint8_t* solid, const uint8_
     const int64_t xe = x0 + 8 < nx ? x0 + 8 : nx;
     for (int64_t x = x0; x < xe; ++x) {
       if (!near[x]) continue;
-      T rho = T(1) + (src[0][y * nx + x] + src[1][y * nx + x] + src[2][y * nx + x] + src[3][y * nx + x] +
-                      src[4][y * nx + x] + src[5][y * nx + x] + src[6][y * nx + x] + src[7][y * nx + x] +
-                      src[8][y * nx + x]);
+      // rho after collision (= before, mass is conserved) from the nine values x pushed: dst_i(x + e_i)
+      T rho = T(1);
+      for (int i = 0; i < 9; ++i) {
+        int64_t sx = x + EX[i], sy = y + EY[i];
+        sx = sx < 0 ? nx - 1 : (sx == nx ? 0 : sx);
+        sy = sy < 0 ? ny - 1 : (sy == ny ? 0 : sy);
+        rho += dst[i][sy * nx + sx];
+      }
       for (int i = 1; i < 9; ++i) {
         int64_t sx = x + EX[i], sy = y + EY[i];
         sx = sx < 0 ? nx - 1 : (sx == nx ? 0 : sx);
@@ -229,25 +239,57 @@ void zero_solid_row(T* const* dst, const uint8_t* solid, int64_t nx, int64_t y) 
   }
 }
 
+template <typename T>
+inline void copy_row(T* const* f, int64_t nx, int64_t y, T* buf) {
+  for (int i = 0; i < 9; ++i) std::memcpy(buf + i * nx, f[i] + y * nx, sizeof(T) * nx);
+}
+
+// `steps` steps in place on the planes f. Each thread owns a block of rows [y0, y1) and sweeps it
+// in order; before a row is pushed into, its pre-step values are copied into a row buffer (in
+// cache), so memory sees one read and one write of the nine planes per step. The rows that the
+// neighbouring blocks push into (the first and the last row of each block) are saved before a
+// barrier.
 template <typename T, bool FORCE>
-void advance(T* const* in, T* const* out, T* const* scratch, const uint8_t* solid, const uint8_t* moving, bool has_solid,
-             int64_t nx, int64_t ny, int64_t steps, const Coef<T>& c, T uwx, T uwy) {
-  // ping-pong so that the last step lands in `out`; the input buffer is never written
-  T* const* first = (steps % 2) ? out : scratch;
-  T* const* second = (steps % 2) ? scratch : out;
-#pragma omp parallel
+void advance(T* const* f, const uint8_t* solid, const uint8_t* moving, bool has_solid, int64_t nx, int64_t ny,
+             int64_t steps, const Coef<T>& c, T uwx, T uwy) {
+  const int max_threads = omp_get_max_threads();
+  const int nthreads = int(ny / 2 < max_threads ? (ny / 2 > 0 ? ny / 2 : 1) : max_threads);
+#pragma omp parallel num_threads(nthreads)
   {
+    const int nt = omp_get_num_threads(), tid = omp_get_thread_num();
+    const int64_t y0 = ny * tid / nt, y1 = ny * (tid + 1) / nt;  // >= 2 rows each
+    std::vector<T> mem(size_t(4) * 9 * nx);
+    T* first = mem.data();
+    T* last = first + 9 * nx;
+    T* ring[2] = {last + 9 * nx, last + 18 * nx};
     std::vector<uint8_t> near(has_solid ? nx : 0);
+    T* rows_cur[9];
+    auto point = [&](T* buf) {
+      for (int i = 0; i < 9; ++i) rows_cur[i] = buf + i * nx;
+    };
     for (int64_t s = 0; s < steps; ++s) {
-      T* const* src = s == 0 ? in : ((s % 2) ? first : second);
-      T* const* dst = (s % 2) ? second : first;
-#pragma omp for schedule(static)
-      for (int64_t y = 0; y < ny; ++y) push_row<T, FORCE>(src, dst, nx, ny, y, c);
+      copy_row(f, nx, y0, first);
+      copy_row(f, nx, y1 - 1, last);
+#pragma omp barrier
+      T* cur = first;
+      for (int64_t y = y0; y < y1; ++y) {
+        T* next = nullptr;
+        if (y + 1 < y1 - 1) {
+          next = ring[(y - y0) & 1];
+          copy_row(f, nx, y + 1, next);  // before row y pushes into it
+        } else if (y + 1 == y1 - 1) {
+          next = last;
+        }
+        point(cur);
+        push_row<T, FORCE>(rows_cur, f, nx, ny, y, c);
+        cur = next;
+      }
+#pragma omp barrier
       if (has_solid) {
-#pragma omp for schedule(static)
-        for (int64_t y = 0; y < ny; ++y) bounce_row<T>(src, dst, solid, moving, nx, ny, y, uwx, uwy, near.data());
-#pragma omp for schedule(static)
-        for (int64_t y = 0; y < ny; ++y) zero_solid_row<T>(dst, solid, nx, y);
+        for (int64_t y = y0; y < y1; ++y) bounce_row<T>(f, solid, moving, nx, ny, y, uwx, uwy, near.data());
+#pragma omp barrier
+        for (int64_t y = y0; y < y1; ++y) zero_solid_row<T>(f, solid, nx, y);
+#pragma omp barrier
       }
     }
   }
@@ -256,11 +298,10 @@ void advance(T* const* in, T* const* out, T* const* scratch, const uint8_t* soli
 template <ffi::DataType DT>
 ffi::Error LbmD2q9Impl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t steps, int64_t has_solid) {
   using T = ffi::NativeType<DT>;
-  if (args.size() != 12 || rets.size() != 10) return ffi::Error::InvalidArgument("lbm_d2q9: expected 12 arguments and 10 results");
+  if (args.size() != 12 || rets.size() != 9) return ffi::Error::InvalidArgument("lbm_d2q9: expected 12 arguments and 9 results");
   if (steps < 1) return ffi::Error::InvalidArgument("lbm_d2q9: steps must be >= 1");
   T* in[9];
   T* out[9];
-  T* scratch[9];
   int64_t ny = 0, nx = 0;
   for (int i = 0; i < 9; ++i) {
     auto a = args.get<ffi::AnyBuffer>(i);
@@ -285,12 +326,9 @@ ffi::Error LbmD2q9Impl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t
   if (!solid.has_value() || !moving.has_value() || !prm.has_value()) return ffi::Error::InvalidArgument("lbm_d2q9: bad mask/params");
   if (solid->element_count() != size_t(nx * ny) || moving->element_count() != size_t(nx * ny) || prm->element_count() != 9)
     return ffi::Error::InvalidArgument("lbm_d2q9: mask or params size mismatch");
-  auto scr = rets.get<ffi::AnyBuffer>(9);
-  if (!scr.has_value()) return scr.error();
-  if (steps > 1 && (*scr)->element_count() != size_t(9 * nx * ny))
-    return ffi::Error::InvalidArgument("lbm_d2q9: scratch buffer must be (9, ny, nx) when steps > 1");
-  T* sbase = (*scr)->template typed_data<T>();
-  for (int i = 0; i < 9; ++i) scratch[i] = steps > 1 ? sbase + i * nx * ny : nullptr;
+  // the results alias the inputs (input_output_aliases); if XLA ever hands separate buffers, copy first
+  for (int i = 0; i < 9; ++i)
+    if (out[i] != in[i]) std::memcpy(out[i], in[i], sizeof(T) * nx * ny);
 
   const T* p = prm->template typed_data<T>();
   const T tau = p[0], magic = p[1];
@@ -307,9 +345,9 @@ ffi::Error LbmD2q9Impl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t
   const uint8_t* sm = reinterpret_cast<const uint8_t*>(solid->untyped_data());
   const uint8_t* mm = reinterpret_cast<const uint8_t*>(moving->untyped_data());
   if (force)
-    advance<T, true>(in, out, scratch, sm, mm, has_solid != 0, nx, ny, steps, c, p[6], p[7]);
+    advance<T, true>(out, sm, mm, has_solid != 0, nx, ny, steps, c, p[6], p[7]);
   else
-    advance<T, false>(in, out, scratch, sm, mm, has_solid != 0, nx, ny, steps, c, p[6], p[7]);
+    advance<T, false>(out, sm, mm, has_solid != 0, nx, ny, steps, c, p[6], p[7]);
   return ffi::Error::Success();
 }
 
