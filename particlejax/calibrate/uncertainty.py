@@ -74,30 +74,47 @@ def laplace(residual_fn: Callable[[Mapping[str, jax.Array]], jax.Array], space: 
 
     delta0 = jnp.zeros_like(theta)
     r = np.asarray(jax.jit(r_of_delta)(delta0))
+    if method == "gauss_newton":
+        jac = np.asarray(jax.jit(jax.jacfwd(r_of_delta))(delta0), dtype=float)
+        return laplace_from_jacobian(names, np.asarray(theta, dtype=float), r, jac, sigma=sigma)
+    h = np.asarray(jax.jit(jax.hessian(lambda d: 0.5 * jnp.sum(r_of_delta(d) ** 2)))(delta0), dtype=float)
+    return laplace_from_jacobian(names, np.asarray(theta, dtype=float), r, None, sigma=sigma, hessian=h)
+
+
+def laplace_from_jacobian(names, theta, residual, jacobian_rel, *, sigma: float | None = None, hessian=None) -> Uncertainty:
+    """:func:`laplace` from a residual vector and its Jacobian already computed at the optimum.
+
+    ``jacobian_rel[m, p] = d r_m / d delta_p`` for ``theta = theta* (1 + delta)``, i.e. the
+    Jacobian in ``z = log theta`` for log parameters (what
+    :func:`particlejax.calibrate.least_squares.levenberg_marquardt` returns for log-transformed
+    parameters).  ``hessian`` (of ``0.5 |r|^2`` in delta) replaces ``J^T J`` when given.
+    """
+    names = list(names)
+    theta = np.asarray(theta, dtype=float)
+    r = np.ravel(np.asarray(residual, dtype=float))
     m, p = r.size, theta.size
     if sigma is None:
         if m <= p:
             raise ParameterError(f"need more residuals than parameters to estimate the noise; got m={m}, p={p}")
-        sigma2 = float(np.sum(r.astype(float) ** 2) / (m - p))
+        sigma2 = float(np.sum(r**2) / (m - p))
     else:
         if sigma <= 0:
             raise ParameterError(f"sigma must be > 0; got {sigma}")
         sigma2 = float(sigma) ** 2
-    if method == "gauss_newton":
-        jac = np.asarray(jax.jit(jax.jacfwd(r_of_delta))(delta0), dtype=float)
+    if hessian is None:
+        jac = np.asarray(jacobian_rel, dtype=float).reshape(m, p)
         h = jac.T @ jac
     else:
-        h = np.asarray(jax.jit(jax.hessian(lambda d: 0.5 * jnp.sum(r_of_delta(d) ** 2)))(delta0), dtype=float)
+        h = np.asarray(hessian, dtype=float)
     cond = float(np.linalg.cond(h)) if np.all(np.isfinite(h)) else float("inf")
     cov_rel = sigma2 * np.linalg.pinv(h)
-    scale = np.asarray(theta, dtype=float)
-    cov = cov_rel * np.outer(scale, scale)
+    cov = cov_rel * np.outer(theta, theta)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(std, std)
     return Uncertainty(
         names=names,
-        values={n: float(scale[i]) for i, n in enumerate(names)},
+        values={n: float(theta[i]) for i, n in enumerate(names)},
         std_errors={n: float(std[i]) for i, n in enumerate(names)},
         covariance=cov,
         correlation=corr,

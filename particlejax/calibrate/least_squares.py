@@ -1,0 +1,143 @@
+"""Levenberg-Marquardt (damped Gauss-Newton) on a residual vector, one compiled program.
+
+For curve fits with a handful of parameters the loss is a sum of squares,
+``L = |r(theta)|^2``, and Gauss-Newton uses its structure: one forward-mode
+Jacobian (``jax.jacfwd``: P tangents, cheap for P <= ~5) per iteration gives
+both the residual and ``J``, and the step solves ``(J^T J + lambda D) dz = -J^T r``.
+On smooth 1-3 parameter problems it converges in a few iterations (quadratically
+near a zero-residual optimum) where L-BFGS needs tens of line-search trials.
+
+The iteration runs in the unconstrained ``z`` of the :class:`ParameterSpace`
+(log / logistic transforms), so every iterate is valid; for ``log``
+parameters ``dtheta/dz = theta`` and the Jacobian in ``z`` is the relative
+Jacobian that :func:`particlejax.calibrate.uncertainty.laplace` uses, so the
+Laplace errors at the optimum come without another compilation
+(:func:`particlejax.calibrate.uncertainty.laplace_from_jacobian`).
+
+Only *one* function is compiled (``r`` and ``J`` together, via
+``jax.jacfwd(..., has_aux=True)``); trial points are evaluated with it too.
+That matters in the test suite, where compilation dominates.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from particlejax.calibrate.optimize import CalibrationResult
+from particlejax.calibrate.spaces import ParameterSpace
+from particlejax.core import ParameterError
+
+
+def residual_and_jacobian(residual_fn: Callable[[Mapping[str, jax.Array]], jax.Array], space: ParameterSpace):
+    """Jitted ``z -> (r(z), J(z) = dr/dz)`` for the unconstrained vector ``z`` of ``space``."""
+
+    def r_of_z(z):
+        r = jnp.ravel(residual_fn(space.forward(z)))
+        return r, r
+
+    jac = jax.jacfwd(r_of_z, has_aux=True)
+
+    @jax.jit
+    def both(z):
+        j, r = jac(z)
+        return r, j
+
+    return both
+
+
+def levenberg_marquardt(
+    residual_fn: Callable[[Mapping[str, jax.Array]], jax.Array],
+    space: ParameterSpace,
+    initial: Mapping[str, float],
+    *,
+    max_iterations: int = 30,
+    xtol: float = 1e-7,
+    ftol: float = 1e-12,
+    max_step: float = 1.0,
+    damping: float = 1e-3,
+    callback: Callable[[int, dict], None] | None = None,
+):
+    """Minimise ``|residual_fn(values)|^2`` from ``initial``; returns ``(CalibrationResult, r, J_z)`` at the optimum.
+
+    Args:
+      residual_fn: jittable dict of physical values -> residual vector (e.g. ``(pred - target) / scale``).
+      max_iterations: cap on accepted + rejected steps.
+      xtol: stop when the largest |dz| of an accepted step is below it (relative change for log parameters).
+      ftol: stop when the loss drops below it (absolute) or changes by less than ``ftol`` relative.
+      max_step: largest |dz| per step (trust region in z: 1 = a factor e for a log parameter).
+      damping: initial Marquardt lambda (scaled by diag J^T J); x10 on a rejected step, /10 on an accepted one.
+    The history holds one row per Jacobian evaluation (``evaluations`` counts them: each is one forward
+    simulation with P tangents).
+    """
+    if max_iterations < 1:
+        raise ParameterError(f"max_iterations must be >= 1; got {max_iterations}")
+    if not max_step > 0:
+        raise ParameterError(f"max_step must be > 0; got {max_step}")
+    both = residual_and_jacobian(residual_fn, space)
+    z = np.asarray(space.inverse({k: float(initial[k]) for k in space.names}), dtype=float)
+    dtype = jnp.result_type(float)
+
+    def evaluate(zz):
+        r, j = both(jnp.asarray(zz, dtype))
+        return np.asarray(r, float), np.asarray(j, float)
+
+    r, j = evaluate(z)
+    loss = float(r @ r)
+    lam = damping
+    hist = {"loss": [loss], "z": [z.copy()], "grad_norm": [float(np.linalg.norm(2 * j.T @ r))]}
+    reason, it = f"max_iterations ({max_iterations}) reached", 0
+    for it in range(1, max_iterations + 1):
+        if not np.isfinite(loss):
+            reason = "residual is NaN/Inf at the start point"
+            break
+        if loss <= ftol:
+            reason = f"loss <= ftol ({ftol:g})"
+            break
+        jtj = j.T @ j
+        g = j.T @ r
+        d = np.diag(np.maximum(np.diag(jtj), 1e-300))
+        step = -np.linalg.solve(jtj + lam * d, g)
+        big = np.max(np.abs(step))
+        if big > max_step:
+            step *= max_step / big
+        r_new, j_new = evaluate(z + step)
+        loss_new = float(r_new @ r_new) if np.all(np.isfinite(r_new)) else np.inf
+        if loss_new < loss:
+            z, r, j = z + step, r_new, j_new
+            improvement = (loss - loss_new) / max(loss, 1e-300)
+            loss = loss_new
+            lam = max(lam / 10.0, 1e-12)
+            hist["loss"].append(loss)
+            hist["z"].append(z.copy())
+            hist["grad_norm"].append(float(np.linalg.norm(2 * j.T @ r)))
+            if callback is not None:
+                callback(it, {"loss": loss, "params": {k: float(v) for k, v in space.forward(jnp.asarray(z)).items()}})
+            if np.max(np.abs(step)) < xtol:
+                reason = f"step < xtol ({xtol:g})"
+                break
+            if improvement < ftol or loss <= ftol:
+                reason = f"loss converged (ftol {ftol:g})"
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e12:
+                reason = "no downhill step (lambda > 1e12)"
+                break
+    zs = np.stack(hist["z"])
+    params = np.stack([np.asarray(p.forward(zs[:, i])) for i, p in enumerate(space.parameters)], -1)
+    n = len(hist["loss"])
+    history = {"loss": np.asarray(hist["loss"])[:, None], "z": zs[:, None, :], "params": params[:, None, :],
+               "grad_norm": np.asarray(hist["grad_norm"])[:, None], "evaluations": np.arange(1, n + 1)[:, None]}
+    values = {k: float(v) for k, v in zip(space.names, params[-1])}
+    evaluations = it + 1  # the start point plus one evaluation per (accepted or rejected) trial
+    result = CalibrationResult(
+        values=values, loss=loss, start_values={k: np.array([v]) for k, v in values.items()}, start_loss=np.array([loss]),
+        history=history, evaluations=np.array([evaluations]), iterations=it,
+        converged=np.array([not reason.startswith(("max_iter", "residual is NaN", "no downhill"))]), reason=[reason],
+        names=space.names, method="levenberg_marquardt",
+    )
+    return result, r, j
