@@ -21,7 +21,7 @@
 // XLA FFI handler (jax.ffi): arguments h_0..h_8 (ny, nx), solid (ny, nx) pred, moving (ny, nx) pred,
 // params [tau, magic, bfx, bfy, gx, gy, uwx, uwy, trt]; results h_0..h_8 (aliased to the
 // arguments); attributes steps (int64, steps advanced in one call) and has_solid (int64).
-// Threads: OpenMP, one block of rows per thread, as many as the process's CPU affinity allows.
+// Threads: OpenMP over blocks of rows, as many threads as the process's CPU affinity allows.
 
 #include <cstdint>
 #include <cstring>
@@ -244,52 +244,61 @@ inline void copy_row(T* const* f, int64_t nx, int64_t y, T* buf) {
   for (int i = 0; i < 9; ++i) std::memcpy(buf + i * nx, f[i] + y * nx, sizeof(T) * nx);
 }
 
-// `steps` steps in place on the planes f. Each thread owns a block of rows [y0, y1) and sweeps it
-// in order; before a row is pushed into, its pre-step values are copied into a row buffer (in
-// cache), so memory sees one read and one write of the nine planes per step. The rows that the
-// neighbouring blocks push into (the first and the last row of each block) are saved before a
-// barrier.
+// `steps` steps in place on the planes f. The rows are cut into blocks (several per thread,
+// handed out dynamically, so a thread the OS preempts on a busy machine does not hold up the
+// step by a whole static share). A block [y0, y1) is swept in order; before a row is pushed into,
+// its pre-step values are copied into a row buffer (in cache), so memory sees one read and one
+// write of the nine planes per step. The first and last row of every block, which the
+// neighbouring blocks push into, are saved before a barrier.
 template <typename T, bool FORCE>
 void advance(T* const* f, const uint8_t* solid, const uint8_t* moving, bool has_solid, int64_t nx, int64_t ny,
              int64_t steps, const Coef<T>& c, T uwx, T uwy) {
-  const int max_threads = omp_get_max_threads();
-  const int nthreads = int(ny / 2 < max_threads ? (ny / 2 > 0 ? ny / 2 : 1) : max_threads);
+  constexpr int64_t kMinRows = 8;   // rows per block at least (the two saved rows are overhead)
+  constexpr int64_t kPerThread = 4;  // blocks per thread
+  const int64_t threads = omp_get_max_threads();
+  int64_t nblocks = threads * kPerThread;
+  if (nblocks > ny / kMinRows) nblocks = ny / kMinRows;
+  if (nblocks < 1) nblocks = 1;
+  const int nthreads = int(nblocks < threads ? nblocks : threads);
+  std::vector<T> edges(size_t(nblocks) * 2 * 9 * nx);  // first and last row of each block
+  auto y_begin = [&](int64_t b) { return ny * b / nblocks; };
 #pragma omp parallel num_threads(nthreads)
   {
-    const int nt = omp_get_num_threads(), tid = omp_get_thread_num();
-    const int64_t y0 = ny * tid / nt, y1 = ny * (tid + 1) / nt;  // >= 2 rows each
-    std::vector<T> mem(size_t(4) * 9 * nx);
-    T* first = mem.data();
-    T* last = first + 9 * nx;
-    T* ring[2] = {last + 9 * nx, last + 18 * nx};
+    std::vector<T> mem(size_t(2) * 9 * nx);
+    T* ring[2] = {mem.data(), mem.data() + 9 * nx};
     std::vector<uint8_t> near(has_solid ? nx : 0);
     T* rows_cur[9];
-    auto point = [&](T* buf) {
-      for (int i = 0; i < 9; ++i) rows_cur[i] = buf + i * nx;
-    };
     for (int64_t s = 0; s < steps; ++s) {
-      copy_row(f, nx, y0, first);
-      copy_row(f, nx, y1 - 1, last);
-#pragma omp barrier
-      T* cur = first;
-      for (int64_t y = y0; y < y1; ++y) {
-        T* next = nullptr;
-        if (y + 1 < y1 - 1) {
-          next = ring[(y - y0) & 1];
-          copy_row(f, nx, y + 1, next);  // before row y pushes into it
-        } else if (y + 1 == y1 - 1) {
-          next = last;
-        }
-        point(cur);
-        push_row<T, FORCE>(rows_cur, f, nx, ny, y, c);
-        cur = next;
+#pragma omp for schedule(static)
+      for (int64_t b = 0; b < nblocks; ++b) {
+        copy_row(f, nx, y_begin(b), edges.data() + (2 * b) * 9 * nx);
+        copy_row(f, nx, y_begin(b + 1) - 1, edges.data() + (2 * b + 1) * 9 * nx);
       }
-#pragma omp barrier
+#pragma omp for schedule(dynamic, 1)
+      for (int64_t b = 0; b < nblocks; ++b) {
+        const int64_t y0 = y_begin(b), y1 = y_begin(b + 1);
+        T* first = edges.data() + (2 * b) * 9 * nx;
+        T* last = first + 9 * nx;
+        T* cur = first;
+        for (int64_t y = y0; y < y1; ++y) {
+          T* next = nullptr;
+          if (y + 1 < y1 - 1) {
+            next = ring[(y - y0) & 1];
+            copy_row(f, nx, y + 1, next);  // before row y pushes into it
+          } else if (y + 1 == y1 - 1) {
+            next = last;
+          }
+          if (y == y1 - 1) cur = last;  // a one-row block: its only row is both first and last
+          for (int i = 0; i < 9; ++i) rows_cur[i] = cur + i * nx;
+          push_row<T, FORCE>(rows_cur, f, nx, ny, y, c);
+          cur = next;
+        }
+      }
       if (has_solid) {
-        for (int64_t y = y0; y < y1; ++y) bounce_row<T>(f, solid, moving, nx, ny, y, uwx, uwy, near.data());
-#pragma omp barrier
-        for (int64_t y = y0; y < y1; ++y) zero_solid_row<T>(f, solid, nx, y);
-#pragma omp barrier
+#pragma omp for schedule(dynamic, 16)
+        for (int64_t y = 0; y < ny; ++y) bounce_row<T>(f, solid, moving, nx, ny, y, uwx, uwy, near.data());
+#pragma omp for schedule(dynamic, 16)
+        for (int64_t y = 0; y < ny; ++y) zero_solid_row<T>(f, solid, nx, y);
       }
     }
   }
