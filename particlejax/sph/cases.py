@@ -7,7 +7,7 @@ from importlib import resources
 
 import numpy as np
 
-from particlejax.sph.scene import Scene
+from particlejax.sph.scene import Scene, lattice
 
 
 def martin_moyce(a_inch: float = 2.25) -> tuple[np.ndarray, np.ndarray]:
@@ -185,3 +185,97 @@ def taylor_green(
         **build_kw,
     )
     return state, params, 16.0 * math.pi**2 * nu
+
+
+def toy_star_density(r, confinement: float = 1.0, polytropic_constant: float = 0.25, mass: float = math.pi / 2):
+    """Equilibrium of the 2D toy star (Monaghan & Price 2006): p = K ρ², force -ν r, ρ = ν/(4K) (R² - r²).
+
+    Hydrostatic balance 2K dρ/dr = -ν r gives the parabola; the mass M = π ν R⁴ / (8K) fixes R.
+    Returns ``(ρ(r), R)`` (ρ = 0 outside R).
+    """
+    nu, k = confinement, polytropic_constant
+    radius = (8.0 * k * mass / (math.pi * nu)) ** 0.25
+    r = np.asarray(r, float)
+    return np.clip(nu / (4.0 * k) * (radius**2 - r**2), 0.0, None), radius
+
+
+def toy_star(particles_across: int = 30, confinement: float = 1.0, polytropic_constant: float = 0.25, mass: float = math.pi / 2,
+             damping: float = 1.0, h_factor: float = 1.3, kernel: str = "wendland", **build_kw):
+    """2D toy star: a uniform disc of radius R (the equilibrium radius) relaxing under -ν r and p = K ρ².
+
+    Equal-mass particles (M/N each) on a lattice of ``particles_across`` across the diameter; summation
+    density; velocity damping -λ v (λ = ``damping``, of the order of the star's oscillation frequencies
+    ~ sqrt(ν)) brings it to rest.  The defaults give R = 1, ρ_c = 1.  Wendland C2: the centre is
+    compressed 2x (spacing / sqrt 2, h/dx 1.3 -> 1.8), where the cubic spline pairs up.
+    Returns ``(state, params)``.
+    """
+    _, radius = toy_star_density(0.0, confinement, polytropic_constant, mass)
+    dx = 2.0 * radius / particles_across
+    pts = lattice([-radius, -radius], [radius, radius], dx)
+    pts = pts[np.linalg.norm(pts, axis=1) < radius]
+    rho_c = confinement * radius**2 / (4.0 * polytropic_constant)
+    rho_uniform = mass / (math.pi * radius**2)
+    c_max = 1.5 * math.sqrt(2.0 * polytropic_constant * rho_c)  # above the centre's sound speed sqrt(2 K ρ_c)
+    h = h_factor * dx
+    scene = Scene(dx, 2, h_factor=h_factor, kernel=kernel)
+    scene.add_fluid_points(pts)
+    state, params = scene.build(
+        density="summation", eos="polytropic", gamma=2.0, polytropic_constant=polytropic_constant,
+        reference_density=rho_uniform, sound_speed=c_max, confinement=confinement, damping=damping,
+        dt=0.25 * h / c_max, expected_max_velocity=0.0, particle_mass=mass / len(pts),
+        # The centre is compressed 2x as the disc relaxes: twice the neighbours per particle.  Buffers grown
+        # 2.2x up front save the runner's overflow-redo-recompile cycles during the collapse.
+        neighbor_capacity=2.2, **build_kw,
+    )
+    return state, params
+
+
+def sloshing_period(length: float = 1.0, depth: float = 0.5, g: float = 9.81) -> float:
+    """Linear first sloshing mode of a 2D tank: ω² = g k tanh(k h), k = π / L (Lamb 1932, §257)."""
+    k = math.pi / length
+    return 2.0 * math.pi / math.sqrt(g * k * math.tanh(k * depth))
+
+
+def sloshing(particles_per_depth: int = 10, length: float = 1.0, depth: float = 0.5, amplitude: float = 0.05, g: float = 9.81,
+             alpha: float = 0.02, delta: float = 0.1, h_factor: float = 1.3, kernel: str = "cubic_spline", **build_kw):
+    """Fluid of depth h in a tank of length L, at rest, surface tilted into the first mode η = a cos(πx/L).
+
+    ``amplitude`` is a/h.  The lattice columns are stretched vertically by (1 + η/h) so the surface is
+    smooth below the particle spacing; each particle's mass is ρ times its cell area, and its density
+    carries the linear-theory pressure at t = 0 (at rest, the surface displaced):
+    p = ρ0 g (h - y) + ρ0 g a cos(kx) cosh(ky)/cosh(kh) (zero at the surface to first order in a), so the
+    fluid starts in the mode, not with an acoustic transient.  c0 = 10 sqrt(g h) (density varies by
+    g h / c0² = 1% over the depth), free-slip walls, Tait EOS, α = 0.02, δ-SPH 0.1.  Cubic spline: exact
+    lattice gradient at h = 1.3 dx (see ``hydrostatic_tank``).  Returns ``(state, params)``.
+    """
+    dx = depth / particles_per_depth
+    k = math.pi / length
+    a = amplitude * depth
+    c0 = 10.0 * math.sqrt(g * depth)
+    rho0, gamma = 1000.0, 7.0
+    pts = lattice([0.0, 0.0], [length, depth], dx)
+    stretch = 1.0 + a * np.cos(k * pts[:, 0]) / depth
+    pts[:, 1] *= stretch
+    p = rho0 * g * (depth - pts[:, 1]) + rho0 * g * a * np.cos(k * pts[:, 0]) * np.cosh(k * pts[:, 1]) / math.cosh(k * depth)
+    b = rho0 * c0**2 / gamma
+    rho = rho0 * (p / b + 1.0) ** (1.0 / gamma)
+    scene = Scene(dx, 2, h_factor=h_factor, kernel=kernel)
+    scene.add_fluid_points(pts)
+    scene.add_tank([0.0, 0.0], [length, 2.0 * depth])
+    h = h_factor * dx
+    wave_speed = a * math.sqrt(g * k * math.tanh(k * depth)) / math.tanh(k * depth)  # largest linear velocity (surface, walls)
+    return scene.build(
+        sound_speed=c0, reference_density=rho0, alpha=alpha, delta=delta, gravity=[0.0, -g], dt=0.25 * h / c0,
+        initial_density=rho, particle_mass=rho * dx * dx * stretch, expected_max_velocity=max(wave_speed, math.sqrt(g * depth) / 10.0),
+        **build_kw,
+    )
+
+
+def zero_crossing_period(t: np.ndarray, signal: np.ndarray) -> float:
+    """Period from the linearly interpolated zero crossings of ``signal - mean`` (twice their mean spacing)."""
+    s = np.asarray(signal, float) - np.mean(signal)
+    i = np.nonzero(np.sign(s[:-1]) * np.sign(s[1:]) < 0)[0]
+    tc = t[i] - s[i] * (t[i + 1] - t[i]) / (s[i + 1] - s[i])
+    if len(tc) < 2:
+        return float("nan")
+    return float(2.0 * np.mean(np.diff(tc)))

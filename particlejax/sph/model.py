@@ -56,6 +56,8 @@ class Config:
     transport_velocity: bool = False
     gravity: bool = True
     self_gravity: bool = False
+    confinement: bool = False  # linear restoring force -ν x towards the world origin (toy stars)
+    damping: bool = False  # velocity damping -λ v (relaxation to an equilibrium)
     wall: str = "free_slip"
     cfl: float = 0.25
     force_factor: float = 0.25
@@ -84,6 +86,8 @@ class Params:
     polytropic_constant: jax.Array  # K in p = K ρ^γ
     gravitational_constant: jax.Array  # G for self-gravity
     softening: jax.Array  # Plummer softening length ε for self-gravity
+    confinement: jax.Array  # ν of the toy-star force -ν x (Monaghan & Price 2004, 2006); x from the world origin
+    damping: jax.Array  # λ of the relaxation force -λ v
 
 
 def make_params(dim: int, dtype=None, **kw) -> Params:
@@ -101,6 +105,8 @@ def make_params(dim: int, dtype=None, **kw) -> Params:
         polytropic_constant=1.0,
         gravitational_constant=0.0,
         softening=1.0,
+        confinement=0.0,
+        damping=0.0,
     )
     unknown = set(kw) - set(defaults)
     if unknown:
@@ -483,6 +489,10 @@ def forces(x, v, rho, p, mass, v_wall_ghost, idx, params: Params, cfg: Config, a
         acc = acc + params.gravity
     if cfg.self_gravity:
         acc = acc + self_gravity(x[:nf], mass[:nf], params, cfg)
+    if cfg.confinement:
+        acc = acc - params.confinement * _world(x[:nf], cfg)
+    if cfg.damping:
+        acc = acc - params.damping * v[:nf]
 
     correction = jnp.zeros_like(v[:nf])
     if cfg.xsph:
@@ -498,6 +508,11 @@ def forces(x, v, rho, p, mass, v_wall_ghost, idx, params: Params, cfg: Config, a
         correction = correction + shift  # an acceleration; the step multiplies it by dt/2
     closest = jnp.min(jnp.where(wall_b, r, jnp.inf), -1)  # nearest wall particle of each fluid particle
     return acc, correction, closest
+
+
+def _world(x, cfg: Config):
+    """World coordinates of internal positions (the scene stores them shifted by ``cfg.origin``)."""
+    return x + jnp.asarray(cfg.origin, x.dtype) if cfg.origin else x
 
 
 def self_gravity(x, mass, params: Params, cfg: Config):
@@ -650,11 +665,14 @@ def total_momentum(state: State):
 
 
 def total_energy(state: State, params: Params):
-    """Kinetic + internal (barotropic u(ρ)) + external gravity potential of the fluid."""
+    """Kinetic + internal (barotropic u(ρ)) + external gravity and confinement (½ν|x|²) potentials of the fluid."""
     cfg = state.config
     nf = cfg.n_fluid
     m, v, rho = state.mass[:nf], state.velocity[:nf], state.density[:nf]
     e = jnp.sum(0.5 * m * jnp.sum(v * v, -1)) + jnp.sum(m * internal_energy(rho, params, cfg))
     if cfg.gravity:
         e = e - jnp.sum(m * jnp.sum(params.gravity * state.position[:nf], -1))
+    if cfg.confinement:
+        xw = _world(state.position[:nf], cfg)
+        e = e + 0.5 * params.confinement * jnp.sum(m * jnp.sum(xw * xw, -1))
     return e

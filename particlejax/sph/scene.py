@@ -178,11 +178,15 @@ class Scene:
         transport_velocity: bool | None = None,
         use_gravity: bool | None = None,
         self_gravity: bool | None = None,
+        use_confinement: bool | None = None,
+        use_damping: bool | None = None,
         expected_max_velocity: float | None = None,
         cfl: float = 0.25,
         skin_factor: float = 0.3,
         neighbor_backend: str = "auto",
         initial_density=None,
+        particle_mass=None,
+        neighbor_capacity: float = 1.0,
         **param_values,
     ):
         """Return ``(state, params)``.  Feature switches default to on when their parameter is given nonzero.
@@ -191,6 +195,9 @@ class Scene:
         under gravity) is checked against the sound speed (warning below 10x).
         ``initial_density``: callable of positions or array (default ρ0, or
         the hydrostatic Tait density when gravity is on and density='continuity').
+        ``particle_mass``: mass of each fluid particle (scalar or array; default ρ0 dx^dim); walls keep ρ0 dx^dim.
+        ``neighbor_capacity``: grow the neighbour buffers by this factor up front (>= 1), for scenes that
+        compress (each overflow otherwise costs a redo and a recompilation).
         """
         if density not in DENSITY_MODES:
             raise ParameterError(f"density must be one of {DENSITY_MODES}; got {density!r}")
@@ -202,7 +209,7 @@ class Scene:
             raise ParameterError("the scene has no fluid particles: call add_fluid_block first")
         dim = self.dim
         params = make_params(dim, **param_values)
-        pv = {k: np.asarray(getattr(params, k)) for k in ("dt", "sound_speed", "reference_density", "alpha", "viscosity", "delta", "gravity", "xsph_epsilon", "transport_pressure", "gravitational_constant", "softening", "polytropic_constant")}
+        pv = {k: np.asarray(getattr(params, k)) for k in ("dt", "sound_speed", "reference_density", "alpha", "viscosity", "delta", "gravity", "xsph_epsilon", "transport_pressure", "gravitational_constant", "softening", "polytropic_constant", "confinement", "damping")}
         check_positive("dt", pv["dt"])
         check_positive("sound_speed", pv["sound_speed"])
         check_positive("reference_density", pv["reference_density"])
@@ -212,6 +219,8 @@ class Scene:
         check_range("xsph_epsilon", pv["xsph_epsilon"], 0.0, 1.0)
         check_positive("softening", pv["softening"])
         check_positive("polytropic_constant", pv["polytropic_constant"])
+        check_range("confinement", pv["confinement"], 0.0, None)
+        check_range("damping", pv["damping"], 0.0, None)
         if pv["gravity"].shape[-1:] != (dim,):
             raise ParameterError(f"gravity must be a vector of length {dim}; got shape {pv['gravity'].shape}")
         on = lambda flag, value: bool(np.any(value != 0)) if flag is None else bool(flag)  # noqa: E731
@@ -222,6 +231,8 @@ class Scene:
         transport_velocity = on(transport_velocity, pv["transport_pressure"])
         gravity = on(use_gravity, pv["gravity"])
         self_gravity = on(self_gravity, pv["gravitational_constant"])
+        confinement = on(use_confinement, pv["confinement"])
+        damping = on(use_damping, pv["damping"])
 
         self._check_resolution()
         fluid = np.concatenate(self._fluid)
@@ -289,6 +300,8 @@ class Scene:
             transport_velocity=transport_velocity,
             gravity=gravity,
             self_gravity=self_gravity,
+            confinement=confinement,
+            damping=damping,
             wall=wall,
             cfl=cfl,
             origin=tuple(float(o) for o in origin),
@@ -301,7 +314,12 @@ class Scene:
         dtype = jnp.zeros(()).dtype
         x = jnp.asarray(pts - origin, dtype)
         rho0 = float(np.max(pv["reference_density"]))
-        mass = jnp.full((cfg.n_total,), rho0 * self.dx**dim, dtype)
+        mass_np = np.full(cfg.n_total, rho0 * self.dx**dim)
+        if particle_mass is not None:
+            pm = np.broadcast_to(np.asarray(particle_mass, float), (cfg.n_fluid,))
+            check_positive("particle_mass", pm)
+            mass_np[: cfg.n_fluid] = pm
+        mass = jnp.asarray(mass_np, dtype)
         if initial_density is None:
             rho_init = np.full(len(fluid), rho0)
             if gravity and density == "continuity" and eos == "tait":
@@ -317,7 +335,15 @@ class Scene:
             rho_init = np.broadcast_to(np.asarray(initial_density, float), (len(fluid),))
         density_arr = jnp.asarray(np.concatenate([rho_init, np.full(len(walls), rho0)]), dtype)
         vel = jnp.asarray(np.concatenate([fluid_v, np.zeros_like(walls)]), dtype)
+        check_range("neighbor_capacity", neighbor_capacity, 1.0, None)
         nbrs = holder.fns.allocate(x)
+        if neighbor_capacity > 1.0:
+            if holder.backend == "particlejax":
+                from particlejax.core.neighbors import grow
+
+                nbrs = grow(nbrs, x, factor=float(neighbor_capacity))
+            else:
+                nbrs = holder.fns.allocate(x, extra_capacity=int(math.ceil((neighbor_capacity - 1.0) * nbrs.max_occupancy)))
         zeros = jnp.zeros_like(x)
         state = State(
             position=x,

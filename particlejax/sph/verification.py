@@ -212,6 +212,53 @@ def conservation(size: str) -> list[Row]:
     return rows
 
 
+# --------------------------------------------------------------------------- toy star
+TOY_STAR_PROFILE_TOLERANCE = 0.02
+TOY_STAR_RMS_TOLERANCE = 0.02
+
+
+def toy_star(size: str) -> list[Row]:
+    """2D toy star (Monaghan & Price 2006): p = K ρ², force -ν r, at rest ρ = ν/(4K)(R² - r²).
+
+    A uniform disc of M/N-mass particles relaxes with damping -λv (λ = 1, t = 8: KE falls by > 10⁴).
+    Rows: the radial density profile (ring averages) inside 0.7 R against the parabola, in units of ρ_c;
+    the rms radius against R/√3 (the parabola's, a global check that includes the surface); the residual
+    speed.  Tolerance 2% of ρ_c inside 0.7 R: the summation density smooths the parabola over the kernel
+    (bias -½σ²∇²ρ ≈ 0.5% of ρ_c at h = 1.3 dx, dx = R/10) and the particle rings are only a few dx wide;
+    outside 0.7 R the kernel is truncated by the free surface (the outer ring is 6% high at 20 across)
+    and is left out.  rms radius 2%: the SPH surface is smeared over the kernel support (2h = 0.26 R at
+    20 across) and the outermost particles sit inside R (measured -0.95% at 20 across).
+    """
+    from particlejax.sph.cases import toy_star as make, toy_star_density
+
+    n, t_end = (40, 10.0) if size == "full" else (20, 8.0)
+    state, params = make(n)
+    res = _run(state, params, int(math.ceil(t_end / float(params.dt))), save_every=100)
+    x = res.frames["position"][-1].astype(float)
+    rho = res.frames["density"][-1].astype(float)
+    v = res.frames["velocity"][-1].astype(float)
+    x = x - x.mean(0)
+    r = np.linalg.norm(x, axis=1)
+    ref, radius = toy_star_density(r)
+    rho_c = float(toy_star_density(0.0)[0])
+    edges = np.arange(0.0, 0.7 * radius + 1e-9, 0.1 * radius)
+    errs = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (r >= lo) & (r < hi)
+        if sel.sum() >= 3:
+            errs.append(abs(rho[sel].mean() - ref[sel].mean()) / rho_c)
+    src = "Monaghan & Price 2006 toy star: ρ = ν/(4K)(R² - r²)"
+    rms = float(np.sqrt(np.mean(r**2)))
+    vmax = float(np.max(np.linalg.norm(v, axis=1)))
+    c_c = math.sqrt(2.0 * float(params.polytropic_constant) * rho_c)
+    return [
+        Row.compare(M, "toy_star", f"max ring |ρ - ρ_exact| / ρ_c for r < 0.7 R, {state.config.n_fluid} particles", 0.0, max(errs),
+                    TOY_STAR_PROFILE_TOLERANCE, src, scale=1.0),
+        Row.compare(M, "toy_star", "rms radius", radius / math.sqrt(3.0), rms, TOY_STAR_RMS_TOLERANCE, src + "; <r²> = R²/3"),
+        Row.compare(M, "toy_star", f"max |v| / c_centre at t={t_end:g}", 0.0, vmax / c_c, 0.02, "equilibrium: at rest", scale=1.0),
+    ]
+
+
 # --------------------------------------------------------------------------- error-vs-cost API (benchmarks/tradeoff.py)
 def _precision_scope(precision: str):
     from particlejax.core import ParameterError, precision as scope
@@ -300,4 +347,5 @@ CASES = [
     Case(M, "taylor_green", taylor_green),
     Case(M, "dam_break", dam_break),
     Case(M, "conservation", conservation),
+    Case(M, "toy_star", toy_star),
 ]
