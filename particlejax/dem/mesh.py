@@ -25,8 +25,12 @@ particle:
    that contains the same edge (both end vertices) or vertex has a strictly
    closer point that is a different point;
 2. contacts whose closest points coincide (within ``MERGE_TOLERANCE`` R) are
-   one contact, kept once (the first candidate slot): two triangles sharing
-   an edge report the same edge point.
+   one contact, kept once (the closest, ties to the first candidate slot):
+   two triangles sharing an edge report the same edge point.  "Closest" is
+   decided by ``d_k^2 - d_l^2 = (q_l - q_k) . (2x - q_k - q_l)``, computed from
+   the small difference of the points: float32 distances themselves cannot
+   tell a face point from an edge point 1e-4 R beside it, and picking the
+   edge point would tilt the normal.
 
 Comparing points (not distances) makes rule 1 robust in float32: two distinct
 points q_l, q_k of the star of a feature, q_l the projection onto a plane or
@@ -479,26 +483,28 @@ def _geometry(meshes: MeshWalls, position, radius):
     tol2 = (MERGE_TOLERANCE * r[:, :, None]) ** 2
     dq = q[:, :, None, :] - q[:, None, :, :]
     same_point = _dot(dq, dq) < tol2  # (N, C, C)
-    closer = dist2[:, None, :] < dist2[:, :, None]  # [k, l]: l closer than k
+    # [k, l]: l closer than k.  d_k^2 - d_l^2 = (q_l - q_k) . (2 x - q_k - q_l), from the small difference of the
+    # points: exact to rounding of that difference, where float32 d^2 ~ R^2 would lose lateral offsets below 1e-4 R.
+    gain = _dot(q[:, None, :, :] - q[:, :, None, :], 2.0 * x[:, :, None, :] - q[:, :, None, :] - q[:, None, :, :])
+    closer = gain > 0
     shadowed = on_feature & jnp.any(valid[:, None, :] & contains & closer & ~same_point, axis=2)
     candidate = within & ~shadowed
     c = cand.shape[1]
     earlier = jnp.tril(jnp.ones((c, c), bool), k=-1)  # [k, l]: l < k
-    duplicate = jnp.any(candidate[:, None, :] & same_point & earlier[None], axis=2)
+    # Of coinciding points the closest is kept (a face point before the edge point 1e-4 R beside it), ties by slot.
+    preferred = closer | ((gain == 0) & earlier[None])
+    duplicate = jnp.any(candidate[:, None, :] & same_point & preferred, axis=2)
     active = candidate & ~duplicate
     return q, dist2, active, tri_ids, valid
-
-
-class MeshContacts(dict):
-    """Per-slot contact quantities (a dict): active (N, C), point (N, C, 3), normal_force (3, N, C), ..."""
 
 
 def mesh_contacts(state, params, history=None, details: bool = False):
     """Forces and moments on every particle from the mesh walls.
 
     Returns ``(force (3, N), torque (3, N) | None, new_history)``; with
-    ``details`` also a :class:`MeshContacts` dict (active mask, contact points,
-    normal force magnitude, normal and tangential force vectors per slot).
+    ``details`` also a dict of per-slot (N, C) quantities: ``active`` mask,
+    contact ``point`` and unit ``normal`` (N, C, 3), ``normal_force_magnitude``,
+    ``normal_force`` and ``tangential_force`` vectors (3, N, C).
     """
     from particlejax.dem.contact import contact_response_c
     from particlejax.dem.step import _columns, _current_spin, _current_velocity, _sum_over_partners
@@ -540,7 +546,7 @@ def mesh_contacts(state, params, history=None, details: bool = False):
                                                     new_history)
     if not details:
         return force, torque, new_history
-    info = MeshContacts(active=active, point=q, normal=normal_s, normal_force_magnitude=f_n,
+    info = dict(active=active, point=q, normal=normal_s, normal_force_magnitude=f_n,
                         normal_force=jnp.stack(f_normal),
                         tangential_force=None if f_tangent is None else jnp.stack(f_tangent))
     return force, torque, new_history, info
