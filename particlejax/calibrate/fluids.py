@@ -221,6 +221,10 @@ def sph_channel(
         params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), params0)
         params = replace(params, viscosity=nu.astype(dtype))
         state = jax.tree_util.tree_map(lambda a: a.astype(dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, state0)
+        # A fluid exactly at rest makes the CFL limit's |v|_max = sqrt(max v^2) = sqrt(0), whose forward-mode
+        # derivative (dense zero tangent of the loop carry) is 0/0 = NaN: start from a 1e-9 v_max plug instead
+        # (a change far below float32 resolution of the profiles).
+        state = replace(state, velocity=state.velocity.at[:nf, 0].add(jnp.asarray(1e-9 * v_max, dtype)))
         avg = jnp.asarray(one_hot, dtype)
         profiles = _profiles_at(lambda s: sph.step(s, params), state, steps, lambda s: avg @ s.velocity[:nf, 0])
         return {name: profiles[i] for i, name in enumerate(names)}

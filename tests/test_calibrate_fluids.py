@@ -1,0 +1,102 @@
+"""Fluid calibrations: LBM and SPH viscosity from start-up channel profiles.
+
+Each scene: (1) physics against the start-up Poiseuille series (Morris, Fox & Zhu 1997, eq. 22),
+(2) recovery -- a synthetic target from known parameters, a start 50% off, recovered within 1%
+(Levenberg-Marquardt: one compiled residual+Jacobian program), (3) float64 jax.grad of the loss
+vs central finite differences.  Small sizes: compilation dominates the run time.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from particlejax.calibrate import fluids
+from particlejax.calibrate.least_squares import levenberg_marquardt
+from particlejax.calibrate.losses import parameter_error
+from particlejax.calibrate.uncertainty import laplace_from_jacobian
+from particlejax.core import ParameterError, precision
+
+LBM_SMALL = dict(nodes=8, times=(0.05, 0.1))
+SPH_SMALL = dict(particles_across=8, times=(0.25, 0.5))
+
+
+def _recover(model):
+    target = {k: np.asarray(v) for k, v in jax.jit(model.curves)(model.truth).items()}
+    scale = max(float(np.max(np.abs(v))) for v in target.values())
+
+    def residual(values):
+        c = model.curves(values)
+        return jnp.concatenate([(c[k] - target[k]) / scale for k in target])
+
+    result, r, jac = levenberg_marquardt(residual, model.space, model.initial, max_iterations=20)
+    return result, r, jac, target
+
+
+def _grad_vs_fd(make, h=1e-4):
+    with precision("float64"):
+        model = make()
+        # any fixed target away from the start: the curves at the truth
+        target = {k: np.asarray(v) for k, v in jax.jit(model.curves)(model.truth).items()}
+        scale = max(float(np.max(np.abs(v))) for v in target.values())
+
+        def loss(values):
+            c = model.curves(values)
+            return sum(jnp.mean((c[k] - target[k]) ** 2) for k in target) / scale**2
+
+        vg = jax.jit(jax.value_and_grad(loss))
+        point = {k: jnp.asarray(v, jnp.float64) for k, v in model.initial.items()}
+        value, grad = vg(point)
+        assert value > 0
+        for k, v in point.items():
+            step = h * float(v)
+            fd = (float(vg(dict(point, **{k: v + step}))[0]) - float(vg(dict(point, **{k: v - step}))[0])) / (2 * step)
+            assert float(grad[k]) == pytest.approx(fd, rel=1e-5), k
+
+
+def test_lbm_startup_series_and_recovery():
+    model = fluids.lbm_channel(**LBM_SMALL)
+    result, r, jac, curves = _recover(model)
+    # physics: the target curves (model at the truth) against the series.  TRT with the magic 3/16 puts the
+    # walls exactly halfway, so what remains is the O(dx^2) transient lattice error: measured 2.7e-3 u_max
+    # with 8 nodes; 1% of u_max leaves room for float32
+    u_max = model.truth["pressure_gradient"] * model.setup["width"] ** 2 / (8 * model.setup["density"] * model.truth["viscosity"])
+    for name, t in zip(curves, model.setup["times"]):
+        ref = fluids.startup_poiseuille(model.x, t, model.setup["width"], model.truth["pressure_gradient"], model.truth["viscosity"],
+                                        model.setup["density"])
+        assert np.max(np.abs(curves[name] - ref)) < 0.01 * u_max, name
+    # recovery of both parameters from a start 50% off (viscosity x1.5, pressure gradient x0.5)
+    assert parameter_error(result.values, model.truth) < 0.01, result.values
+    # Laplace from the final Jacobian (log parameters: J in z is the relative Jacobian): finite errors and the
+    # positive viscosity--driving correlation (G / nu fixes the final amplitude; the transient separates them)
+    unc = laplace_from_jacobian(model.space.names, [result.values[k] for k in model.space.names], r, jac, sigma=1e-3)
+    assert unc.correlation[0, 1] > 0.5
+    assert all(np.isfinite(v) and v > 0 for v in unc.std_errors.values())
+
+
+def test_lbm_gradient_matches_finite_differences():
+    _grad_vs_fd(lambda: fluids.lbm_channel(nodes=8, times=(0.02, 0.04)))
+
+
+def test_sph_startup_series_and_recovery():
+    model = fluids.sph_channel(**SPH_SMALL)
+    result, _, _, curves = _recover(model)
+    # physics: the SPH verification's tolerance (3% of v_max = 1, docs/sph.md) on the row-mean profile
+    for name, t in zip(curves, model.setup["times"]):
+        ref = fluids.startup_poiseuille(model.x, t, model.setup["width"], model.setup["force"], model.truth["viscosity"])
+        assert np.max(np.abs(curves[name] - ref)) < 0.03, name
+    assert parameter_error(result.values, model.truth) < 0.01, result.values
+
+
+def test_sph_gradient_matches_finite_differences():
+    # 16 steps: the derivative of the Morris viscous term and the fixed time grid through the SPH step
+    _grad_vs_fd(lambda: fluids.sph_channel(particles_across=8, times=(0.05,)))
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(ParameterError, match="viscosity"):
+        fluids.lbm_channel(viscosity=-1.0)
+    with pytest.raises(ParameterError, match="save times"):
+        fluids.lbm_channel(times=(0.1, 0.05))
+    with pytest.raises(ParameterError, match="dt_fraction"):
+        fluids.sph_channel(dt_fraction=0.3)
