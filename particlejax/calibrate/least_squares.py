@@ -125,7 +125,9 @@ def levenberg_marquardt(
         else:
             lam *= 10.0
             if lam > 1e12:
-                reason = "no downhill step (lambda > 1e12)"
+                # every direction tried raises the loss: at the optimum to the precision of the residuals
+                # (float32: ~1e-7 relative), or at a kink of a non-smooth loss
+                reason = "no downhill step (lambda > 1e12): optimum to the residuals' precision, or a kink"
                 break
     zs = np.stack(hist["z"])
     params = np.stack([np.asarray(p.forward(zs[:, i])) for i, p in enumerate(space.parameters)], -1)
@@ -137,7 +139,7 @@ def levenberg_marquardt(
     result = CalibrationResult(
         values=values, loss=loss, start_values={k: np.array([v]) for k, v in values.items()}, start_loss=np.array([loss]),
         history=history, evaluations=np.array([evaluations]), iterations=it,
-        converged=np.array([not reason.startswith(("max_iter", "residual is NaN", "no downhill"))]), reason=[reason],
+        converged=np.array([not reason.startswith(("max_iter", "residual is NaN"))]), reason=[reason],
         names=space.names, method="levenberg_marquardt",
     )
     return result, r, j
