@@ -13,7 +13,12 @@ bandwidth that implies at the measured speed, and the bound that traffic
 allows at the copy bandwidth (why the 72 B/cell bound is out of reach).  Also
 timed: a naive stacked ``(9, ny, nx)`` + ``jnp.roll`` step (the layout XLA
 handles worst), and XLB when importable (``pip install xlb 'warp-lang==1.11.1'``
-in a separate venv, run this script with that venv's python).  By default the
+in a separate venv, run this script with that venv's python).  The native
+columns time the fused C++ kernel (``particlejax.lbm.native``, XLA FFI, built
+with g++ on first use): "native" = ``native.advance`` (all the timed steps in
+one call), "nat/step" = ``lbm.step`` with ``backend="native"`` inside a
+``fori_loop`` (one kernel call per step, what ``lbm.run`` does); the kernel
+uses one OpenMP thread per core the process may run on.  By default the
 whole table is measured twice: with the process's cores, and pinned to one
 core (``taskset -c 0``, a child process).  Timings are never asserted.
 """
@@ -30,7 +35,8 @@ import time
 
 import numpy as np
 
-NOTE = "shared 2-core machine, other jobs running: figures are noisy (take the best of repeats)"
+NOTE = ("shared 2-core machine (4 engineers working on it at the same time), other jobs running: figures are noisy "
+        "(best of repeats); the 2-core native rows suffer most (an OpenMP step waits for its slowest thread)")
 
 
 def copy_bandwidth(nbytes: int = 512 * 2**20, repeats: int = 5) -> float:
@@ -123,6 +129,34 @@ def particlejax_mlups(n: int, dtype: str, n_steps: int) -> float:
         return _time_steps(run, state, n * n, n_steps)
 
 
+def native_mlups(n: int, dtype: str, n_steps: int, per_call: bool) -> float | None:
+    """The fused C++ kernel: all steps in one call (per_call=False) or one call per step in a fori_loop."""
+    import jax
+
+    from particlejax import lbm
+    from particlejax.core import precision
+    from particlejax.lbm import native
+
+    if not native.available():
+        return None
+    with precision(dtype):
+        geo = lbm.make_geometry((n, n))
+        rng = np.random.default_rng(0)
+        state = lbm.init(geo, 1.0, 0.01 * rng.standard_normal((n, n, 2)))
+        params = lbm.make_params(0.8, backend="native")
+        if per_call:
+            run = jax.jit(lambda s: jax.lax.fori_loop(0, n_steps, lambda _, x: lbm.step(x, params), s), donate_argnums=0)
+        else:
+            run = jax.jit(lambda s: native.advance(s, params, n_steps), donate_argnums=0)
+        return _time_steps(run, state, n * n, n_steps, repeats=3)
+
+
+def native_threads(n: int) -> int | None:
+    from particlejax.lbm import native
+
+    return native.threads((n, n)) if native.available() else None
+
+
 def naive_mlups(n: int, dtype: str, n_steps: int) -> float:
     """Stacked (9, ny, nx) populations, jnp.roll streaming, BGK: the straightforward JAX version."""
     import jax
@@ -196,10 +230,19 @@ def measure(sizes, dtypes, bandwidth=None) -> list[dict]:
             row.update(particlejax_traffic(n, dtype))
             row["achieved_GBps"] = row["particlejax_MLUPS"] * 1e6 * row["bytes_per_cell"] / 1e9
             row["bound_at_emitted_traffic_MLUPS"] = bw / row["bytes_per_cell"] / 1e6
+            # the native kernel is ~5x faster: more steps per timing (~30 M cell updates)
+            nat_steps = max(4, int(3e7 / (n * n)))
+            row["native_steps"] = nat_steps
+            row["native_threads"] = native_threads(n)
+            row["native_MLUPS"] = native_mlups(n, dtype, nat_steps, per_call=False)
+            row["native_per_step_call_MLUPS"] = native_mlups(n, dtype, nat_steps, per_call=True)
+            row["native_fraction_of_bound"] = row["native_MLUPS"] / bound if row["native_MLUPS"] else None
+            row["native_vs_xla"] = row["native_MLUPS"] / row["particlejax_MLUPS"] if row["native_MLUPS"] else None
             row["naive_roll_MLUPS"] = naive_mlups(n, dtype, n_steps) if n <= 1024 else None
             x = xlb_mlups(n, dtype, n_steps)
             row["xlb_MLUPS"] = x
             row["ratio_vs_xlb"] = row["particlejax_MLUPS"] / x if x else None
+            row["native_vs_xlb"] = row["native_MLUPS"] / x if (x and row["native_MLUPS"]) else None
             rows.append(row)
             print(_line(row), flush=True)
     return rows
@@ -211,11 +254,18 @@ def _line(r: dict) -> str:
         f"{r['size']:>6}^2 {r['dtype']:>8} {f(r['particlejax_MLUPS']):>8} {f(r['bound_MLUPS']):>7} "
         f"{100 * r['fraction_of_bound']:>6.1f}% {f(r['naive_roll_MLUPS']):>8} {f(r['xlb_MLUPS']):>7} {f(r['ratio_vs_xlb']):>6}"
         f" {r['lattice_loops']:>5} {r['bytes_per_cell']:>6.0f} {f(r['achieved_GBps']):>6} {f(r['bound_at_emitted_traffic_MLUPS']):>7}"
+        f" {f(r['native_MLUPS']):>7} {pct(r['native_fraction_of_bound']):>7} {f(r['native_per_step_call_MLUPS']):>8}"
+        f" {f(r['native_vs_xlb']):>7} {r['native_threads'] or '-':>3}"
     )
 
 
+def pct(v) -> str:
+    return "-" if v is None else f"{100 * v:.1f}%"
+
+
 HEADER = (f"{'lattice':>8} {'dtype':>8} {'MLUPS':>8} {'bound':>7} {'of bnd':>7} {'naive':>8} {'XLB':>7} {'ratio':>6}"
-          f" {'loops':>5} {'B/cell':>6} {'GB/s':>6} {'bnd@HLO':>7}")
+          f" {'loops':>5} {'B/cell':>6} {'GB/s':>6} {'bnd@HLO':>7}"
+          f" {'native':>7} {'of bnd':>7} {'nat/step':>8} {'nat/XLB':>7} {'thr':>3}")
 
 
 def main(argv=None) -> int:

@@ -79,6 +79,19 @@ def test_native_equals_xla_periodic_forced_channel(dtype):
             np.testing.assert_allclose(_planes(out), _planes(ref), rtol=0, atol=ATOL[dtype])
 
 
+def test_native_equals_xla_on_a_lattice_big_enough_for_threads():
+    """512 x 520: the kernel splits it between threads (one per 128 K cells, up to the cores here)."""
+    with precision("float32"):
+        geo = _cavity(520, 512)
+        rng = np.random.default_rng(3)
+        state = lbm.init(geo, 1.0, 0.02 * rng.standard_normal(geo.solid.shape + (2,)))
+        kw = dict(wall_velocity=(0.1, 0.0), body_force=(1e-5, 0.0), collision="trt")
+        ref = _run(lbm.make_params(0.7, **kw), state, 3)
+        out = jax.jit(lambda s: native.advance(s, lbm.make_params(0.7, **kw), 3))(state)
+        assert native.threads((520, 512)) == min(2, native.threads())
+        np.testing.assert_allclose(_planes(out), _planes(ref), rtol=0, atol=ATOL["float32"])
+
+
 def test_runner_and_vmap_through_native():
     """lbm.run (core runner, chunked scan) and a vmapped tau sweep give the XLA results."""
     with precision("float32"):

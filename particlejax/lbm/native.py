@@ -164,11 +164,17 @@ def available() -> bool:
         return False
 
 
-def threads() -> int:
-    """OpenMP threads the kernel uses in this process."""
+def threads(shape: tuple[int, int] | None = None) -> int:
+    """OpenMP threads the kernel may use in this process, or uses on a lattice of ``shape`` (ny, nx)
+    (one thread per ~128 K cells at most: below that the per-step barrier costs more than a thread brings)."""
     lib = load()
-    lib.pjx_lbm_d2q9_max_threads.restype = ctypes.c_int
-    return int(lib.pjx_lbm_d2q9_max_threads())
+    if shape is None:
+        lib.pjx_lbm_d2q9_max_threads.restype = ctypes.c_int
+        return int(lib.pjx_lbm_d2q9_max_threads())
+    fn = lib.pjx_lbm_d2q9_threads
+    fn.restype = ctypes.c_int
+    fn.argtypes = [ctypes.c_int64, ctypes.c_int64]
+    return int(fn(int(shape[1]), int(shape[0])))
 
 
 def _reset_for_tests() -> None:
@@ -261,9 +267,9 @@ def _xla_advance(planes, solid, moving, tau, magic, body_force, gravity, wall_ve
     z2 = jnp.zeros(2, dtype)
     params = model.Params(tau, body_force, gravity, wall_velocity, z2, one, magic, jnp.zeros((), dtype), one, collision)
     state = model.State(tuple(planes), None, geo, jnp.array(0, jnp.int32), jnp.zeros((), dtype), jnp.zeros(6, dtype), "none")
-    body = jax.checkpoint(lambda s: model._step_xla(s, params))
     if steps == 1:
-        return tuple(body(state).f)
+        return tuple(model._step_xla(state, params).f)
+    body = jax.checkpoint(lambda s: model._step_xla(s, params))  # memory: one state per step, not all residuals
     state = jax.lax.fori_loop(0, steps, lambda _, s: body(s), state)
     return tuple(state.f)
 

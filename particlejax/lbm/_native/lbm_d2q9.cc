@@ -244,6 +244,16 @@ inline void copy_row(T* const* f, int64_t nx, int64_t y, T* buf) {
   for (int i = 0; i < 9; ++i) std::memcpy(buf + i * nx, f[i] + y * nx, sizeof(T) * nx);
 }
 
+// A step ends with a barrier; below ~128 K cells per thread (a 256^2 lattice is cache-resident
+// and takes ~0.2 ms a step) the barrier costs more than the second thread brings whenever the
+// machine is shared (a preempted thread holds up the step by a scheduler time slice).
+inline int64_t lattice_threads(int64_t nx, int64_t ny) {
+  constexpr int64_t kMinCellsPerThread = int64_t(1) << 17;
+  int64_t threads = omp_get_max_threads();
+  if (threads > nx * ny / kMinCellsPerThread) threads = nx * ny / kMinCellsPerThread;
+  return threads < 1 ? 1 : threads;
+}
+
 // `steps` steps in place on the planes f. The rows are cut into blocks (several per thread,
 // handed out dynamically, so a thread the OS preempts on a busy machine does not hold up the
 // step by a whole static share). A block [y0, y1) is swept in order; before a row is pushed into,
@@ -255,7 +265,7 @@ void advance(T* const* f, const uint8_t* solid, const uint8_t* moving, bool has_
              int64_t steps, const Coef<T>& c, T uwx, T uwy) {
   constexpr int64_t kMinRows = 8;   // rows per block at least (the two saved rows are overhead)
   constexpr int64_t kPerThread = 4;  // blocks per thread
-  const int64_t threads = omp_get_max_threads();
+  const int64_t threads = lattice_threads(nx, ny);
   int64_t nblocks = threads * kPerThread;
   if (nblocks > ny / kMinRows) nblocks = ny / kMinRows;
   if (nblocks < 1) nblocks = 1;
@@ -368,3 +378,4 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxLbmD2q9F64, LbmD2q9Impl<ffi::DataType::F64>,
                               ffi::Ffi::Bind().RemainingArgs().RemainingRets().Attr<int64_t>("steps").Attr<int64_t>("has_solid"));
 
 extern "C" int pjx_lbm_d2q9_max_threads() { return omp_get_max_threads(); }
+extern "C" int pjx_lbm_d2q9_threads(int64_t nx, int64_t ny) { return int(lattice_threads(nx, ny)); }
