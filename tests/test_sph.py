@@ -123,7 +123,7 @@ def test_float32_default_and_float64_scope():
 
 
 # --------------------------------------------------------------------------- gradients
-GRAD_PARAMS = ["alpha", "sound_speed", "reference_density", "delta", "viscosity"]
+GRAD_PARAMS = ["alpha", "sound_speed", "reference_density", "delta", "viscosity", "confinement", "damping"]
 
 
 def test_grad_matches_central_differences_float64():
@@ -132,7 +132,7 @@ def test_grad_matches_central_differences_float64():
         sc.add_fluid_block([0, 0], [0.5, 1.0]).add_tank([0, 0], [1.5, 1.5])
         state, params = sc.build(
             sound_speed=50.0, reference_density=1000.0, alpha=0.05, delta=0.1, viscosity=1e-3, wall="no_slip",
-            gravity=[0.0, -9.81], dt=2e-4, skin_factor=1.0,
+            gravity=[0.0, -9.81], dt=2e-4, skin_factor=1.0, confinement=5.0, damping=2.0,  # toy-star terms, here only for their gradients
         )
         nf = state.config.n_fluid
         # Make the state move first so that every term (viscosity, AV, δ) is active.

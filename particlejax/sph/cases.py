@@ -63,19 +63,22 @@ def front_position(positions: np.ndarray, dx: float, a: float = 1.0) -> np.ndarr
     return (positions[..., 0].max(-1) + 0.5 * dx) / a
 
 
-def hydrostatic_tank(particles_per_h: int = 20, depth: float = 1.0, width: float = 1.0, g: float = 9.81, alpha: float = 0.1, kernel: str = "cubic_spline", **build_kw):
-    """A resting layer of depth H in a closed-bottom tank; c0 = 10 sqrt(2 g H).
+def hydrostatic_tank(particles_per_h: int = 20, depth: float = 1.0, width: float = 1.0, g: float = 9.81, alpha: float = 0.1, kernel: str = "cubic_spline",
+                     dim: int = 2, **build_kw):
+    """A resting layer of depth H in a closed-bottom tank (``dim`` = 2 or 3: a square box tank); c0 = 10 sqrt(2 g H).
 
     Cubic spline at h = 1.3 dx: on a lattice its discrete gradient is exact to ~0.1%; Wendland C2 at the same
     h under-estimates it by ~3.5%, so the settled pressure would exceed ρ g (H - y) by that much at the bottom.
+    The last axis is vertical; in 3D the tank is ``width`` x ``width`` with walls on all four sides.
     """
     dx = depth / particles_per_h
     c0 = 10.0 * math.sqrt(2.0 * g * depth)
-    scene = Scene(dx, 2, h_factor=1.3, kernel=kernel)
-    scene.add_fluid_block([0.0, 0.0], [width, depth])
-    scene.add_tank([0.0, 0.0], [width, 1.5 * depth])
+    scene = Scene(dx, dim, h_factor=1.3, kernel=kernel)
+    scene.add_fluid_block([0.0] * dim, [width] * (dim - 1) + [depth])
+    scene.add_tank([0.0] * dim, [width] * (dim - 1) + [1.5 * depth])
     h = 1.3 * dx
-    return scene.build(sound_speed=c0, reference_density=1000.0, alpha=alpha, gravity=[0.0, -g], dt=0.25 * h / c0, **build_kw)
+    gravity = [0.0] * (dim - 1) + [-g]
+    return scene.build(sound_speed=c0, reference_density=1000.0, alpha=alpha, gravity=gravity, dt=0.25 * h / c0, **build_kw)
 
 
 def poiseuille_series(y, t, width: float, force: float, nu: float, terms: int = 200):

@@ -51,24 +51,31 @@ def kernels(size: str) -> list[Row]:
 
 
 # --------------------------------------------------------------------------- hydrostatic tank
-def hydrostatic(size: str) -> list[Row]:
+def hydrostatic(size: str, dim: int = 2) -> list[Row]:
     """Resting layer: p = ρ0 g (H - y) within 2% of ρ0 g H after settling; no fluid particle crosses a wall."""
     from particlejax.sph.cases import hydrostatic_tank
 
-    per_h, n_steps = (20, 10_000) if size == "full" else (10, 1000)
-    depth, width, g = 1.0, 1.0, 9.81
-    state, params = hydrostatic_tank(per_h, depth=depth, width=width, g=g, alpha=0.1)
+    if dim == 2:
+        per_h, n_steps, width = (20, 10_000, 1.0) if size == "full" else (10, 1000, 1.0)
+    else:  # 3D box tank: 8 (small) / 12 (full) particles per depth, a 0.5 x 0.5 (4 x 4 / 6 x 6 particles) column
+        per_h, n_steps, width = (12, 4000, 0.5) if size == "full" else (8, 1000, 0.5)
+    depth, g = 1.0, 9.81
+    # 3D: δ-SPH 0.1 (hydrostatic part removed, so a resting column is not diffused) damps the layer-to-layer
+    # pressure oscillation that α = 0.1 alone leaves after 1000 steps at 8 per depth (±1%, max 2.9%).
+    extra = {} if dim == 2 else {"delta": 0.1}
+    state, params = hydrostatic_tank(per_h, depth=depth, width=width, g=g, alpha=0.1, dim=dim, **extra)
     res = _run(state, params, n_steps, save_every=n_steps // 10)
     x = res.frames["position"]
     dx = state.config.dx
     # Crossing: a fluid particle beyond a wall's inner face (x<0, x>W, y<0) in any saved frame, or in the final state.
     final = np.asarray(res.state.position[: state.config.n_fluid]) + np.asarray(state.config.origin)
-    allx = np.concatenate([x.reshape(-1, 2), final])
-    crossed = int(np.sum((allx[:, 0] < 0) | (allx[:, 0] > width) | (allx[:, 1] < 0)))
-    y = final[:, 1]
+    allx = np.concatenate([x.reshape(-1, dim), final])
+    side = allx[:, :-1]
+    crossed = int(np.sum(np.any((side < 0) | (side > width), axis=1) | (allx[:, -1] < 0)))
+    y = final[:, -1]
     p = np.asarray(res.state.pressure[: state.config.n_fluid])
     rho0 = float(params.reference_density)
-    # Compare bin averages (one row of particles per bin) below the first row at the surface.
+    # Compare bin averages (one row/layer of particles per bin) below the first row at the surface.
     rows_y = np.round((y - 0.5 * dx) / dx).astype(int)
     errs, ref_max = [], rho0 * g * depth
     for j in range(0, per_h - 1):
@@ -80,11 +87,17 @@ def hydrostatic(size: str) -> list[Row]:
     worst = max(errs) / ref_max
     v = np.asarray(res.state.velocity[: state.config.n_fluid])
     src = "hydrostatics p = ρ g (H - y)"
+    name = "hydrostatic" if dim == 2 else "hydrostatic_3d"
     return [
-        Row.compare(M, "hydrostatic", f"max |p - ρg(H-y)| / ρgH after {n_steps} steps", 0.0, worst, 0.02, src, scale=1.0),
-        Row.compare(M, "hydrostatic", f"fluid particles outside the tank over {n_steps} steps", 0.0, crossed, 0.0, "Adami et al. 2012 walls: no penetration", scale=1.0),
-        Row.compare(M, "hydrostatic", "max |v| / sqrt(g H) at the end", 0.0, float(np.max(np.linalg.norm(v, axis=1))) / math.sqrt(g * depth), 0.05, "fluid at rest", scale=1.0),
+        Row.compare(M, name, f"max |p - ρg(H-y)| / ρgH after {n_steps} steps", 0.0, worst, 0.02, src, scale=1.0),
+        Row.compare(M, name, f"fluid particles outside the tank over {n_steps} steps", 0.0, crossed, 0.0, "Adami et al. 2012 walls: no penetration", scale=1.0),
+        Row.compare(M, name, "max |v| / sqrt(g H) at the end", 0.0, float(np.max(np.linalg.norm(v, axis=1))) / math.sqrt(g * depth), 0.05, "fluid at rest", scale=1.0),
     ]
+
+
+def hydrostatic_3d(size: str) -> list[Row]:
+    """3D box tank: p = ρ0 g (H - z) within 2% of ρ0 g H after settling; no fluid particle crosses a wall."""
+    return hydrostatic(size, dim=3)
 
 
 # --------------------------------------------------------------------------- Poiseuille
@@ -259,6 +272,50 @@ def toy_star(size: str) -> list[Row]:
     ]
 
 
+# --------------------------------------------------------------------------- sloshing
+SLOSHING_PERIOD_TOLERANCE = 0.05
+
+
+def sloshing_run(particles_per_depth: int = 10, periods: float = 1.6, **overrides):
+    """Run the first sloshing mode (``cases.sloshing``); returns (t, x_cm - L/2, fitted period, fit params, linear period, result).
+
+    x_cm is the fluid's mass-weighted horizontal centre: for η = a cos(πx/L) it is -2aL/(π²h) at t = 0 and
+    oscillates at the mode's frequency (only odd modes move it; the initial surface holds only the first).
+    Fit: A e^{-γt} cos(ωt + φ) + c by least squares; period 2π/ω (the damped one: γ²/ω² < 0.5%).
+    """
+    from scipy.optimize import curve_fit
+
+    from particlejax.sph.cases import sloshing, sloshing_period
+
+    length, depth = overrides.pop("length", 1.0), overrides.pop("depth", 0.5)
+    state, params = sloshing(particles_per_depth, length=length, depth=depth, **overrides)
+    period = sloshing_period(length, depth)
+    n_steps = int(math.ceil(periods * period / float(params.dt) / 10)) * 10
+    res = _run(state, params, n_steps, save_every=10)
+    nf = state.config.n_fluid
+    m = np.asarray(state.mass[:nf], float)
+    t = np.asarray(res.frames["observables/time"], float)
+    xc = (res.frames["position"][..., 0].astype(float) @ m) / m.sum() - 0.5 * length
+    model = lambda t, A, w, ph, g, c: A * np.exp(-g * t) * np.cos(w * t + ph) + c  # noqa: E731
+    fit, _ = curve_fit(model, t, xc, p0=[xc[0], 2 * math.pi / period, 0.0, 0.1, 0.0])
+    return t, xc, float(2 * math.pi / abs(fit[1])), fit, period, res
+
+
+def sloshing(size: str) -> list[Row]:
+    """First sloshing mode of a 2D tank (L = 1, h = 0.5, a = 0.05 h): period against ω² = g k tanh(kh), k = π/L.
+
+    Tolerance 5%: measured -4.3% at 10 particles per depth (small) and -3.3% at 20 (full); the error falls
+    with the spacing but slowly, and the standing wave's own nonlinear shift is O((ka)²) = 0.6%.  The SPH
+    wave is damped (γ ≈ 0.3/s from α = 0.02 and δ-SPH), which shifts the period by < 0.5%.
+    """
+    n, periods = (20, 3.0) if size == "full" else (10, 1.6)
+    t, xc, measured, fit, period, res = sloshing_run(n, periods)
+    return [
+        Row.compare(M, "sloshing", f"first-mode period, {n} particles per depth, {periods:g} periods", period, measured,
+                    SLOSHING_PERIOD_TOLERANCE, "linear theory ω² = g k tanh(k h), k = π/L (Lamb 1932 §257)"),
+    ]
+
+
 # --------------------------------------------------------------------------- error-vs-cost API (benchmarks/tradeoff.py)
 def _precision_scope(precision: str):
     from particlejax.core import ParameterError, precision as scope
@@ -343,9 +400,11 @@ def taylor_green_decay_error(n: int = 30, kernel: str = "wendland", precision: s
 CASES = [
     Case(M, "kernels", kernels),
     Case(M, "hydrostatic", hydrostatic),
+    Case(M, "hydrostatic_3d", hydrostatic_3d),
     Case(M, "poiseuille", poiseuille),
     Case(M, "taylor_green", taylor_green),
     Case(M, "dam_break", dam_break),
     Case(M, "conservation", conservation),
     Case(M, "toy_star", toy_star),
+    Case(M, "sloshing", sloshing),
 ]
