@@ -46,6 +46,10 @@ def test_closest_point_matches_dense_sampling_in_all_seven_regions():
     bary, *_ = np.linalg.lstsq(m, (q - a).T, rcond=None)
     assert np.all(bary > -1e-5) and np.all(bary.sum(0) < 1 + 1e-5)
     assert np.allclose(m @ bary + a[:, None], q.T, atol=1e-5)
+    # differentiable in the point: grad |p - q(p)| = (p - q) / |p - q| in every region
+    distance = lambda x: jnp.linalg.norm(x - mesh.closest_point_on_triangle(x, jnp.asarray(a), jnp.asarray(b), jnp.asarray(c))[0])  # noqa: E731
+    grads = np.asarray(jax.vmap(jax.grad(distance))(jnp.asarray(p[:40])))
+    assert np.allclose(grads, (p[:40] - q[:40]) / d[:40, None], atol=1e-4)
 
 
 def _box_stl(tmp_path, lower, upper):
@@ -185,43 +189,40 @@ def _restitution(beta, omega, v_in, g_n):
 
 # -- moving meshes ------------------------------------------------------------------------
 
-def test_lifting_floor_carries_a_sphere_at_its_velocity():
-    lift = 0.3
-    floor = mesh.grid_mesh([-1.0, -1.0, 0.0], [1.0, 1.0, 0.0], (2, 2), velocity=(0.0, 0.0, lift))
-    params = dem.LinearContact.create(normal_stiffness=1e4, normal_damping=0.5, gravity=(0.0, 0.0, -G))
-    state = dem.init([[0.2, -0.1, R + 0.01]], R, params, dt=1e-3, meshes=floor, box=[4.0, 4.0, 6.0], origin=[-2.0, -2.0, -1.0])
-    end, (x, v, count, f_n) = _trajectory(state, params, 1500)
-    v = np.asarray(v)
-    assert np.allclose(v[-200:, 0, 2], lift, rtol=1e-3)  # dissipative contact: the sphere moves with the floor
-    mass = 4.0 / 3.0 * np.pi * R**3
-    assert np.allclose(np.asarray(f_n)[-200:, 0], mass * G, rtol=1e-3)
-    assert float(end.meshes.vertices[0, 2]) == pytest.approx(lift * 1.5, rel=1e-4)  # the floor moved
-
-
-def test_turntable_drags_spheres_along_the_wall_velocity():
-    omega = 2.0
+def test_moving_meshes_lifting_floor_and_turntable():
+    """Two meshes in one scene: a floor lifting at constant speed carries a sphere at its speed (dissipative
+    contact); a turntable drags two spheres along its velocity at the contact point, omega z x r."""
+    lift, omega, mu = 0.3, 2.0, 0.3
     table = mesh.grid_mesh([-2.0, -2.0, 0.0], [2.0, 2.0, 0.0], (4, 4), angular_velocity=(0.0, 0.0, omega),
                            centre=(0.0, 0.0, 0.0))
-    mu = 0.3
+    floor = mesh.grid_mesh([4.0, -1.0, 0.0], [6.0, 1.0, 0.0], (2, 2), velocity=(0.0, 0.0, lift))
     params = dem.LinearContact.create(normal_stiffness=1e4, shear_stiffness=2.5e3, normal_damping=0.5, friction=mu,
                                       gravity=(0.0, 0.0, -G))
     mass = 4.0 / 3.0 * np.pi * R**3
     rest = R - mass * G / 1e4
-    centres = np.array([[1.0, 0.3, rest], [-0.4, -1.2, rest]])
-    state = dem.init(centres, R, params, dt=1e-3, meshes=table, box=[6.0, 6.0, 4.0], origin=[-3.0, -3.0, -1.0])
-    n = 20
+    centres = np.array([[1.0, 0.3, rest], [-0.4, -1.2, rest], [5.2, -0.1, R + 0.01]])
+    state = dem.init(centres, R, params, dt=1e-3, meshes=[table, floor], box=[10.0, 6.0, 6.0], origin=[-3.0, -3.0, -1.0])
+    n = 800
     end, (x, v, count, f_n) = _trajectory(state, params, n)
-    # sliding from the start (k_s dt |v_wall| >> mu m g): the friction force is mu m g along the wall velocity
-    # at the contact point, omega z x (x, y) = omega (-y, x)
-    dv = np.asarray(v)[-1, :, :2] - np.asarray(v)[0, :, :2]
-    wall_velocity = omega * np.stack([-centres[:, 1], centres[:, 0]], axis=1)
+    v = np.asarray(v)
+    assert np.all(np.asarray(count)[:, :2] == 1)
+    # lifting floor: the sphere ends moving with it, pressed by m g
+    assert np.allclose(v[-200:, 2, 2], lift, rtol=1e-3)
+    assert np.allclose(np.asarray(f_n)[-200:, 2], mass * G, rtol=1e-3)
+    # turntable: sliding from the start (k_s dt |v_wall| >> mu m g), so over the first 20 steps the friction
+    # force is mu m g along the wall velocity at the contact point, omega z x (x, y) = omega (-y, x)
+    dv = v[19, :2, :2] - v[0, :2, :2]
+    wall_velocity = omega * np.stack([-centres[:2, 1], centres[:2, 0]], axis=1)
     direction = wall_velocity / np.linalg.norm(wall_velocity, axis=1, keepdims=True)
-    assert np.allclose(dv / np.linalg.norm(dv, axis=1, keepdims=True), direction, atol=2e-3)
-    assert np.allclose(np.linalg.norm(dv, axis=1), mu * G * (n - 1) * 1e-3, rtol=2e-3)
-    # the table turned rigidly by omega t
+    assert np.allclose(dv / np.linalg.norm(dv, axis=1, keepdims=True), direction, atol=1e-3)
+    assert np.allclose(np.linalg.norm(dv, axis=1), mu * G * 19 * 1e-3, rtol=2e-3)
+    # both meshes moved rigidly: the table turned by omega t, the floor rose by lift t
     angle = omega * n * 1e-3
     rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
-    assert np.allclose(np.asarray(end.meshes.vertices), table.vertices @ rot.T, atol=1e-5)
+    vertices = np.asarray(end.meshes.vertices)
+    nt = len(table.vertices)
+    assert np.allclose(vertices[:nt], table.vertices @ rot.T, atol=2e-5)
+    assert np.allclose(vertices[nt:], floor.vertices + [0.0, 0.0, lift * n * 1e-3], atol=2e-5)
 
 
 # -- capacity, validation, specialisation ---------------------------------------------------
@@ -294,7 +295,7 @@ def test_a_scene_without_meshes_traces_no_mesh_code():
 # -- gradients ------------------------------------------------------------------------------
 
 def test_gradient_of_a_mesh_bounce_matches_finite_differences_float64():
-    """d(final height after a bounce on a tilted mesh)/d(normal_stiffness, normal_damping), float64."""
+    """d(height after a bounce on a tilted mesh)/d(normal_stiffness, normal_damping), float64; equals the plane wall's."""
     with precision("float64"):
         theta = np.deg2rad(15.0)
         rotation = np.array([[np.cos(theta), 0, -np.sin(theta)], [0, 1, 0], [np.sin(theta), 0, np.cos(theta)]])
@@ -307,13 +308,15 @@ def test_gradient_of_a_mesh_bounce_matches_finite_differences_float64():
 
         def height(k, beta):
             p = dataclasses.replace(params, normal_stiffness=k, normal_damping=beta)
-            end, _ = jax.lax.scan(lambda s, _: (dem.step(s, p), None), state, None, length=400)
+            end, _ = jax.lax.scan(lambda s, _: (dem.step(s, p), None), state, None, length=225)  # in flight after a bounce
             return end.position[0] @ jnp.asarray(normal)
 
         k0, b0 = jnp.asarray(1e4), jnp.asarray(0.3)
         f = jax.jit(height)
         grad = jax.jit(jax.grad(height, argnums=(0, 1)))(k0, b0)
-        h_k, h_b = 20.0, 1e-4
+        # The rebound is piecewise smooth in k: the step at which the overlap turns negative moves by ~1e-6 s per N/m
+        # and the last step's dashpot impulse jumps there; a small k step keeps FD off such a switch.
+        h_k, h_b = 1.0, 1e-4
         fd_k = (f(k0 + h_k, b0) - f(k0 - h_k, b0)) / (2 * h_k)
         fd_b = (f(k0, b0 + h_b) - f(k0, b0 - h_b)) / (2 * h_b)
         assert float(grad[0]) == pytest.approx(float(fd_k), rel=1e-4)
