@@ -14,7 +14,12 @@ every case at ``size="small"``.  Tolerances and why:
   slides, so 1% covers the discretisation;
 * incline: the rolling case carries small stick-slip oscillations of the shear
   spring, the sliding case is exact; 1% for both;
-* forces with neighbour lists equal all-pairs forces to float32 round-off (1e-5).
+* forces with neighbour lists equal all-pairs forces to float32 round-off (1e-5);
+* mesh incline: a tilted tessellated plane (triangles of one radius) under vertical
+  gravity; the sphere rolls across edges and vertices: exactly one contact at
+  every step (no tolerance), normal force m g cos(theta) to 1e-4 (float32
+  resolution of the averaged overlap), acceleration 5/7 g sin(theta) to 1% as
+  for the plane incline.
 """
 
 from __future__ import annotations
@@ -243,6 +248,59 @@ def conservation(size: str = "full") -> list[Row]:
     return rows
 
 
+@jax.jit(static_argnums=2)
+def _mesh_trajectory(state, params, n):
+    """Per step: velocity, number of active mesh contacts, summed normal force (particle 0)."""
+    from particlejax.dem.mesh import mesh_contacts
+
+    def body(s, _):
+        s = step(s, params)
+        _, _, _, info = mesh_contacts(s, params, s.meshes.history, details=True)
+        return s, (s.velocity[0], jnp.sum(info["active"][0]), jnp.sum(info["normal_force_magnitude"][0]))
+
+    return jax.lax.scan(body, state, None, length=n)
+
+
+def mesh_incline(size: str = "full") -> list[Row]:
+    """A sphere rolling down a tilted triangle-mesh plane (vertical gravity): one contact at every step across
+    the shared edges and vertices, F_n = m g cos(theta), a = 5/7 g sin(theta)."""
+    from particlejax.dem.mesh import grid_mesh, mesh_wall
+
+    radius, density, k_n, g, mu = 0.01, 2500.0, 1.0e5, 9.81, 0.5
+    theta = math.radians(20.0)
+    mass = density * 4.0 / 3.0 * math.pi * radius**3
+    duration = 0.2 if size == "full" else 0.1
+    # the plane z' = 0 of a frame turned by theta about y: normal (-sin, 0, cos), downhill -(cos, 0, sin)
+    rotation = np.array([[math.cos(theta), 0, -math.sin(theta)], [0, 1, 0], [math.sin(theta), 0, math.cos(theta)]])
+    normal = rotation @ np.array([0.0, 0.0, 1.0])
+    downhill = -(rotation @ np.array([1.0, 0.0, 0.0]))
+    flat = grid_mesh([-0.1, -0.03, 0.0], [0.02, 0.05, 0.0], (12, 8), alternate=True)  # cells of one radius
+    incline_mesh = mesh_wall(flat.vertices @ rotation.T, flat.triangles)
+    params = LinearContact.create(normal_stiffness=k_n, shear_stiffness=2.0 / 7.0 * k_n, normal_damping=0.5,
+                                  shear_damping=0.0, friction=mu, gravity=(0.0, 0.0, -g))
+    settle = mass * g * math.cos(theta) / k_n
+    dt = 0.05 * math.pi * math.sqrt(mass / k_n)
+    n_steps = int(round(duration / dt / 100)) * 100
+    start = np.array([0.003, 0.0, 0.0]) @ rotation.T + (radius - settle) * normal
+    side = 0.1 * (rotation @ np.array([0.0, 1.0, 0.0]))  # a sideways drift: the path crosses edges obliquely
+    state = init(start[None], radius, params, dt=dt, density=density, meshes=incline_mesh, velocity=side[None],
+                 box=[0.3, 0.3, 0.3], origin=[-0.15, -0.15, -0.15])
+    _, (velocity, contacts, normal_force) = _mesh_trajectory(state, params, n_steps)
+    contacts = np.asarray(contacts)
+    t = dt * (1 + np.arange(n_steps))
+    v_down = np.asarray(velocity, float) @ downhill
+    third = n_steps // 3
+    slope = np.polyfit(t[third:], v_down[third:], 1)[0]
+    src = "rigid sphere on an incline: rolling 5/7 g sin(theta); one contact on a tessellated plane (LIGGGHTS/Yade)"
+    return [
+        Row.compare(METHOD, "mesh incline theta=20", "most contacts in a step", 1.0, float(contacts.max()), 0.0, src),
+        Row.compare(METHOD, "mesh incline theta=20", "fewest contacts in a step", 1.0, float(contacts.min()), 0.0, src),
+        Row.compare(METHOD, "mesh incline theta=20", "normal force / (m g cos theta)", 1.0,
+                    float(np.mean(np.asarray(normal_force)[third:])) / (mass * g * math.cos(theta)), 1e-4, src),
+        Row.compare(METHOD, "mesh incline theta=20", "acceleration", 5.0 / 7.0 * g * math.sin(theta), slope, 1e-2, src),
+    ]
+
+
 CASES = [
     Case(METHOD, "restitution", head_on_restitution),
     Case(METHOD, "hertz", hertz_impact),
@@ -250,6 +308,7 @@ CASES = [
     Case(METHOD, "incline", incline),
     Case(METHOD, "neighbour vs brute force", neighbour_vs_brute_force),
     Case(METHOD, "conservation", conservation),
+    Case(METHOD, "mesh incline", mesh_incline),
 ]
 
 # Rolling resistance, bonds, analysis (particlejax/dem/cases_advanced.py).
