@@ -197,8 +197,11 @@ class Sampler:
         pos, box = md.fcc_lattice(cells, point.density)
         self.position = np.asarray(pos, float)
         self.edge = float(np.ravel(np.asarray(box))[0])
+        self.start = self.position.copy()
         self.velocity = None
         self.seed = seed
+        self.dt_factor = 1.0
+        self.lattice_energy, self.lattice_sigma = None, None
 
     def sample(self, values: Mapping[str, float], n_equilibrate: int, n_samples: int, every: int):
         """(K, N, 3) configurations after ``n_equilibrate`` steps, one every ``every`` steps."""
@@ -208,22 +211,38 @@ class Sampler:
         check_positive("epsilon", eps)
         check_positive("sigma", sig)
         s = self.system
-        mass = s.mass
-        t_lj = sig * math.sqrt(mass / eps)
-        params = _md_params(s, eps, sig, self.point.temperature, s.dt_reduced * t_lj, s.gamma_reduced / t_lj)
-        self.seed += 1
-        if self.velocity is None:
-            state = md.init(self.position, self.edge, params, kT=self.point.temperature, mass=mass, skin=None, seed=self.seed,
-                            min_separation=None, max_energy_drift=None)
-        else:
-            state = md.init(self.position, self.edge, params, velocity=self.velocity, mass=mass, skin=None, seed=self.seed,
-                            min_separation=None, max_energy_drift=None)
-        state, samples = _sample_scan(state, params, n_equilibrate, n_samples, every)
-        self.position = np.asarray(state.position)
-        self.velocity = np.asarray(state.velocity)
-        if not np.all(np.isfinite(self.position)):
-            raise ParameterError(f"MD sampling blew up at epsilon={eps:g}, sigma={sig:g}: lower dt_reduced ({s.dt_reduced})")
-        return samples
+        t_lj = sig * math.sqrt(s.mass / eps)
+        # A trial far from the optimum can be a very dense solid (sigma too large at fixed density) whose stiff
+        # repulsion needs a smaller step: halve dt (a leaf: no recompilation) until the run stays finite,
+        # and let it grow back on later calls.
+        for _ in range(6):
+            params = _md_params(s, eps, sig, self.point.temperature, s.dt_reduced * self.dt_factor * t_lj, s.gamma_reduced / t_lj)
+            self.seed += 1
+            kw = dict(kT=self.point.temperature) if self.velocity is None else dict(velocity=self.velocity)
+            state = md.init(self.position, self.edge, params, mass=s.mass, skin=None, seed=self.seed, min_separation=None,
+                            max_energy_drift=None, **kw)
+            if self.lattice_energy is None or self.lattice_sigma != (eps, sig):
+                # energy per particle of the perfect fcc start at these parameters (a scale for the blow-up test)
+                self.lattice_energy = abs(float(md.init(self.start, self.edge, params, kT=self.point.temperature, mass=s.mass,
+                                                        skin=None, min_separation=None, max_energy_drift=None).potential_energy))
+                self.lattice_sigma = (eps, sig)
+            state, (samples, energies) = _sample_scan(state, params, n_equilibrate, n_samples, every)
+            samples, energies = np.asarray(samples), np.asarray(energies)
+            # a run that diverged without overflowing (particles driven into each other: U ~ 1e19 K) is caught by
+            # its energy: a thermal system stays within a few times the lattice energy plus kT per particle
+            bound = 10.0 * (self.lattice_energy + s.n_particles * (eps + self.point.temperature))
+            if (np.all(np.isfinite(samples)) and np.all(np.isfinite(np.asarray(state.velocity)))
+                    and np.all(np.isfinite(energies)) and np.max(np.abs(energies)) < bound):
+                self.position = np.asarray(state.position)
+                self.velocity = np.asarray(state.velocity)
+                self.dt_factor = min(1.0, 2.0 * self.dt_factor)
+                return samples
+            self.dt_factor *= 0.5
+            self.velocity = None  # restart from the last good configuration with fresh thermal velocities
+            if not np.all(np.isfinite(self.position)):
+                self.position = self.start.copy()
+        raise ParameterError(f"MD sampling blew up at epsilon={eps:g}, sigma={sig:g} even with dt x{self.dt_factor:g}: "
+                             f"lower dt_reduced ({s.dt_reduced})")
 
 
 def _scan_impl(state, params, n_equilibrate, n_samples, every):
@@ -234,7 +253,7 @@ def _scan_impl(state, params, n_equilibrate, n_samples, every):
 
     def body(s, _):
         s = advance(s, every)
-        return s, s.position
+        return s, (s.position, s.potential_energy)
 
     return jax.lax.scan(body, state, None, length=n_samples)
 

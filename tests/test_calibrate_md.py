@@ -1,0 +1,75 @@
+"""LJ epsilon, sigma from ensemble averages: the fluctuation Jacobian, its gradient check, and recovery.
+
+One small system for every test (N = 108, all pairs, r_cut = 2.5 sigma fixed physically, argon units),
+so the sampler compiles once.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from particlejax.calibrate import md as cmd
+from particlejax.core import ParameterError, precision
+
+EPS, SIG = cmd.ARGON["epsilon"], cmd.ARGON["sigma"]
+TEMPERATURE = 0.85 * EPS
+SYSTEM = cmd.LJSystem(108, r_cut=2.5 * SIG, mass=EPS / SIG**2)
+POINTS = [cmd.StatePoint(TEMPERATURE, rho / SIG**3) for rho in (0.8, 0.86)]
+
+
+@pytest.fixture(scope="module")
+def configurations():
+    smp = cmd.Sampler(SYSTEM, POINTS[1], seed=3)
+    return smp.edge, smp.sample({"epsilon": EPS, "sigma": SIG}, 500, 12, 20)
+
+
+def test_fluctuation_jacobian_is_the_derivative_of_the_reweighted_average(configurations):
+    """float64: the fluctuation formula = jax.jacrev of the reweighted average = central differences of it."""
+    edge, samples = configurations
+    with precision("float64"):
+        R = jnp.asarray(np.asarray(samples), jnp.float64)
+        z0 = jnp.log(jnp.asarray([EPS, SIG]))
+        mean, jac, _ = cmd.fluctuation_average(R, edge, z0, SYSTEM, TEMPERATURE)
+        target = np.asarray(mean) * np.array([1.01, 0.9])  # a loss away from its minimum
+        scale = np.array([1.0, 0.1])
+
+        def loss(z):
+            return jnp.sum(((cmd.reweighted_average(R, edge, z, z0, SYSTEM, TEMPERATURE) - target) / scale) ** 2)
+
+        vg = jax.jit(jax.value_and_grad(loss))
+        value, grad = vg(z0)
+        # the chain rule through the fluctuation Jacobian gives the same gradient
+        r = (np.asarray(mean) - target) / scale
+        assert np.asarray(grad) == pytest.approx(2 * (r / scale) @ np.asarray(jac), rel=1e-9)
+        h = 1e-5
+        for i in range(2):
+            e = jnp.eye(2, dtype=jnp.float64)[i] * h
+            fd = (float(vg(z0 + e)[0]) - float(vg(z0 - e)[0])) / (2 * h)
+            assert float(grad[i]) == pytest.approx(fd, rel=1e-6)
+        # sanity of the physics: raising epsilon lowers the energy (~ -|u| per unit log eps), raising sigma at
+        # fixed density raises the liquid's pressure steeply (repulsion)
+        assert float(jac[0, 0]) < 0.5 * float(mean[0]) and float(jac[1, 1]) > 0
+
+
+def test_recovery_from_50_percent_off():
+    """Synthetic target from MD at the truth (its own seed); start epsilon x0.5, sigma x1.5; within 1%."""
+    ref = cmd.gauss_newton_ensemble(SYSTEM, POINTS, np.zeros((2, 2)), {"epsilon": EPS, "sigma": SIG}, scale=np.ones((2, 2)),
+                                    iterations=0, n_samples=200, final_repeats=6, seed=101, progress=None)
+    res = cmd.gauss_newton_ensemble(SYSTEM, POINTS, ref.means, {"epsilon": 0.5 * EPS, "sigma": 1.5 * SIG}, target_std=ref.errors,
+                                    iterations=20, n_samples=200, final_repeats=6, tol=0.005, seed=7, progress=None)
+    err = {k: abs(res.values[k] / v - 1) for k, v in (("epsilon", EPS), ("sigma", SIG))}
+    assert max(err.values()) < 0.01, (res.values, err)
+    # the z-scored residuals at the end are statistical: chi^2 of 4 residuals well below a misfit's
+    assert float(res.residual @ res.residual) < 50
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(ParameterError, match="box edge"):
+        cmd.LJSystem(32, r_cut=2.5 * SIG).box(cmd.StatePoint(TEMPERATURE, 0.8 / SIG**3))
+    with pytest.raises(ParameterError, match="n_particles"):
+        cmd.Sampler(cmd.LJSystem(100, r_cut=2.0 * SIG), cmd.StatePoint(TEMPERATURE, 0.5 / SIG**3))
+    with pytest.raises(ParameterError, match="temperature"):
+        cmd.StatePoint(-1.0, 0.01)
+    with pytest.raises(ParameterError, match="use"):
+        cmd.gauss_newton_ensemble(SYSTEM, POINTS, np.zeros((2, 2)), {"epsilon": EPS, "sigma": SIG}, use="virial")
