@@ -163,6 +163,60 @@ class Scene:
         self._walls.append(pts[Path(v).contains_points(pts)])
         return self
 
+    def add_obstacle_mesh(self, mesh, *, scale: float = 1.0, translate=None, thickness: float | None = None, carve: bool = True):
+        """A 3D obstacle from a triangle mesh: wall particles on the scene's lattice, filling a shell under its surface.
+
+        ``mesh``: a ``trimesh.Trimesh``, a path trimesh can load (STL, OBJ, PLY, ...), or ``(vertices, faces)``;
+        scaled by ``scale`` then moved by ``translate``.  The surface is sampled onto the global lattice
+        (points at (i + ½) dx, the lattice of fluid blocks whose corners are multiples of dx): a watertight mesh
+        gets the lattice points *inside* it (generalised winding number > ½, Jacobson et al. 2013) within
+        ``thickness`` (default ``wall_layers`` dx, the kernel support, Adami et al. 2012) of its surface -- a
+        shell, the interior is never seen by the fluid; an open mesh (a plate, a shell) needs ``thickness`` and
+        gets the points within ``thickness / 2`` of the surface on both sides.  ``carve``: remove fluid particles
+        already added that lie inside a watertight obstacle or closer than dx/2 to its wall particles.
+        Returns ``self``; the number of wall particles added is ``self.last_obstacle_count``.
+        """
+        if self.dim != 3:
+            raise ParameterError(f"add_obstacle_mesh needs dim == 3 (2D: add_obstacle_polygon); got dim={self.dim}")
+        vertices, faces, watertight = _load_mesh(mesh)
+        check_positive("scale", scale)
+        vertices = vertices * float(scale) + (np.zeros(3) if translate is None else np.asarray(translate, float).reshape(3))
+        if thickness is None:
+            if not watertight:
+                raise ParameterError("thickness must be in (0, inf) for an open (not watertight) mesh: it has no inside to fill; "
+                                     "give the wall thickness, e.g. thickness=2*scene.wall_layers*dx for fluid on both sides")
+            thickness = self.wall_layers * self.dx
+        check_positive("thickness", thickness)
+        tri = vertices[faces]
+        pad = thickness + self.dx
+        lo = np.floor((tri.reshape(-1, 3).min(0) - pad) / self.dx) * self.dx
+        hi = np.ceil((tri.reshape(-1, 3).max(0) + pad) / self.dx) * self.dx
+        pts = lattice(lo, hi, self.dx)
+        dist = mesh_distance(pts, tri)
+        if watertight:
+            inside = winding_number(pts, tri) > 0.5
+            keep = inside & (dist < thickness)
+        else:
+            keep = dist < 0.5 * thickness
+        walls = pts[keep]
+        if len(walls) == 0:
+            raise ParameterError(f"the mesh obstacle holds no lattice point at dx={self.dx:g}: dx must be below the obstacle's size")
+        self._walls.append(walls)
+        self.last_obstacle_count = len(walls)
+        if carve and self._fluid:
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(walls)
+            for i, fluid in enumerate(self._fluid):
+                if len(fluid) == 0:
+                    continue
+                near = tree.query(fluid, k=1)[0] < 0.5 * self.dx - 1e-9 * self.dx
+                if watertight:
+                    near = near | (winding_number(fluid, tri) > 0.5)
+                self._fluid[i] = fluid[~near]
+                self._fluid_v[i] = self._fluid_v[i][~near]
+        return self
+
     # --- build -------------------------------------------------------------
     def build(
         self,
@@ -398,6 +452,72 @@ class Scene:
                 f"fluid particles must be at least dx/2={0.5 * self.dx:g} from wall particles (particles inside walls): "
                 f"{int(bad.sum())} fluid particles are closer, e.g. at {fluid[bad][0]}"
             )
+
+
+def _load_mesh(mesh):
+    """(vertices (V, 3), faces (F, 3), watertight) from a trimesh.Trimesh, a file path or (vertices, faces)."""
+    import trimesh
+
+    if isinstance(mesh, (str, bytes)) or hasattr(mesh, "__fspath__"):
+        mesh = trimesh.load(mesh, force="mesh")
+    if isinstance(mesh, trimesh.Trimesh):
+        m = mesh
+    else:
+        try:
+            vertices, faces = mesh
+        except (TypeError, ValueError):
+            raise ParameterError("mesh must be a trimesh.Trimesh, a mesh file path or (vertices, faces)") from None
+        m = trimesh.Trimesh(vertices=np.asarray(vertices, float), faces=np.asarray(faces, int), process=True)
+    v = np.asarray(m.vertices, float)
+    f = np.asarray(m.faces, int)
+    if v.ndim != 2 or v.shape[1] != 3 or len(f) == 0:
+        raise ParameterError(f"mesh must have 3D vertices and at least one triangle; got vertices {v.shape}, faces {f.shape}")
+    return v, f, bool(m.is_watertight)
+
+
+def mesh_distance(points, triangles, chunk: int = 2_000_000) -> np.ndarray:
+    """Unsigned distance from each point (P, 3) to a triangle soup (T, 3, 3), in float64 (Ericson §5.1.5)."""
+    from particlejax.core import precision
+
+    points = np.asarray(points, float)
+    triangles = np.asarray(triangles, float)
+    step = max(1, min(len(points), chunk // max(1, len(triangles))))
+    n_chunks = -(-len(points) // step)
+    padded = np.zeros((n_chunks * step, 3))
+    padded[: len(points)] = points
+    out = np.empty(len(padded))
+    with precision("float64"):
+        a, b, c = (jnp.asarray(triangles[None, :, k]) for k in range(3))
+        for i in range(0, len(padded), step):  # one compiled shape: the last chunk is padded
+            out[i : i + step] = np.asarray(_min_distance(jnp.asarray(padded[i : i + step]), a, b, c))
+    return out[: len(points)]
+
+
+@jax.jit
+def _min_distance(p, a, b, c):
+    from particlejax.dem.mesh import closest_point_on_triangle
+
+    q, _ = closest_point_on_triangle(p[:, None, :], a, b, c)
+    return jnp.min(jnp.linalg.norm(q - p[:, None, :], axis=-1), axis=1)
+
+
+def winding_number(points, triangles, chunk: int = 2_000_000) -> np.ndarray:
+    """Generalised winding number of a closed triangle surface at each point (1 inside, 0 outside).
+
+    Sum of the triangles' signed solid angles / 4π, with tan(Ω/2) = a·(b×c) / (|a||b||c| + (a·b)|c| + (b·c)|a| +
+    (c·a)|b|) for the vertices a, b, c relative to the point (Van Oosterom & Strackee 1983; Jacobson et al. 2013).
+    """
+    points = np.asarray(points, float)
+    out = np.empty(len(points))
+    step = max(1, chunk // max(1, len(triangles)))
+    for i in range(0, len(points), step):
+        rel = triangles[None] - points[i : i + step, None, None, :]
+        a, b, c = rel[..., 0, :], rel[..., 1, :], rel[..., 2, :]
+        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+        num = np.einsum("ptk,ptk->pt", a, np.cross(b, c))
+        den = la * lb * lc + np.einsum("ptk,ptk->pt", a, b) * lc + np.einsum("ptk,ptk->pt", b, c) * la + np.einsum("ptk,ptk->pt", c, a) * lb
+        out[i : i + step] = np.sum(2.0 * np.arctan2(num, den), axis=1) / (4.0 * np.pi)
+    return out
 
 
 def _dedupe(points, dx):

@@ -304,9 +304,11 @@ def sloshing_run(particles_per_depth: int = 10, periods: float = 1.6, **override
 def sloshing(size: str) -> list[Row]:
     """First sloshing mode of a 2D tank (L = 1, h = 0.5, a = 0.05 h): period against ω² = g k tanh(kh), k = π/L.
 
-    Tolerance 5%: measured -4.3% at 10 particles per depth (small) and -3.3% at 20 (full); the error falls
-    with the spacing but slowly, and the standing wave's own nonlinear shift is O((ka)²) = 0.6%.  The SPH
-    wave is damped (γ ≈ 0.3/s from α = 0.02 and δ-SPH), which shifts the period by < 0.5%.
+    Tolerance 5%: the SPH period is short by 3.6% at 10 particles per depth over 1.6 periods (small) and
+    2.2% at 20 over 3 periods (full) -- it falls with the spacing (not with α or δ: -4.5% with α = 0, -4.3%
+    with δ = 0, 10 per depth, fit without offset), so 5% bounds the small size; the standing wave's own
+    nonlinear shift is O((ka)²) = 0.6%.  The SPH wave is damped (γ ≈ 0.3/s), which shifts a damped
+    oscillator's period by γ²/(2ω²) < 0.2%.
     """
     n, periods = (20, 3.0) if size == "full" else (10, 1.6)
     t, xc, measured, fit, period, res = sloshing_run(n, periods)
