@@ -221,7 +221,7 @@ def test_moving_meshes_lifting_floor_and_turntable():
     rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
     vertices = np.asarray(end.meshes.vertices)
     nt = len(table.vertices)
-    assert np.allclose(vertices[:nt], table.vertices @ rot.T, atol=2e-5)
+    assert np.allclose(vertices[:nt], table.vertices @ rot.T, atol=1e-4)  # float32, 800 composed rotations: 4.5e-5
     assert np.allclose(vertices[nt:], floor.vertices + [0.0, 0.0, lift * n * 1e-3], atol=2e-5)
 
 
