@@ -322,3 +322,37 @@ def test_gradient_of_a_mesh_bounce_matches_finite_differences_float64():
         assert float(grad[0]) == pytest.approx(float(fd_k), rel=1e-4)
         assert float(grad[1]) == pytest.approx(float(fd_b), rel=1e-4)
         assert abs(float(grad[1])) > 1e-3  # the damping matters to the rebound
+
+
+def test_scene_file_meshes_key(tmp_path):
+    from particlejax.dem.scene import SceneError, load_scene_text
+
+    path = _box_stl(tmp_path, [-1.0, -1.0, -1.0], [1.0, 1.0, 0.0])
+    text = f"""
+[scene]
+dimension = 3
+steps = 10
+dt = 1e-4
+gravity = [0, 0, -9.81]
+[domain]
+lower = [-2, -2, -2]
+upper = [2, 2, 2]
+walls = false
+[particles]
+generator = "list"
+positions = [[0, 0, 0.6]]
+radius = 0.5
+[contact]
+model = "linear"
+normal_stiffness = 1e4
+[[meshes]]
+file = "{path}"
+velocity = [0, 0, 0.1]
+"""
+    scene = load_scene_text(text)
+    assert scene.state.meshes.n_triangles == 12
+    assert np.allclose(np.asarray(scene.state.meshes.velocity), [[0.0, 0.0, 0.1]])
+    with pytest.raises(SceneError, match=r"meshes\[0\].file"):
+        load_scene_text(text.replace(str(path), str(tmp_path / "missing.stl")))
+    with pytest.raises(SceneError, match=r"meshes\[0\].scale"):
+        load_scene_text(text + "scale = -1.0\n")

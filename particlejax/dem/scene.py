@@ -29,6 +29,14 @@ Format (all lengths, times and masses in one consistent unit system)::
     normal = [0, 0, 1]
     velocity = [0, 0, 0]     # optional
 
+    [[meshes]]               # triangle-mesh walls (3D), read with trimesh: STL, OBJ, PLY...
+    file = "hopper.stl"      # relative to the working directory
+    scale = 0.001            # optional: vertex coordinates times scale, then + translate
+    translate = [0, 0, 0]    # optional
+    velocity = [0, 0, 0]     # optional: prescribed rigid motion
+    angular_velocity = [0, 0, 0]   # optional, about centre (default: the vertex mean)
+    centre = [0, 0, 0]       # optional
+
     [particles]
     generator = "lattice"    # "lattice", "random" or "list"
     counts = [8, 8, 8]       # lattice: sites per axis
@@ -97,6 +105,8 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
     "output": {"h5md": (str,), "png": (str,)},
 }
 _WALL_KEYS = {"point": (list,), "normal": (list,), "velocity": (list,)}
+_MESH_KEYS = {"file": (str,), "scale": (float,), "translate": (list,), "velocity": (list,), "angular_velocity": (list,),
+              "centre": (list,)}
 _RADIUS_KEYS = {
     "distribution": (str,), "r_min": (float,), "r_max": (float,), "median": (float,), "sigma": (float,),
     "sizes": (list,), "passing": (list,),
@@ -180,9 +190,9 @@ def scene_from_dict(data: dict) -> Scene:
 
     if not isinstance(data, dict):
         raise SceneError("a scene must be a table")
-    unknown = sorted(set(data) - set(_SCHEMA) - {"walls"})
+    unknown = sorted(set(data) - set(_SCHEMA) - {"walls", "meshes"})
     if unknown:
-        raise SceneError(f"unknown table [{unknown[0]}] (allowed: {', '.join(sorted(_SCHEMA))}, walls)")
+        raise SceneError(f"unknown table [{unknown[0]}] (allowed: {', '.join(sorted(_SCHEMA))}, walls, meshes)")
     tables = {name: _check_table(name, data.get(name, {}), schema) for name, schema in _SCHEMA.items()}
     for name, keys in _REQUIRED.items():
         for key in keys:
@@ -270,6 +280,7 @@ def scene_from_dict(data: dict) -> Scene:
         wall_normals.append(normal)
         wall_velocities.append(_vector(f"walls[{k}].velocity", wall.get("velocity", [0.0] * dim), dim))
     walls = dem.make_walls(np.array(wall_points), np.array(wall_normals), np.array(wall_velocities)) if wall_points else None
+    meshes = _meshes(data.get("meshes", []))
 
     # particles
     seed = particles.get("seed", 0)
@@ -287,7 +298,7 @@ def scene_from_dict(data: dict) -> Scene:
         dt = scene.get("dt", 1.0)
         if "dt" in scene:
             _positive("scene.dt", dt)
-        state = dem.init(position, radius, params, dt=dt, density=density, velocity=velocity, walls=walls,
+        state = dem.init(position, radius, params, dt=dt, density=density, velocity=velocity, walls=walls, meshes=meshes,
                          box=None if lower is None else upper - lower, origin=lower, periodic=periodic,
                          damping=damping_form, skin=skin, local_damping=scene.get("local_damping", False),
                          allow_unstable_dt="dt_fraction" in scene)
@@ -307,6 +318,29 @@ def scene_from_dict(data: dict) -> Scene:
     description = {k: v for k, v in data.items()}
     return Scene(state, params, steps, save_every, output.get("h5md", "scene.h5"), output.get("png", "scene.png"),
                  scene.get("title", "particlejax DEM scene"), description)
+
+
+def _meshes(raw) -> list:
+    """[[meshes]] tables -> MeshSpec list (files read with trimesh through dem.mesh.load_mesh)."""
+    from particlejax.dem.mesh import load_mesh
+
+    if not isinstance(raw, list):
+        raise SceneError("meshes must be an array of tables ([[meshes]])")
+    specs = []
+    for k, table in enumerate(raw):
+        table = _check_table(f"meshes[{k}]", table, _MESH_KEYS)
+        if "file" not in table:
+            raise SceneError(f"missing required key meshes[{k}].file")
+        vectors = {key: _vector(f"meshes[{k}].{key}", table[key], 3) for key in ("translate", "velocity", "angular_velocity", "centre")
+                   if key in table}
+        scale = _positive(f"meshes[{k}].scale", table.get("scale", 1.0))
+        if not Path(table["file"]).is_file():
+            raise SceneError(f"meshes[{k}].file: no such file {table['file']!r}")
+        try:
+            specs.append(load_mesh(table["file"], scale=scale, **vectors))
+        except ParameterError as exc:
+            raise SceneError(f"meshes[{k}]: {exc}") from None
+    return specs
 
 
 def _particles(particles, generator, radius_spec, dim, seed, lower, upper, periodic, generate):
