@@ -32,9 +32,9 @@ particle:
    tell a face point from an edge point 1e-4 R beside it, and picking the
    edge point would tilt the normal.
 
-Comparing points (not distances) makes rule 1 robust in float32: two distinct
-points q_l, q_k of the star of a feature, q_l the projection onto a plane or
-line through q_k, satisfy d_k^2 - d_l^2 = |q_k - q_l|^2 >= (1e-2 R)^2, far above
+Comparing points (not distances) makes rule 1 robust in float32: q_l is the
+projection of the centre onto the convex triangle l, which contains q_k, so
+d_k^2 - d_l^2 >= |q_k - q_l|^2 >= (1e-2 R)^2 for distinct points, far above
 rounding.  A sphere rolling across a flat tessellated floor thus always feels
 exactly one contact: a face contact, or one edge/vertex contact while its
 centre is above the shared edge or vertex.
