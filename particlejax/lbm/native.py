@@ -22,7 +22,9 @@ per-user cache (``$PARTICLEJAX_CACHE`` or ``$XDG_CACHE_HOME/particlejax`` or
 compiler's version, jaxlib's version and the CPU; the library is loaded with
 ctypes and its two handlers registered once per process with
 ``jax.ffi.register_ffi_target``.  Threads: OpenMP over rows, as many as the
-process's CPU affinity (``taskset``) or ``OMP_NUM_THREADS`` allows.
+process's CPU affinity (``taskset``) or ``OMP_NUM_THREADS`` allows, one per
+128 K cells at most; they sleep at barriers (``OMP_WAIT_POLICY=PASSIVE`` unless
+set: the machine this was written on is shared).
 
 Differentiation: :func:`advance` is a ``jax.custom_vjp`` whose backward pass
 is ``jax.vjp`` of the XLA step (the same maths, so gradients are those of the
@@ -140,6 +142,12 @@ def load():
             raise _state["error"]
         try:
             path = build()
+            # Threads that sleep at a barrier instead of spinning: on a shared or oversubscribed
+            # machine a spinning thread takes the core its preempted partner needs (measured at
+            # load 8 on 2 cores, 1024^2 f32: 44-60 MLUPS spinning, 82-96 passive); on a quiet
+            # machine the cost is one wake-up per barrier (two per step, ~3 ms each at 1024^2).
+            # libgomp reads it when it is first loaded, i.e. with this library; a user's setting wins.
+            os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
             lib = ctypes.cdll.LoadLibrary(str(path))
             for dtype, target in TARGETS.items():
                 fn = getattr(lib, _SYMBOLS[dtype])

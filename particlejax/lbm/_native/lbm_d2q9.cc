@@ -25,6 +25,7 @@
 
 #include <cstdint>
 #include <cstring>
+#include <memory>
 #include <vector>
 
 #include <omp.h>
@@ -270,24 +271,26 @@ void advance(T* const* f, const uint8_t* solid, const uint8_t* moving, bool has_
   if (nblocks > ny / kMinRows) nblocks = ny / kMinRows;
   if (nblocks < 1) nblocks = 1;
   const int nthreads = int(nblocks < threads ? nblocks : threads);
-  std::vector<T> edges(size_t(nblocks) * 2 * 9 * nx);  // first and last row of each block
+  // first and last row of each block (uninitialised: every element is written before it is read)
+  std::unique_ptr<T[]> edges_mem(new T[size_t(nblocks) * 2 * 9 * nx]);
+  T* const edges = edges_mem.get();
   auto y_begin = [&](int64_t b) { return ny * b / nblocks; };
 #pragma omp parallel num_threads(nthreads)
   {
-    std::vector<T> mem(size_t(2) * 9 * nx);
-    T* ring[2] = {mem.data(), mem.data() + 9 * nx};
+    std::unique_ptr<T[]> mem(new T[size_t(2) * 9 * nx]);
+    T* ring[2] = {mem.get(), mem.get() + 9 * nx};
     std::vector<uint8_t> near(has_solid ? nx : 0);
     T* rows_cur[9];
     for (int64_t s = 0; s < steps; ++s) {
 #pragma omp for schedule(static)
       for (int64_t b = 0; b < nblocks; ++b) {
-        copy_row(f, nx, y_begin(b), edges.data() + (2 * b) * 9 * nx);
-        copy_row(f, nx, y_begin(b + 1) - 1, edges.data() + (2 * b + 1) * 9 * nx);
+        copy_row(f, nx, y_begin(b), edges + (2 * b) * 9 * nx);
+        copy_row(f, nx, y_begin(b + 1) - 1, edges + (2 * b + 1) * 9 * nx);
       }
 #pragma omp for schedule(dynamic, 1)
       for (int64_t b = 0; b < nblocks; ++b) {
         const int64_t y0 = y_begin(b), y1 = y_begin(b + 1);
-        T* first = edges.data() + (2 * b) * 9 * nx;
+        T* first = edges + (2 * b) * 9 * nx;
         T* last = first + 9 * nx;
         T* cur = first;
         for (int64_t y = y0; y < y1; ++y) {
