@@ -306,7 +306,7 @@ def sloshing(size: str) -> list[Row]:
 
     Tolerance 5%: the SPH period is short by 3.6% at 10 particles per depth over 1.6 periods (small) and
     2.2% at 20 over 3 periods (full) -- it falls with the spacing (not with α or δ: -4.5% with α = 0, -4.3%
-    with δ = 0, 10 per depth, fit without offset), so 5% bounds the small size; the standing wave's own
+    with δ = 0 at 10 per depth; Wendland C2: -6.5%), so 5% bounds the small size; the standing wave's own
     nonlinear shift is O((ka)²) = 0.6%.  The SPH wave is damped (γ ≈ 0.3/s), which shifts a damped
     oscillator's period by γ²/(2ω²) < 0.2%.
     """
