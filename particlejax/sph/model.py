@@ -241,7 +241,10 @@ def check_precision(state: "State", params: "Params | None" = None) -> None:
         )
     if params is not None:
         for name in ("dt", "sound_speed", "reference_density"):
-            pd = jnp.dtype(getattr(params, name).dtype)
+            value = getattr(params, name)
+            if not hasattr(value, "dtype"):  # a Python number: takes the state's dtype
+                continue
+            pd = jnp.dtype(value.dtype)
             if pd != dtype:
                 from particlejax.core import ParameterError
 
