@@ -156,3 +156,26 @@ def test_grad_matches_central_differences_float64():
             g = float(getattr(grads, name))
             assert abs(g - fd) <= 1e-4 * max(abs(fd), 1e-8) + 1e-9, (name, g, fd)
             assert g != 0.0, name
+
+
+def test_self_gravity_gradients_match_central_differences_float64():
+    """G and the softening ε enter only the direct sum: its gradient against central differences (float64)."""
+    from particlejax.sph.model import make_params, self_gravity
+
+    with precision("float64"):
+        rng = np.random.default_rng(3)
+        x = jnp.asarray(rng.uniform(-1.0, 1.0, (40, 3)))
+        m = jnp.asarray(rng.uniform(0.5, 1.5, 40))
+        params = make_params(3, gravitational_constant=0.7, softening=0.2)
+
+        def loss(p):
+            a = self_gravity(x, m, p, None)
+            return jnp.sum(a * x) + jnp.sum(a**2)
+
+        grads = jax.grad(loss)(params)
+        for name in ("gravitational_constant", "softening"):
+            value = getattr(params, name)
+            eps = 1e-6 * float(value)
+            fd = (loss(replace(params, **{name: value + eps})) - loss(replace(params, **{name: value - eps}))) / (2 * eps)
+            g = float(getattr(grads, name))
+            assert g != 0.0 and abs(g - float(fd)) <= 1e-6 * abs(float(fd)), (name, g, float(fd))

@@ -318,6 +318,48 @@ def sloshing(size: str) -> list[Row]:
     ]
 
 
+# --------------------------------------------------------------------------- self-gravity field
+def self_gravity(size: str) -> list[Row]:
+    """The softened direct sum (model.self_gravity) on a uniform lattice ball against Newton's shell theorem.
+
+    Ball of radius R = 1, mass M = 1, G = 1, Plummer softening ε = dx/2 (what ``Scene`` users typically set).
+    Inside, g = -(4π/3) G ρ r (ρ = M / (N dx³), the lattice ball's own density): the least-squares slope of
+    the radial field over 0.2 < r < 0.6 R.  Tolerance 3%: the ball's staircase surface and the softening of the
+    nearest pairs; measured -1.5% at 12 across (small) and -0.5% at 20 (full).  Outside, -GM/r² at r = 1.5, 2
+    and 3 R, from massless probe particles: tolerance 1% (the cubic lattice's quadrupole and (ε/r)² are
+    below 0.5% there; measured 0.53%, 0.27%, 0.12% at 12 across).  This checks the force of the direct sum, not
+    a self-gravitating equilibrium (see docs/sph.md: the 3D polytrope run is not a verification case).
+    """
+    import jax.numpy as jnp
+
+    from particlejax.sph.model import make_params, self_gravity as direct_sum
+    from particlejax.sph.scene import lattice
+
+    n = 20 if size == "full" else 12
+    radius, mass, big_g = 1.0, 1.0, 1.0
+    dx = 2.0 * radius / n
+    pts = lattice([-radius] * 3, [radius] * 3, dx)
+    pts = pts[np.linalg.norm(pts, axis=1) < radius]
+    probes = np.array([[1.5, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, -3.0]]) * radius
+    x = np.concatenate([pts, probes])
+    m = np.concatenate([np.full(len(pts), mass / len(pts)), np.zeros(len(probes))])
+    params = make_params(3, gravitational_constant=big_g, softening=0.5 * dx)
+    a = np.asarray(direct_sum(jnp.asarray(x, jnp.float32), jnp.asarray(m, jnp.float32), params, None), float)
+    r = np.linalg.norm(x, axis=1)
+    radial = np.sum(a * x, 1) / np.maximum(r, 1e-12)
+    inner = np.zeros(len(x), bool)
+    inner[: len(pts)] = (r[: len(pts)] > 0.2 * radius) & (r[: len(pts)] < 0.6 * radius)
+    slope = float(np.sum(radial[inner] * r[inner]) / np.sum(r[inner] ** 2))
+    rho = mass / (len(pts) * dx**3)
+    rows = [Row.compare(M, "self_gravity", f"interior field slope dg/dr, {len(pts)} particles", -4.0 / 3.0 * math.pi * big_g * rho, slope, 0.03,
+                        "Newton: g = -(4π/3) G ρ r inside a uniform ball")]
+    for k, q in enumerate(probes):
+        rq = float(np.linalg.norm(q))
+        rows.append(Row.compare(M, "self_gravity", f"|g| at r = {rq:g} R", big_g * mass / rq**2, float(np.linalg.norm(a[len(pts) + k])), 0.01,
+                                "Newton: g = G M / r² outside a spherical mass"))
+    return rows
+
+
 # --------------------------------------------------------------------------- error-vs-cost API (benchmarks/tradeoff.py)
 def _precision_scope(precision: str):
     from particlejax.core import ParameterError, precision as scope
@@ -409,4 +451,5 @@ CASES = [
     Case(M, "conservation", conservation),
     Case(M, "toy_star", toy_star),
     Case(M, "sloshing", sloshing),
+    Case(M, "self_gravity", self_gravity),
 ]
