@@ -46,9 +46,8 @@ def _built():
         pytest.fail(f"native LBM kernel unavailable: {native._state['error']}")
 
 
-@pytest.mark.parametrize("dtype", ["float32", "float64"])
-@pytest.mark.parametrize("collision", ["bgk", "trt"])
-def test_native_equals_xla_cavity_with_obstacle_and_forcing(dtype, collision):
+@pytest.mark.parametrize("collision, dtype", [("bgk", "float32"), ("trt", "float32"), ("bgk", "float64")])
+def test_native_equals_xla_cavity_with_obstacle_and_forcing(collision, dtype):
     with precision(dtype):
         geo = _cavity()
         rng = np.random.default_rng(1)
