@@ -64,6 +64,7 @@ def main() -> None:
     ap.add_argument("--densities", default="0.78,0.86,0.9", help="reduced NIST densities to fit (rows of the target)")
     ap.add_argument("--samples", type=int, default=100, help="configurations per state point per iteration (every 10 steps)")
     ap.add_argument("--final-repeats", type=int, default=8)
+    ap.add_argument("--final-steps", type=int, default=3, help="Gauss-Newton steps from final-repeats x longer evaluations")
     ap.add_argument("--check-gradient", action="store_true", help="fluctuation Jacobian vs secants of independent runs at the truth")
     ap.add_argument("--write-target", action="store_true")
     args = ap.parse_args()
@@ -87,7 +88,8 @@ def main() -> None:
     print(f"model: N = {args.n}, r_cut = {system.r_cut:.4g} A (fixed), Langevin dt = {system.dt_reduced} sigma sqrt(m/eps), "
           f"{args.samples} samples x 10 steps per point and iteration")
     res = cmd.gauss_newton_ensemble(system, points, target, initial, target_std=target_std, iterations=20, n_samples=args.samples,
-                                    every=10, final_repeats=args.final_repeats, tol=0.003, seed=1)
+                                    every=10, final_repeats=args.final_repeats, final_steps=args.final_steps,
+                                    tol=0.003, seed=1)
     names = list(cmd.NAMES)
     theta = [res.values[k] for k in names]
     unc = laplace_from_jacobian(names, theta, res.residual, res.jacobian, sigma=1.0)

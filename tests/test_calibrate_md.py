@@ -42,10 +42,13 @@ def test_fluctuation_jacobian_is_the_derivative_of_the_reweighted_average(config
         # the chain rule through the fluctuation Jacobian gives the same gradient
         r = (np.asarray(mean) - target) / scale
         assert np.asarray(grad) == pytest.approx(2 * (r / scale) @ np.asarray(jac), rel=1e-9)
+        # fourth-order central differences: the reweighting exponent changes by beta dU/dlog(theta) ~ 1e3 per
+        # unit z (U is extensive), so the second-order stencil's h^2 error is ~1e-5 relative at h = 1e-5
         h = 1e-5
         for i in range(2):
             e = jnp.eye(2, dtype=jnp.float64)[i] * h
-            fd = (float(vg(z0 + e)[0]) - float(vg(z0 - e)[0])) / (2 * h)
+            f = lambda k: float(vg(z0 + k * e)[0])  # noqa: E731
+            fd = (-f(2) + 8 * f(1) - 8 * f(-1) + f(-2)) / (12 * h)
             assert float(grad[i]) == pytest.approx(fd, rel=1e-6)
         # sanity of the physics: raising epsilon lowers the energy (~ -|u| per unit log eps), raising sigma at
         # fixed density raises the liquid's pressure steeply (repulsion)

@@ -78,7 +78,8 @@ class LJSystem:
     """N particles, a physical cut-off ``r_cut`` [A] (truncated, with long-range corrections) and the sampler settings.
 
     ``dt_reduced``: Langevin time step in LJ time units ``sigma sqrt(m / epsilon)`` of the current parameters;
-    ``gamma_reduced``: Langevin friction in the same units.
+    ``gamma_reduced``: Langevin friction in the same units.  Every sampling call first runs ``melt_steps`` at
+    ``kT = melt_temperature * epsilon`` (at least T) and then equilibrates at T (see :class:`Sampler`).
     """
 
     n_particles: int = 108
@@ -86,6 +87,8 @@ class LJSystem:
     dt_reduced: float = 0.005
     gamma_reduced: float = 1.0
     mass: float = 1.0
+    melt_temperature: float = 2.0
+    melt_steps: int = 200
 
     def __post_init__(self):
         if not isinstance(self.n_particles, int) or self.n_particles < 4:
@@ -115,7 +118,15 @@ def _md_params(system: LJSystem, epsilon, sigma, temperature, dt, gamma):
 
 
 def observables(R, box, log_theta, system: LJSystem, temperature: float):
-    """(U, u, p) of one configuration at parameters ``exp(log_theta) = (epsilon, sigma)``; traceable."""
+    """(U_sampled, u, p) of one configuration at parameters ``exp(log_theta) = (epsilon, sigma)``; traceable.
+
+    ``U_sampled`` is the potential whose Boltzmann weight MD samples: the truncated-and-*shifted* pair
+    sum.  MD with truncated forces never feels the energy jump at r_c (it would be an impulsive force), so
+    it conserves, and a thermostat samples, exp(-U_shift / T), not exp(-U_trunc / T); the two differ by
+    n_pairs(R) phi(r_c), whose theta-derivative correlates with the observables (measured: using U_trunc
+    biased d<p>/dlog sigma by +85% against secants of independent runs).  ``u`` is the truncated energy plus
+    the long-range correction (NIST's definition).
+    """
     from particlejax import md
 
     eps, sig = jnp.exp(log_theta[0]), jnp.exp(log_theta[1])
@@ -125,11 +136,13 @@ def observables(R, box, log_theta, system: LJSystem, temperature: float):
     species = jnp.zeros(n, jnp.int32)
     box = jnp.broadcast_to(jnp.asarray(box, R.dtype), (3,))
     _, energy, virial = md.forces_energy_virial(R, idx, box, species, params, 1)
+    shifted = dataclasses.replace(params, cutoff=md.Cutoff(float(system.r_cut), "shift"))
+    u_sampled = md.energy(R, idx, box, species, shifted, 1)
     volume = jnp.prod(box)
     e_tail, p_tail = md.tail_corrections(params.terms, params.cutoff, jnp.asarray([float(n)], R.dtype), volume)
     u = (energy + e_tail) / n
     p = n * temperature / volume + virial / (3.0 * volume) + p_tail
-    return energy, u, p
+    return u_sampled, u, p
 
 
 def _per_sample(system: LJSystem, temperature: float):
@@ -226,7 +239,12 @@ class Sampler:
                 self.lattice_energy = abs(float(md.init(self.start, self.edge, params, kT=self.point.temperature, mass=s.mass,
                                                         skin=None, min_separation=None, max_energy_drift=None).potential_energy))
                 self.lattice_sigma = (eps, sig)
-            state, (samples, energies) = _sample_scan(state, params, n_equilibrate, n_samples, every)
+            # melt first (kT = melt_temperature x epsilon, at least T): a start (or a previous configuration) that is
+            # a crystal survives superheated for many LJ times near the freezing line (measured: an fcc start at
+            # rho* = 0.9, T* = 0.85 was still a crystal after 500 steps, u 4% low, p 4x low), so every call
+            # re-melts and quenches; where the equilibrium state is a solid it re-forms one
+            melt = dataclasses.replace(params, kT=jnp.asarray(max(s.melt_temperature * eps, self.point.temperature), params.kT.dtype))
+            state, (samples, energies) = _sample_scan(state, params, melt, s.melt_steps, n_equilibrate, n_samples, every)
             samples, energies = np.asarray(samples), np.asarray(energies)
             # a run that diverged without overflowing (particles driven into each other: U ~ 1e19 K) is caught by
             # its energy: a thermal system stays within a few times the lattice energy plus kT per particle
@@ -245,10 +263,11 @@ class Sampler:
                              f"lower dt_reduced ({s.dt_reduced})")
 
 
-def _scan_impl(state, params, n_equilibrate, n_samples, every):
+def _scan_impl(state, params, params_melt, n_melt, n_equilibrate, n_samples, every):
     from particlejax import md
 
-    advance = lambda s, n: jax.lax.fori_loop(0, n, lambda _, x: md.step(x, params), s)  # noqa: E731
+    advance = lambda s, n, p=params: jax.lax.fori_loop(0, n, lambda _, x: md.step(x, p), s)  # noqa: E731
+    state = advance(state, n_melt, params_melt)
     state = advance(state, n_equilibrate)
 
     def body(s, _):
@@ -258,7 +277,7 @@ def _scan_impl(state, params, n_equilibrate, n_samples, every):
     return jax.lax.scan(body, state, None, length=n_samples)
 
 
-_sample_scan = jax.jit(_scan_impl, static_argnums=(2, 3, 4))
+_sample_scan = jax.jit(_scan_impl, static_argnums=(3, 4, 5, 6))
 
 
 @dataclasses.dataclass
@@ -287,6 +306,7 @@ def gauss_newton_ensemble(
     n_samples: int = 100,
     every: int = 10,
     final_repeats: int = 1,
+    final_steps: int = 1,
     max_step: float = 0.3,
     tol: float = 0.0,
     seed: int = 0,
@@ -302,16 +322,19 @@ def gauss_newton_ensemble(
     residuals and the fluctuation Jacobian, and takes a Gauss-Newton step in ``log theta`` capped at
     ``max_step`` per parameter; it stops early after two consecutive steps with max |d log theta| < ``tol``
     (choose ``tol`` near the statistical noise of a step).  ``use``: "both", "energy" or "pressure".
-    The last iterate is re-sampled ``final_repeats`` times (same compiled sampler) for the reported
-    means, errors and Jacobian.
+    Then ``final_steps`` Gauss-Newton steps are taken from evaluations with ``final_repeats`` times more
+    samples (same compiled sampler): the reported means, errors and Jacobian are those of the last one.
+    Why: along the weakly determined direction (the eps--sigma valley) a noisy fluctuation Jacobian
+    amplifies the noise of a short evaluation into a random walk of the iterates (measured: +-3% in eps
+    for 256 particles and 100 samples per point); precise final steps remove it.
     """
     target = np.asarray(target, float).reshape(len(points), 2)
     tstd = np.zeros_like(target) if target_std is None else np.nan_to_num(np.asarray(target_std, float).reshape(target.shape))
     cols = {"both": [0, 1], "energy": [0], "pressure": [1]}
     if use not in cols:
         raise ParameterError(f"use must be one of {sorted(cols)}; got {use!r}")
-    if final_repeats < 1:
-        raise ParameterError(f"final_repeats must be >= 1; got {final_repeats}")
+    if final_repeats < 1 or final_steps < 1:
+        raise ParameterError(f"final_repeats and final_steps must be >= 1; got {final_repeats}, {final_steps}")
     keep = cols[use]
     samplers = [Sampler(system, p, seed=seed + 1000 * i) for i, p in enumerate(points)]
     z = np.log([float(initial["epsilon"]), float(initial["sigma"])])
@@ -356,15 +379,16 @@ def gauss_newton_ensemble(
     hist.pop("_small", None)
     # one last Gauss-Newton step from a ``final_repeats`` times longer evaluation: the iterates jitter by
     # the noise of one short evaluation; the final step from a precise one removes most of it
-    means, errs, r, jac = evaluate(z, final_repeats)
-    step = np.linalg.lstsq(jac, -r, rcond=None)[0]
-    step = np.clip(step, -max_step, max_step)
-    hist["params"].append(np.exp(z))
-    hist["loss"].append(float(r @ r))
-    hist["step"].append(step.copy())
-    z = z + step
-    if progress:
-        progress(f"final: epsilon={math.exp(z[0]):.5g}, sigma={math.exp(z[1]):.5g} (last step from {final_repeats}x samples, "
-                 f"loss there {r @ r:.4g})")
+    for k in range(final_steps):
+        means, errs, r, jac = evaluate(z, final_repeats)
+        step = np.linalg.lstsq(jac, -r, rcond=None)[0]
+        step = np.clip(step, -max_step, max_step)
+        hist["params"].append(np.exp(z))
+        hist["loss"].append(float(r @ r))
+        hist["step"].append(step.copy())
+        z = z + step
+        if progress:
+            progress(f"precise step {k}: epsilon={math.exp(z[0]):.5g}, sigma={math.exp(z[1]):.5g} (step from {final_repeats}x samples, "
+                     f"loss there {r @ r:.4g})")
     return EnsembleResult({"epsilon": float(math.exp(z[0])), "sigma": float(math.exp(z[1]))},
                           {k: np.asarray(v) for k, v in hist.items()}, means, errs, jac, r, drawn)
