@@ -130,6 +130,17 @@ def build(force: bool = False) -> Path:
         os.unlink(tmp)
         raise NativeBuildError(f"building the LBM kernel failed ({' '.join(cmd)}):\n{res.stderr[-3000:]}")
     os.replace(tmp, out)
+    # libraries of older sources / flags are dead weight after a while (a process that mapped one
+    # keeps it; a day's grace so that two venvs with different jaxlib paths do not evict each other)
+    import time
+
+    for old in out.parent.glob("lbm_d2q9-*.so"):
+        if old != out:
+            try:
+                if time.time() - old.stat().st_mtime > 86400:
+                    old.unlink()
+            except OSError:
+                pass
     return out
 
 
