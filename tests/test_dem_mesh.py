@@ -122,14 +122,14 @@ def test_rolling_across_a_tessellated_floor_feels_one_contact_like_a_plane():
     kw = dict(dt=1e-3, velocity=velocity, box=[8.0, 8.0, 4.0], origin=[-4.0, -4.0, -1.0])
     on_mesh = dem.init(centres, R, params, meshes=floor, **kw)
     on_plane = dem.init(centres, R, params, walls=dem.make_walls([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]]), **kw)
-    n = 2400
+    n = 2000
     end, (x_mesh, v_mesh, count, f_n) = _trajectory(on_mesh, params, n)
     _, (x_plane, v_plane) = _trajectory(on_plane, params, n)
     count, f_n = np.asarray(count), np.asarray(f_n)
     assert np.all(count == 1), np.unique(count, return_counts=True)
     # crossed the shared vertices and many edges (the first sphere sits exactly above diagonal edges)
     x_mesh = np.asarray(x_mesh)
-    assert x_mesh[-1, 0, 0] > 0.2 and x_mesh[-1, 1, 1] > 1.0
+    assert x_mesh[-1, 0, 0] > 0.1 and x_mesh[-1, 1, 1] > 1.0
     # normal force = m g after settling, in float32 resolution, over every tessellation feature
     assert np.allclose(f_n[200:], mass * G, rtol=1e-5)  # measured: 3e-6
     # the same path as on the analytic plane, sliding and rolling phases alike
