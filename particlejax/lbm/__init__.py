@@ -9,7 +9,7 @@ Quick start::
     result = lbm.run(state, params, 20000, save_every=1000)
 """
 
-from particlejax.lbm import accuracy, flows, io, lattice
+from particlejax.lbm import accuracy, flows, io, lattice, native  # native compiles nothing at import
 from particlejax.lbm.units import UnitConverter
 from particlejax.lbm.model import (
     TRT_MAGIC_HALFWAY,
