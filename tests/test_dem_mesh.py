@@ -88,6 +88,11 @@ def test_stl_round_trip_and_edge_and_vertex_normals(tmp_path):
         assert np.allclose(np.asarray(info["point"])[i, k], closest[i], atol=1e-5), i
         f = float(np.asarray(info["normal_force_magnitude"])[i, k])
         assert f == pytest.approx(1e4 * (R - d), rel=1e-4)  # at rest: the spring alone, k u_n
+    # Hertz on a mesh wall (infinite radius): F = 4/3 E* sqrt(R) u^(3/2), E* = G / (1 - nu)
+    hertz = dem.HertzMindlin.create(shear_modulus=1e6, poisson_ratio=0.25, normal_damping=0.3)
+    _, _, _, info = jax.jit(functools.partial(mesh.mesh_contacts, details=True))(state, hertz)
+    f_hertz = np.sum(np.asarray(info["normal_force_magnitude"]), axis=1)
+    assert np.allclose(f_hertz, 4.0 / 3.0 * 1e6 / 0.75 * np.sqrt(R) * (R - d) ** 1.5, rtol=1e-4)
 
 
 # -- one contact on a tessellated floor ---------------------------------------------------
