@@ -10,6 +10,7 @@ Target (issue 7): ratio <= 4, memory sublinear in the rollout length with checkp
 """
 
 import argparse
+import dataclasses
 from pathlib import Path
 import math
 import time
@@ -25,13 +26,14 @@ from particlejax.core.runner import rollout
 RESULTS = Path(__file__).resolve().parent / "results"  # default output, wherever the script is run from
 
 
-def scene():
+def scene(side: int = 3):
+    """side x side x 2 spheres in an open box (side 3: the 18 spheres of tests/test_dem_gradients.py)."""
     params = dem.LinearContact.create(normal_stiffness=2e3, shear_stiffness=600.0, normal_damping=0.3, friction=0.4,
                                       gravity=(0.0, 0.0, -9.81))
-    g = np.stack(np.meshgrid(np.arange(3), np.arange(3), np.arange(2), indexing="ij"), -1).reshape(-1, 3)
+    g = np.stack(np.meshgrid(np.arange(side), np.arange(side), np.arange(2), indexing="ij"), -1).reshape(-1, 3)
     rng = np.random.default_rng(0)
     position = 0.5 + g * 1.02 + 0.01 * rng.normal(size=g.shape)
-    walls = dem.box_walls([-0.1, -0.1, 0.0], [3.2, 3.2, 3.0], open_top=True)
+    walls = dem.box_walls([-0.1, -0.1, 0.0], [side * 1.02 + 0.2, side * 1.02 + 0.2, 3.0], open_top=True)
     state = dem.init(position, 0.5, params, dt=5e-4, density=1.0, walls=walls, velocity=0.5 * rng.normal(size=g.shape))
     return state, params
 
@@ -53,6 +55,39 @@ def best_time(fn, arg, repeats=3):
     return min(times)
 
 
+def interleaved(fns, arg, repeats=5):
+    """Best-of-``repeats`` times of several functions, timed in turn so that load changes hit all alike."""
+    for fn in fns:
+        jax.block_until_ready(fn(arg))
+    best = [float("inf")] * len(fns)
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            t = time.perf_counter()
+            jax.block_until_ready(fn(arg))
+            best[i] = min(best[i], time.perf_counter() - t)
+    return best
+
+
+def modes(side: int, n: int, save_every: int):
+    """Forward, reverse-mode value_and_grad and forward-mode (two jvps, vmapped) gradient of (log k_n, gamma_n)."""
+    state, params = scene(side)
+
+    def f(theta):
+        p = dataclasses.replace(params, normal_stiffness=jnp.exp(theta[0]), normal_damping=theta[1])
+        out = rollout(dem.step, state, p, n, save_every=save_every, checkpoint=True)
+        return jnp.mean(out.frames["position"][..., 2]) + jnp.mean(jnp.abs(out.state.velocity))
+
+    def forward_mode(theta):
+        basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
+        values, tangents = jax.vmap(lambda v: jax.jvp(f, (theta,), (v,)))(basis)
+        return values[0], tangents
+
+    theta = jnp.array([np.log(2e3), 0.3], jnp.float32)
+    fwd, rev, fm = interleaved([jax.jit(f), jax.jit(jax.value_and_grad(f)), jax.jit(forward_mode)], theta)
+    return {"spheres": state.n_particles, "steps": n, "forward_s": fwd, "reverse_s": rev, "forward_mode_s": fm,
+            "reverse_ratio": rev / fwd, "forward_mode_ratio": fm / fwd}
+
+
 def memory_bytes(fn, arg):
     try:
         ma = jax.jit(fn).lower(arg).compile().memory_analysis()
@@ -66,6 +101,7 @@ def main():
     ap.add_argument("--json", default=str(RESULTS / "gradient_cost.json"))
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--lengths", default="250,1000,4000")
+    ap.add_argument("--sides", default="3,16", help="scene sizes for the ratio by size: side x side x 2 spheres")
     args = ap.parse_args()
     state, params = scene()
     n = args.steps
@@ -87,8 +123,17 @@ def main():
         mem.append({"steps": length, "save_every": se, "checkpointed_bytes": with_cp, "plain_bytes": without})
         show = lambda b: f"{b / 1e6:.2f}" if b is not None else "n/a"  # noqa: E731
         print(f"{length:>6} {show(with_cp):>18} {show(without):>11}")
+    by_size = []
+    print(f"{'spheres':>7} {'forward [s]':>11} {'reverse/fwd':>11} {'fwd-mode (2 params)/fwd':>24}")
+    for side in [int(v) for v in args.sides.split(",")]:
+        r = modes(side, n, save_every)
+        by_size.append(r)
+        print(f"{r['spheres']:>7} {r['forward_s']:>11.3f} {r['reverse_ratio']:>11.2f} {r['forward_mode_ratio']:>24.2f}")
+    print("reverse = jax.value_and_grad through the checkpointed rollout (forward, recomputation, VJP); forward mode = "
+          "one jvp per parameter, vmapped: no memory growth, but each tangent costs more than the primal")
     write_json(args.json, {"benchmark": "gradient_cost", "steps": n, "save_every": save_every, "forward_s": fwd,
-                           "value_and_grad_s": vg, "ratio": vg / fwd, "target_ratio": 4.0, "memory": mem, "machine": machine()})
+                           "value_and_grad_s": vg, "ratio": vg / fwd, "target_ratio": 4.0, "memory": mem,
+                           "by_size": by_size, "machine": machine()})
 
 
 if __name__ == "__main__":
