@@ -14,7 +14,11 @@ Modules: :mod:`~particlejax.calibrate.targets` (CSV curves with units),
 L-BFGS, several starts vmapped), :mod:`~particlejax.calibrate.uncertainty`
 (Gauss-Newton / Laplace), :mod:`~particlejax.calibrate.sweep` (grid / LHS /
 Sobol designs, vmapped in chunks, sharded over devices and hosts),
-:mod:`~particlejax.calibrate.scenes` (DEM test scenes), :mod:`~particlejax.calibrate.demo`.
+:mod:`~particlejax.calibrate.scenes` (DEM test scenes), :mod:`~particlejax.calibrate.demo`,
+:mod:`~particlejax.calibrate.fluids` (LBM / SPH viscosity from start-up channel profiles),
+:mod:`~particlejax.calibrate.md` (Lennard-Jones epsilon, sigma from ensemble averages with the
+fluctuation Jacobian), :mod:`~particlejax.calibrate.least_squares` (Levenberg-Marquardt, one compiled
+residual + Jacobian program).
 """
 
 from particlejax.calibrate.spaces import Parameter, ParameterSpace
