@@ -179,3 +179,24 @@ def test_self_gravity_gradients_match_central_differences_float64():
             fd = (loss(replace(params, **{name: value + eps})) - loss(replace(params, **{name: value - eps}))) / (2 * eps)
             g = float(getattr(grads, name))
             assert g != 0.0 and abs(g - float(fd)) <= 1e-6 * abs(float(fd)), (name, g, float(fd))
+
+
+def test_time_step_limits_have_finite_derivatives_for_a_fluid_at_rest():
+    # A fluid at rest has max |v| = 0, where d sqrt/dx is infinite: forward-mode Jacobians through the
+    # CFL limit were NaN (the calibration's start-up channel had to start from a 1e-9 plug).
+    from particlejax.sph.model import time_step_limits
+
+    sc = Scene(0.125, 2, h_factor=1.3)
+    sc.add_fluid_block([0, 0], [0.5, 0.5]).add_tank([0, 0], [1.0, 1.0])
+    state, params = sc.build(sound_speed=20.0, reference_density=1000.0, viscosity=1e-3, gravity=[0.0, 0.0], dt=1e-4)
+    assert float(jnp.max(jnp.abs(state.velocity))) == 0.0
+
+    def cfl(sound_speed, velocity_scale):
+        s = replace(state, velocity=state.velocity * velocity_scale)
+        return time_step_limits(s, replace(params, sound_speed=sound_speed))["cfl"]
+
+    value, tangent = jax.jvp(cfl, (params.sound_speed, jnp.float32(1.0)), (jnp.float32(1.0), jnp.float32(1.0)))
+    grad = jax.grad(cfl, argnums=(0, 1))(params.sound_speed, jnp.float32(1.0))
+    assert np.isfinite(float(tangent)) and all(np.isfinite(float(g)) for g in grad)
+    # at rest the CFL limit is cfl h / c0: its c0-derivative is -limit / c0
+    np.testing.assert_allclose(float(grad[0]), -float(value) / float(params.sound_speed), rtol=1e-5)

@@ -531,14 +531,21 @@ def self_gravity(x, mass, params: Params, cfg: Config):
 # ----------------------------------------------------------------------------
 
 
+def _sqrt_of_nonnegative(x: jax.Array) -> jax.Array:
+    """sqrt with a finite derivative at 0 (a fluid at rest): d sqrt(x)/dx is infinite there, and inf * 0 = NaN
+    would poison forward- and reverse-mode derivatives of the time step."""
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
 def time_step_limits(state: State, params: Params) -> dict:
     """The CFL, force and viscous time-step limits at the current state (Monaghan 1992; Morris 1997)."""
     cfg = state.config
     nf = cfg.n_fluid
     v = state.velocity[:nf]
-    vmax = jnp.sqrt(jnp.max(jnp.sum(v * v, -1)))
+    vmax = _sqrt_of_nonnegative(jnp.max(jnp.sum(v * v, -1)))
     cmax = jnp.max(sound_speed_of(state.density[:nf], state.pressure[:nf], params, cfg))
-    amax = jnp.sqrt(jnp.max(jnp.sum(state.acceleration[:nf] ** 2, -1)))
+    amax = _sqrt_of_nonnegative(jnp.max(jnp.sum(state.acceleration[:nf] ** 2, -1)))
     limits = {
         "cfl": cfg.cfl * cfg.h / (cmax + vmax),
         "force": cfg.force_factor * jnp.sqrt(cfg.h / jnp.maximum(amax, 1e-30)),
