@@ -14,6 +14,8 @@ from particlejax.dem.init import box_walls, check_time_step, init, make_walls
 from particlejax.dem.step import energy, forces, step
 from particlejax.dem.timestep import critical_time_step
 from particlejax.dem.bonds import bond_contacts, bond_critical_time_step, bond_table
+from particlejax.dem import mesh
+from particlejax.dem.mesh import box_mesh, grid_mesh, load_mesh, mesh_wall
 
 __all__ = [
     "ContactParams",
@@ -38,4 +40,9 @@ __all__ = [
     "forces",
     "step",
     "critical_time_step",
+    "mesh",
+    "box_mesh",
+    "grid_mesh",
+    "load_mesh",
+    "mesh_wall",
 ]
