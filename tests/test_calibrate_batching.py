@@ -99,9 +99,9 @@ def test_batch_aware_uses_the_batched_form_under_vmap_with_gradients():
     np.testing.assert_allclose(v, np.sum(np.sin(z) * a, -1), rtol=1e-6)
     np.testing.assert_allclose(g, np.cos(z) * a, rtol=1e-6)
     assert calls["batched"] >= 1
-    n_single = calls["single"]
+    n_batched = calls["batched"]
     np.testing.assert_allclose(jax.grad(f)(z[0], a), np.cos(z[0]) * a, rtol=1e-6)  # unbatched: the single form
-    assert calls["single"] > n_single
+    assert calls["single"] >= 1 and calls["batched"] == n_batched  # (its trace may be cached: count the batched one)
 
 
 def test_batch_curves_gradient_matches_finite_differences_float64():

@@ -136,38 +136,55 @@ def batch_aware(single: Callable, batched: Callable) -> Callable:
     unbatched and of ``sum(batched)`` batched (the members are independent, so row b of
     that gradient is member b's).  ``args`` (any pytree, not differentiated) must not
     be batched; if it is, the batch falls back to a plain ``vmap`` of ``single``.
+
+    Works inside batched control flow (optax's zoom line search evaluates the loss in a
+    ``lax.cond`` on a per-start predicate inside a ``while_loop``): such a ``cond`` becomes a
+    ``select`` that broadcasts *every* operand of its branches to the batch, including the
+    arrays ``single`` closes over (a DEM scene's state, the target curves), and
+    ``jax.custom_batching.custom_vmap`` asserts that the closed-over values of its function
+    are unbatched.  So ``single`` is closure-converted here (its closed-over arrays become
+    explicit operands of the ``custom_vmap``): a closed-over value that was concrete (not a
+    tracer) when traced is the same for every member, so the rule ignores its broadcast and
+    ``batched`` uses it as is; a closed-over *tracer* that arrives batched sends the batch
+    to the plain ``vmap`` of ``single``.
     """
 
-    def batched_value_and_grad_once(z, args):
-        (_, values), grad = jax.value_and_grad(lambda zz: _sum_and_values(batched(zz, args)), has_aux=True)(z)
-        return values, grad
-
-    @jax.custom_batching.custom_vmap
     def value(z, args):
-        return single(z, args)
+        pure, consts, concrete = _closure_convert(single, z, args)
+        return _value_cv(pure, concrete)(consts, z, args)
 
-    @value.def_vmap
-    def _value_rule(axis_size, in_batched, z, args):
-        z_batched, args_batched = in_batched
-        if any(jax.tree_util.tree_leaves(args_batched)):
-            return jax.vmap(single, in_axes=(0 if z_batched else None, _axes(args_batched)))(z, args), True
-        if not z_batched:
-            z = jnp.broadcast_to(z, (axis_size,) + z.shape)
-        return batched(z, args), True
-
-    @jax.custom_batching.custom_vmap
     def value_and_grad(z, args):
-        return jax.value_and_grad(single)(z, args)
+        pure, consts, concrete = _closure_convert(single, z, args)
+        return _value_and_grad_cv(pure, concrete)(consts, z, args)
 
-    @value_and_grad.def_vmap
-    def _vg_rule(axis_size, in_batched, z, args):
-        z_batched, args_batched = in_batched
-        if any(jax.tree_util.tree_leaves(args_batched)):
-            out = jax.vmap(jax.value_and_grad(single), in_axes=(0 if z_batched else None, _axes(args_batched)))(z, args)
-            return out, (True, True)
-        if not z_batched:
-            z = jnp.broadcast_to(z, (axis_size,) + z.shape)
-        return batched_value_and_grad_once(z, args), (True, True)
+    def _value_cv(pure, concrete):
+        @jax.custom_batching.custom_vmap
+        def cv(consts, z, args):
+            return pure(consts, z, args)
+
+        @cv.def_vmap
+        def _rule(axis_size, in_batched, consts, z, args):
+            if _needs_plain_vmap(in_batched, concrete):
+                return jax.vmap(pure, in_axes=_in_axes(in_batched))(consts, z, args), True
+            return batched(_broadcast(z, in_batched[1], axis_size), args), True
+
+        return cv
+
+    def _value_and_grad_cv(pure, concrete):
+        @jax.custom_batching.custom_vmap
+        def cv(consts, z, args):
+            return jax.value_and_grad(pure, argnums=1)(consts, z, args)
+
+        @cv.def_vmap
+        def _rule(axis_size, in_batched, consts, z, args):
+            if _needs_plain_vmap(in_batched, concrete):
+                out = jax.vmap(jax.value_and_grad(pure, argnums=1), in_axes=_in_axes(in_batched))(consts, z, args)
+                return out, (True, True)
+            zz = _broadcast(z, in_batched[1], axis_size)
+            (_, values), grad = jax.value_and_grad(lambda x: _sum_and_values(batched(x, args)), has_aux=True)(zz)
+            return (values, grad), (True, True)
+
+        return cv
 
     @jax.custom_vjp
     def f(z, args):
@@ -183,6 +200,35 @@ def batch_aware(single: Callable, batched: Callable) -> Callable:
 
     f.defvjp(fwd, bwd)
     return f
+
+
+def _closure_convert(fn: Callable, z, args):
+    """``(pure, consts, concrete)``: ``pure(consts, z, args) == fn(z, args)`` closes over no arrays;
+    ``concrete[i]``: ``consts[i]`` was a concrete value (not a tracer), hence the same for every batch member."""
+    closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(z, args)
+    out_tree = jax.tree_util.tree_structure(out_shape)
+    jaxpr, consts = closed.jaxpr, list(closed.consts)
+    concrete = tuple(not isinstance(c, jax.core.Tracer) for c in consts)
+
+    def pure(consts, z, args):
+        out = jax.core.eval_jaxpr(jaxpr, consts, *jax.tree_util.tree_leaves((z, args)))
+        return jax.tree_util.tree_unflatten(out_tree, out)
+
+    return pure, consts, concrete
+
+
+def _needs_plain_vmap(in_batched, concrete) -> bool:
+    consts_batched, _, args_batched = in_batched
+    traced_batched = any(b and not c for b, c in zip(consts_batched, concrete))
+    return traced_batched or any(jax.tree_util.tree_leaves(args_batched))
+
+
+def _in_axes(in_batched):
+    return tuple(_axes(b) for b in in_batched)
+
+
+def _broadcast(z, z_batched, axis_size):
+    return z if z_batched else jnp.broadcast_to(z, (axis_size,) + jnp.shape(z))
 
 
 def _sum_and_values(values):

@@ -154,8 +154,8 @@ def calibrate(
       batch_loss: optional batched form of ``loss``: dict of (S,) values (and ``loss_args``) -> (S,)
         losses.  The vmapped starts (and line-search trials) then evaluate it instead of
         ``jax.vmap(loss)`` (:func:`particlejax.calibrate.batching.batch_aware`); for DEM scenes
-        it keeps one neighbour-list decision per step for all starts.  Used by ``method="adam"``
-        only for now (see the note in the code on L-BFGS's line-search loop).
+        it keeps one neighbour-list decision per step for all starts (Adam and L-BFGS, line-search
+        trials included).
     """
     if method not in METHODS:
         raise ParameterError(f"method must be one of {METHODS}; got {method!r}")
@@ -174,10 +174,9 @@ def calibrate(
     def single_objective(z, args):
         return loss(space.forward(z)) if args is None else loss(space.forward(z), args)
 
-    # L-BFGS keeps the plain vmap: its zoom line search is a while_loop, and the custom_vmap objective inside a
-    # vmapped while_loop failed JAX's batching of the loop (AssertionError in the carry fixpoint) on the DEM scenes
-    # (a toy loss works) -- TODO: revisit; Adam (no inner loop) uses the batched loss.
-    if batch_loss is None or method == "lbfgs":
+    # The batched loss also serves L-BFGS: its zoom line search evaluates the loss in a lax.cond on a per-start
+    # predicate inside a while_loop, which batch_aware handles (see its docstring).
+    if batch_loss is None:
         objective = single_objective
     else:
         from particlejax.calibrate.batching import batch_aware
