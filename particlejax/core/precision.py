@@ -30,3 +30,25 @@ def precision(dtype: str = "float32") -> Iterator[None]:
 def default_float() -> jnp.dtype:
     """The float dtype new arrays get in the current scope."""
     return jnp.zeros(()).dtype
+
+
+def require_scope(dtype, what: str, remedy: str) -> None:
+    """Refuse float64 data used outside a ``precision("float64")`` scope.
+
+    Outside the scope JAX silently truncates every float64 constant and new array to float32, so float64
+    data would be processed partly in float32 -- results that look like float64 but are not.  Dtypes are
+    static, so calling this at trace time costs nothing in the compiled program.  ``what`` names the data
+    ("a float64 SPH state"), ``remedy`` says what to do instead.
+    """
+    if jnp.dtype(dtype) == jnp.float64 and jax.dtypes.canonicalize_dtype(jnp.float64) != jnp.float64:
+        raise ParameterError(f"precision must be 'float64' while {what} is used: {remedy}")
+
+
+def safe_sqrt(x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """sqrt(x) where ``mask`` (default ``x > 0``), else 0, with finite derivatives everywhere.
+
+    d sqrt(x)/dx is infinite at 0 and inf * 0 = NaN would poison forward- and reverse-mode derivatives;
+    the masked branch never evaluates sqrt at 0.
+    """
+    mask = x > 0 if mask is None else mask
+    return jnp.where(mask, jnp.sqrt(jnp.where(mask, x, 1.0)), 0.0)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from particlejax.core.precision import safe_sqrt
 from particlejax.dem.params import ContactParams, HertzMindlin, LinearContact
 
 
@@ -167,11 +168,6 @@ def cmoment(arm, force):
     )
 
 
-def _safe_sqrt(sq: jax.Array, mask: jax.Array) -> jax.Array:
-    """sqrt(sq) where mask, else 0, with finite gradients (the masked branch never sees sq = 0)."""
-    return jnp.where(mask, jnp.sqrt(jnp.where(mask, sq, 1.0)), 0.0)
-
-
 def contact_response_c(
     params: ContactParams,
     damping_form: str,
@@ -208,7 +204,7 @@ def contact_response_c(
     projected = csub(shear, cscale(cdot(shear, normal), normal))
     new_sq = cdot(projected, projected)
     rotating = new_sq > 0
-    ratio = jnp.where(rotating, _safe_sqrt(old_sq, old_sq > 0) / jnp.sqrt(jnp.where(rotating, new_sq, 1.0)), 0.0)
+    ratio = jnp.where(rotating, safe_sqrt(old_sq) / jnp.sqrt(jnp.where(rotating, new_sq, 1.0)), 0.0)
     increment = k_shear * dt
     spring = tuple(p * ratio + increment * vt for p, vt in zip(projected, tangential_velocity))  # seed eq. 2
     c_s = damping_coefficient(params.shear_damping, effective_mass, k_shear, damping_form)

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import pytree_dataclass, static_field, replace
+from particlejax.core.precision import require_scope, safe_sqrt
 from particlejax.sph.kernels import Kernel
 
 DENSITY_MODES = ("summation", "continuity")
@@ -231,14 +232,9 @@ def check_precision(state: "State", params: "Params | None" = None) -> None:
     static): no cost in the compiled step.
     """
     dtype = jnp.dtype(state.position.dtype)
-    if dtype == jnp.float64 and jax.dtypes.canonicalize_dtype(jnp.float64) != jnp.float64:
-        from particlejax.core import ParameterError
-
-        raise ParameterError(
-            "precision must be 'float64' while a float64 SPH state is used: this state was built inside "
-            "`with particlejax.core.precision(\"float64\")` but is stepped (or framed) outside it, where JAX "
-            "would truncate it to float32; step it inside the same scope"
-        )
+    require_scope(dtype, "a float64 SPH state",
+                  "this state was built inside `with particlejax.core.precision(\"float64\")` but is stepped (or "
+                  "framed) outside it, where JAX would truncate it to float32; step it inside the same scope")
     if params is not None:
         for name in ("dt", "sound_speed", "reference_density"):
             value = getattr(params, name)
@@ -531,21 +527,14 @@ def self_gravity(x, mass, params: Params, cfg: Config):
 # ----------------------------------------------------------------------------
 
 
-def _sqrt_of_nonnegative(x: jax.Array) -> jax.Array:
-    """sqrt with a finite derivative at 0 (a fluid at rest): d sqrt(x)/dx is infinite there, and inf * 0 = NaN
-    would poison forward- and reverse-mode derivatives of the time step."""
-    positive = x > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
-
-
 def time_step_limits(state: State, params: Params) -> dict:
     """The CFL, force and viscous time-step limits at the current state (Monaghan 1992; Morris 1997)."""
     cfg = state.config
     nf = cfg.n_fluid
     v = state.velocity[:nf]
-    vmax = _sqrt_of_nonnegative(jnp.max(jnp.sum(v * v, -1)))
+    vmax = safe_sqrt(jnp.max(jnp.sum(v * v, -1)))
     cmax = jnp.max(sound_speed_of(state.density[:nf], state.pressure[:nf], params, cfg))
-    amax = _sqrt_of_nonnegative(jnp.max(jnp.sum(state.acceleration[:nf] ** 2, -1)))
+    amax = safe_sqrt(jnp.max(jnp.sum(state.acceleration[:nf] ** 2, -1)))
     limits = {
         "cfl": cfg.cfl * cfg.h / (cmax + vmax),
         "force": cfg.force_factor * jnp.sqrt(cfg.h / jnp.maximum(amax, 1e-30)),
