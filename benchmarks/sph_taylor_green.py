@@ -23,6 +23,7 @@ import platform
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -93,8 +94,8 @@ def main(argv=None) -> int:
             r = _run([sys.executable, __file__, "--child", setting, "--n", str(args.n), "--steps", str(args.steps)], one_core)
             rows.append({**r, "cores": cores, "code": "particlejax", "setting": setting})
         if args.jax_sph_python:
-            with_tmp = "/tmp"  # jax-sph's imports are cwd-independent; keep its stray output out of the repo
-            r = _run([args.jax_sph_python, str(DRIVER), str(args.n), str(args.steps)], one_core, cwd=with_tmp)
+            # run outside the repository so that nothing jax-sph writes lands in it
+            r = _run([args.jax_sph_python, str(DRIVER), str(args.n), str(args.steps)], one_core, cwd=tempfile.gettempdir())
             rows.append({**r, "cores": cores, "code": "jax-sph", "setting": f"{r.get('kernel', 'QSK')}_h1"})
     print(f"Taylor-Green vortex, {args.n}x{args.n} particles, {args.steps} steps, float32; "
           f"load average {os.getloadavg()[0]:.1f} (shared machine: timings are noisy)")
