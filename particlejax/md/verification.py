@@ -235,10 +235,13 @@ def nist_run(density, kT, n_cells, n_equil, n_prod, every=10, seed=1, dtype="flo
 # Independent per-density runs: (density, fcc cells, equilibration steps, production steps).
 # Vapour: atoms need ~50 tau (10,000 steps) to leave the lattice and build the equilibrium dimer and
 # trimer population; its U/N fluctuates by ~30 % (a few bound pairs among 500 atoms) with a correlation
-# time of a few tau, so it needs ~10x the liquid's production.
+# time of a few tau, so it needs ~10x the liquid's production.  Small size (the test): 256 atoms in both
+# phases; the vapour's 8000 + 24000 steps take half the time of 500 atoms x 40,000 steps (measured 30 vs 55 s on
+# 2 cores) and its block SE grows from 1.3e-3 to 1.9e-3, which the 3-SE tolerance follows (measured deviation:
+# 0.30 of the tolerance; 500 atoms: 0.22).
 NIST_RUNS = {
     "full": [(0.776, 5, 10000, 40000), (0.86, 5, 10000, 40000), (0.005, 5, 20000, 200000)],
-    "small": [(0.776, 4, 1000, 4000), (0.005, 5, 8000, 32000)],
+    "small": [(0.776, 4, 1000, 4000), (0.005, 4, 8000, 24000)],
 }
 
 
