@@ -16,16 +16,6 @@ _EVENTS = {
     "/jax/core/compile/jaxpr_trace_duration": "trace",
     "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
 }
-_active: dict = {}  # the running test's totals (one test at a time per process)
-_rows: dict = {}  # the controller's table: nodeid -> totals
-
-
-def _listener(event, duration, **_):
-    key = _EVENTS.get(event)
-    if key is not None and _active is not None:
-        _active[key] = _active.get(key, 0.0) + duration
-        if key == "compile":
-            _active["programs"] = _active.get("programs", 0) + 1
 
 
 def pytest_addoption(parser):
@@ -35,45 +25,56 @@ def pytest_addoption(parser):
 
 def pytest_configure(config):
     if config.getoption("--compile-report"):
+        config.pluginmanager.register(_CompileReport(), "compile_report")
+
+
+class _CompileReport:
+    """The hooks of ``--compile-report``, registered only when it is given (workers and controller alike)."""
+
+    def __init__(self):
         import jax.monitoring
 
-        jax.monitoring.register_event_duration_secs_listener(_listener)
+        self.active = {}  # the running test's totals (one test at a time per process)
+        self.rows = {}  # the controller's table: nodeid -> totals
+        jax.monitoring.register_event_duration_secs_listener(self._listener)
 
+    def _listener(self, event, duration, **_):
+        key = _EVENTS.get(event)
+        if key is not None:
+            self.active[key] = self.active.get(key, 0.0) + duration
+            if key == "compile":
+                self.active["programs"] = self.active.get("programs", 0) + 1
 
-def pytest_runtest_setup(item):
-    _active.clear()
+    def pytest_runtest_setup(self, item):
+        self.active.clear()
 
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_makereport(self, item, call):
+        if call.when == "teardown":
+            item.user_properties.append(("compile_report", dict(self.active)))
+        yield
 
-@pytest.hookimpl(hookwrapper=True)
-def pytest_runtest_makereport(item, call):
-    if call.when == "teardown" and item.config.getoption("--compile-report"):
-        item.user_properties.append(("compile_report", dict(_active)))
-    yield
+    def pytest_runtest_logreport(self, report):
+        row = self.rows.setdefault(report.nodeid, collections.defaultdict(float))
+        if report.when in ("setup", "call"):
+            row["wall"] += report.duration
+        if report.when == "teardown":
+            for name, value in report.user_properties:
+                if name == "compile_report":
+                    for k, v in value.items():
+                        row[k] += v
 
-
-def pytest_runtest_logreport(report):
-    row = _rows.setdefault(report.nodeid, collections.defaultdict(float))
-    if report.when in ("setup", "call"):
-        row["wall"] += report.duration
-    for name, value in getattr(report, "user_properties", ()):
-        if name == "compile_report" and report.when == "teardown":
-            for k, v in value.items():
-                row[k] += v
-
-
-def pytest_terminal_summary(terminalreporter, config):
-    if not config.getoption("--compile-report"):
-        return
-    rows = sorted(_rows.items(), key=lambda kv: -kv[1]["wall"])
-    total = collections.defaultdict(float)
-    for _, r in rows:
-        for k, v in r.items():
-            total[k] += v
-    write = terminalreporter.write_line
-    write("")
-    write("compile report (seconds summed over workers; compile = XLA backend, trace = jaxpr, lower = StableHLO)")
-    write(f"{'wall':>8} {'compile':>8} {'trace':>7} {'lower':>7} {'programs':>8}  test")
-    for nodeid, r in rows[:30]:
-        write(f"{r['wall']:8.1f} {r['compile']:8.1f} {r['trace']:7.1f} {r['lower']:7.1f} {int(r['programs']):8d}  {nodeid}")
-    write(f"{total['wall']:8.1f} {total['compile']:8.1f} {total['trace']:7.1f} {total['lower']:7.1f} "
-          f"{int(total['programs']):8d}  all {len(rows)} tests")
+    def pytest_terminal_summary(self, terminalreporter):
+        rows = sorted(self.rows.items(), key=lambda kv: -kv[1]["wall"])
+        total = collections.defaultdict(float)
+        for _, r in rows:
+            for k, v in r.items():
+                total[k] += v
+        write = terminalreporter.write_line
+        write("")
+        write("compile report (seconds summed over workers; compile = XLA backend, trace = jaxpr, lower = StableHLO)")
+        write(f"{'wall':>8} {'compile':>8} {'trace':>7} {'lower':>7} {'programs':>8}  test")
+        for nodeid, r in rows[:30]:
+            write(f"{r['wall']:8.1f} {r['compile']:8.1f} {r['trace']:7.1f} {r['lower']:7.1f} {int(r['programs']):8d}  {nodeid}")
+        write(f"{total['wall']:8.1f} {total['compile']:8.1f} {total['trace']:7.1f} {total['lower']:7.1f} "
+              f"{int(total['programs']):8d}  all {len(rows)} tests")
