@@ -55,3 +55,18 @@ def test_native_backend_refuses_per_axis_fixed():
 
     state, _ = _pair(np.array([[False, True], [False, False]]))
     assert any("per-axis" in s for s in unsupported(state))
+
+
+def test_preparation_re_init_keeps_the_per_axis_mask():
+    # install_stress re-inits the sample for its grown radii (preparation._from_state): a membrane end that follows
+    # its platen along one axis must stay per-axis fixed there (it used to come back with fixed_axes=None, free)
+    from particlejax.dem import preparation
+
+    state, contact = _pair(np.array([[False, True], [False, False]]), velocity=np.array([[0.5, 0.3], [0.5, 0.3]]))
+    fresh = preparation._from_state(state, contact, cutoff_radius=0.12)
+    assert fresh.fixed_axes is not None
+    np.testing.assert_array_equal(np.asarray(fresh.fixed_axes), np.asarray(state.fixed_axes))
+    np.testing.assert_array_equal(np.asarray(fresh.fixed), np.asarray(state.fixed))
+    out = run(dem.step, fresh, contact, 20, save_every=20, keep_frames=False).state
+    assert float(out.velocity[0, 1]) == pytest.approx(0.3, rel=1e-6)  # the fixed axis keeps its velocity
+    assert float(out.velocity[1, 1]) < 0.3 - 9.81 * 0.015  # the free particle falls

@@ -191,7 +191,7 @@ def _from_state(state: DEMState, params, cutoff_radius=None, **overrides) -> DEM
     fresh = init(np.asarray(state.position), big, params, **kwargs)
     fresh = dataclasses.replace(fresh, radius=jnp.asarray(r, fresh.radius.dtype), mass=state.mass,
                                 inertia=state.inertia, velocity=state.velocity, angular_velocity=state.angular_velocity,
-                                fixed=state.fixed)
+                                fixed=state.fixed, fixed_axes=state.fixed_axes)
     return fresh
 
 
