@@ -268,7 +268,7 @@ def install_stress(state: DEMState, params, target_stress: float, *, genesis_por
     if grow_steps:
         state = run(grow_step, state, servo, int(state.step_count) + grow_steps, save_every=chunk, keep_frames=False).state
         done += grow_steps
-    if relax_steps:  # grow_step at the radius limit is a plain step: no second compilation
+    if relax_steps:  # grow_step at the radius limit is a plain step (its scan of another length compiles once, ~4 s)
         state = run(grow_step, state, servo, int(state.step_count) + relax_steps, save_every=relax_steps,
                     keep_frames=False).state
         done += relax_steps
