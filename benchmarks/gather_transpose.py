@@ -10,6 +10,7 @@ over the reverse slots of a symmetric table.  This script times both in the DEM'
 """
 
 import argparse
+import functools
 import time
 from pathlib import Path
 
@@ -37,10 +38,15 @@ def symmetric_table(n: int, capacity: int, seed: int = 0) -> np.ndarray:
     return idx
 
 
+def plain_gather(values, idx):
+    """values[:, idx] with the sentinel n clamped (the DEM kernel's gather; its transpose is a scatter-add)."""
+    return values[:, jnp.minimum(idx, values.shape[1] - 1)]
+
+
 @jax.custom_vjp
 def take_partners(values, idx):
-    """values[:, idx] with the sentinel n clamped; backward by reverse slots (needs a symmetric table)."""
-    return values[:, jnp.minimum(idx, values.shape[1] - 1)]
+    """:func:`plain_gather` with the backward by reverse slots (needs a symmetric table)."""
+    return plain_gather(values, idx)
 
 
 def _take_fwd(values, idx):
@@ -62,10 +68,6 @@ def pair_energy(values, idx, gather):
     n = idx.shape[0]
     vj = gather(values, idx)
     return jnp.sum(jnp.where(idx < n, jnp.sin(vj - values[:, :, None]) ** 2, 0.0))
-
-
-def plain_gather(values, idx):
-    return values[:, jnp.minimum(idx, values.shape[1] - 1)]
 
 
 def timed(fn, args, repeats=3):
@@ -90,8 +92,7 @@ def main():
     rows = []
     grads = {}
     for name, gather in (("plain (scatter-add transpose)", plain_gather), ("custom_vjp (gather transpose)", take_partners)):
-        def energy(v, table, gather=gather):
-            return pair_energy(v, table, gather)
+        energy = functools.partial(pair_energy, gather=gather)
 
         # the table is an argument, not a closure constant: XLA would fold the reverse slots at compile time
         def forward(v, table, e=energy):
