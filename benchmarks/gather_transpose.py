@@ -30,8 +30,9 @@ def symmetric_table(n: int, capacity: int, seed: int = 0) -> np.ndarray:
     d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
     np.fill_diagonal(d, np.inf)
     rows = [np.flatnonzero(r < 1.0) for r in d]
-    if max(len(r) for r in rows) > capacity:
-        raise ValueError("capacity too small for a symmetric table")
+    most = max(len(r) for r in rows)
+    if most > capacity:
+        raise ValueError(f"capacity must be >= {most} (the most partners of a point) for a symmetric table; got {capacity}")
     idx = np.full((n, capacity), n, np.int32)
     for i, r in enumerate(rows):
         idx[i, : len(r)] = r
