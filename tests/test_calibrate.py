@@ -209,3 +209,20 @@ def test_compression_loss_gradient_matches_finite_differences():
             fd = _fd(lambda v: vg(v, target)[0][0], point, name)
             assert fd != 0.0
             assert float(grad[name]) == pytest.approx(fd, rel=1e-3), name
+
+
+@pytest.mark.parametrize("method", ["lbfgs", "adam"])
+def test_the_optimiser_step_compiles_once(method):
+    # optax's init makes some state leaves weakly typed and the step returns them strongly typed: unless
+    # init strips the weak types, the second iteration compiles the whole step (loss, gradient, line
+    # search: ~9 s for a DEM loss) a second time
+    space = spaces.ParameterSpace([spaces.Parameter("k", 0.0, math.inf, "log")])
+
+    def loss(v):
+        return (jnp.log(v["k"]) - 1.0) ** 2
+
+    res = optimize.calibrate(loss, space, {"k": np.asarray([1.0, 7.0])}, method=method, max_iterations=4,
+                             progress=False)
+    assert res.iterations >= 2  # the second call of the step is the one that recompiled
+    step = optimize._programs(loss, None, space, method, 0.05, 15)[0]  # calibrate's defaults: the cached programs
+    assert step._cache_size() == 1

@@ -147,7 +147,9 @@ def _programs(loss, batch_loss, space, method, learning_rate, max_linesearch_ste
         objective = batch_aware(single_objective, batched_objective)
 
     def init_one(z):
-        return opt.init(z)
+        # Strongly typed leaves: optax's init makes some counters weakly typed, the step returns them strong,
+        # and that difference alone made the first step() call compile a second program (~9 s for a DEM loss).
+        return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=a.dtype), opt.init(z))
 
     if method == "adam":
         def step_one(z, state, done, args):
