@@ -69,3 +69,28 @@ def test_rebuild_only_after_half_the_skin():
     assert bool(rebuilt)
     same, rebuilt = nbrs.update_fn.with_flag(pos + 0.1, nbrs)  # 0.17 < 0.2
     assert not bool(rebuilt)
+
+
+def test_allocation_in_one_program_equals_counting_then_rebuilding(monkeypatch):
+    # allocate builds the full-width table (a column per candidate) in one program and cuts it at the
+    # capacity; that is exact only if the table at a smaller width is its prefix. Compare with the
+    # two-program path (count, then rebuild at the capacity) that large systems still take; a min_capacity
+    # beyond the full width exercises the padding.
+    rng = np.random.default_rng(5)
+    side, n = 6.0, 300
+    pos = jnp.asarray(rng.uniform(0.0, side, (n, 3)), jnp.float32)
+    for min_capacity in (0, 1000):
+        fns = nbr.neighbor_list(space.periodic(side)[0], side, 1.0, 0.2, min_capacity=min_capacity)
+        one = fns.allocate(pos)
+        monkeypatch.setattr(nbr, "_ONE_PROGRAM_ELEMENTS", 0)
+        two = fns.allocate(pos)
+        monkeypatch.undo()
+        assert one.max_occupancy == two.max_occupancy == one.idx.shape[1]
+        np.testing.assert_array_equal(np.asarray(one.idx), np.asarray(two.idx))
+        assert int(one.error.code) == int(two.error.code) == 0
+        assert _pairs(one.idx, n) == _brute(np.asarray(pos), 1.2, side, True)
+    full_width = 32 * -(-len(one.update_fn.grid.offsets()) * one.update_fn.grid.cell_capacity // 32)
+    assert one.max_occupancy == 1000 > full_width  # the padded case
+    grown = nbr.grow(one, pos, factor=1.5)
+    assert grown.max_occupancy == 1500 and not bool(grown.did_buffer_overflow)
+    np.testing.assert_array_equal(np.asarray(grown.idx)[:, :1000], np.asarray(one.idx))

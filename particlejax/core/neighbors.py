@@ -187,6 +187,55 @@ def neighbour_counts(position: jax.Array, grid: CellGrid, cutoff: float) -> tupl
 _neighbour_counts_jit = jax.jit(neighbour_counts, static_argnames=("grid", "cutoff"))
 
 
+def _full_table(position: jax.Array, grid: CellGrid, cutoff: float) -> tuple[jax.Array, jax.Array]:
+    """(the table with a column for every candidate, neighbour counts)."""
+    words, cand, cand_row, _ = _hits(position, grid, cutoff)
+    return _words_to_dense(words, cand, cand_row, 32 * words.shape[1], position.shape[0])
+
+
+_full_table_jit = jax.jit(_full_table, static_argnames=("grid", "cutoff"))
+
+# Largest (N x candidates) table that allocation builds whole in one program (~10 such int32/float32
+# arrays live at once in _words_to_dense: ~160 MB); larger systems count first, then build at capacity.
+_ONE_PROGRAM_ELEMENTS = 1 << 22
+
+
+def _cell_ids_host(position: np.ndarray, grid: CellGrid) -> np.ndarray:
+    """:func:`_linear` of :func:`_cell_coords` in numpy (same float ops in the position's dtype): no device program."""
+    dtype = position.dtype
+    c = np.floor((position - np.asarray(grid.origin, dtype)) / np.asarray(grid.cell_size, dtype)).astype(np.int32)
+    n = np.asarray(grid.cells_per_side, np.int32)
+    c = np.mod(c, n) if grid.periodic else np.clip(c, 0, n - 1)
+    strides = np.cumprod((1,) + grid.cells_per_side[:-1]).astype(np.int32)
+    return np.sum(c * strides, axis=-1)
+
+
+def _build_at_needed_capacity(position: jax.Array, template: partition.NeighborList,
+                              capacity_of: Callable[[int], int]) -> partition.NeighborList:
+    """The table of ``template.update_fn`` at ``position`` with ``capacity_of(most neighbours of a particle)`` columns.
+
+    For small systems this is one compiled program: the full-width table (a column for every candidate)
+    cut on the host, which is exact because :func:`_words_to_dense` puts the k-th hit of a particle in
+    column k whatever the width.  Counting first and then rebuilding at the capacity compiled two
+    programs (~2 s each on a 2-core CPU for every new scene shape); large systems still do that, to keep
+    the full-width table's memory bounded.  ``template``'s overflow flags must be clear.
+    """
+    updater: Updater = template.update_fn
+    grid = updater.grid
+    n_particles = position.shape[0]
+    width = 32 * -(-len(grid.offsets()) * grid.cell_capacity // 32)
+    if n_particles and n_particles * width <= _ONE_PROGRAM_ELEMENTS:
+        full, count = _full_table_jit(position, grid=grid, cutoff=updater.cutoff)
+        capacity = capacity_of(int(np.max(np.asarray(count))))
+        full = np.asarray(full)
+        idx = full[:, :capacity] if capacity <= width else np.pad(full, ((0, 0), (0, capacity - width)), constant_values=n_particles)
+        return dataclasses.replace(template, idx=jnp.asarray(idx), reference_position=position, max_occupancy=capacity)
+    n_found = int(np.max(np.asarray(_neighbour_counts_jit(position, grid=grid, cutoff=updater.cutoff)[0]))) if n_particles else 0
+    capacity = capacity_of(n_found)
+    empty = dataclasses.replace(template, idx=jnp.full((n_particles, capacity), n_particles, jnp.int32), max_occupancy=capacity)
+    return _rebuild_jit(updater, position, empty)
+
+
 def build_table(
     position: jax.Array,
     displacement_fn: Callable,
@@ -313,27 +362,27 @@ def neighbor_list(
         position = jnp.asarray(position)
         n_particles, dim = position.shape
         probe = make_grid(dim, 1)
-        ids = np.asarray(_linear(_cell_coords(position, probe), probe))
+        ids = _cell_ids_host(np.asarray(position), probe)
         max_cell = int(np.bincount(ids, minlength=probe.n_cells).max()) if n_particles else 1
         # headroom for density fluctuations: ~2 Poisson standard deviations beyond the multiplier
         cell_capacity = max(int(math.ceil(max_cell * capacity_multiplier + 2.0 * math.sqrt(max_cell))), max_cell + 2,
                             int(min_cell_capacity))
         grid = dataclasses.replace(probe, cell_capacity=cell_capacity)
-        n_found = int(np.max(np.asarray(_neighbour_counts_jit(position, grid=grid, cutoff=cutoff)[0]))) if n_particles else 0
-        capacity = max(int(math.ceil(n_found * capacity_multiplier)), n_found + 2, int(min_capacity)) + int(extra_capacity)
         updater = Updater(displacement_fn, grid, cutoff, float(dr_threshold))
-        empty = partition.NeighborList(
-            idx=jnp.full((n_particles, capacity), n_particles, jnp.int32),
+        template = partition.NeighborList(
+            idx=None,
             reference_position=position,
             error=partition.PartitionError(jnp.zeros((), jnp.uint8)),
             cell_list_capacity=cell_capacity,
-            max_occupancy=capacity,
+            max_occupancy=0,
             format=partition.Dense,
             cell_size=min(grid.cell_size),
             cell_list_fn=None,
             update_fn=updater,
         )
-        return _rebuild_jit(updater, position, empty)
+        return _build_at_needed_capacity(
+            position, template,
+            lambda n_found: max(int(math.ceil(n_found * capacity_multiplier)), n_found + 2, int(min_capacity)) + int(extra_capacity))
 
     def update(position: jax.Array, neighbors: partition.NeighborList, **kwargs) -> partition.NeighborList:
         return neighbors.update_fn(position, neighbors, **kwargs)
@@ -359,21 +408,19 @@ def grow(neighbors: partition.NeighborList, position: jax.Array, factor: float =
         raise ParameterError("grow() needs a neighbour list made by particlejax.core.neighbors.neighbor_list")
     n_particles = position.shape[0]
     grid = updater.grid
-    ids = np.asarray(_linear(_cell_coords(position, grid), grid))
+    ids = _cell_ids_host(np.asarray(position), grid)
     max_cell = int(np.bincount(ids, minlength=grid.n_cells).max()) if n_particles else 1
     cell_capacity = int(math.ceil(grid.cell_capacity * factor)) if grow_cells else grid.cell_capacity
     cell_capacity = max(cell_capacity, max_cell + 2 if max_cell > grid.cell_capacity else 0)
     new_updater = dataclasses.replace(updater, grid=dataclasses.replace(grid, cell_capacity=cell_capacity))
     capacity = int(math.ceil(neighbors.max_occupancy * factor)) if grow_table else neighbors.max_occupancy
-    # jitted (compiled once per shape) like allocation: op by op this costs seconds per reallocation
-    n_found = int(np.max(np.asarray(_neighbour_counts_jit(position, grid=new_updater.grid, cutoff=updater.cutoff)[0]))) if n_particles else 0
-    capacity = max(capacity, n_found + 2)
-    empty = dataclasses.replace(
+    template = dataclasses.replace(
         neighbors,
-        idx=jnp.full((n_particles, capacity), n_particles, jnp.int32),
+        idx=None,
+        reference_position=position,
         error=partition.PartitionError(jnp.zeros((), jnp.uint8)),
         cell_list_capacity=cell_capacity,
-        max_occupancy=capacity,
         update_fn=new_updater,
     )
-    return _rebuild_jit(new_updater, position, empty)
+    # compiled (once per shape) like allocation: op by op this costs seconds per reallocation
+    return _build_at_needed_capacity(position, template, lambda n_found: max(capacity, n_found + 2))
