@@ -405,10 +405,7 @@ def init(
         if kT is None:
             kT = params.kT
         check_positive("kT", kT)
-        velocity = jax.random.normal(sub, (N, 3), f) / jnp.sqrt(mass)[:, None]
-        velocity = velocity - jnp.sum(mass[:, None] * velocity, 0) / jnp.sum(mass)
-        ke = 0.5 * jnp.sum(mass[:, None] * velocity**2)
-        velocity = velocity * jnp.sqrt(kT * (3 * N - 3) / (2.0 * ke))
+        velocity = _thermal_velocity(sub, mass, jnp.asarray(kT, f))
     velocity = jnp.asarray(velocity, f)
     if params.cutoff.mode != "none":
         # minimum image: a pair may interact through one periodic image only
@@ -420,7 +417,7 @@ def init(
                 f"got box edges {edges.tolist()}"
             )
     nbrs = _allocate(position, np.asarray(box), params.cutoff, skin, capacity_multiplier, builder, int(min_capacity), int(min_cell_capacity))
-    force, pe, virial = forces_energy_virial(position, nbrs.idx, box, species, params, n_species)
+    force, pe, virial = _forces_energy_virial_jit(position, nbrs.idx, box, species, params, n_species)
     _check_initial_configuration(position, nbrs.idx, box, species, params, force, pe, min_separation)
     if max_energy_drift is not None:
         check_positive("max_energy_drift", max_energy_drift)
@@ -445,6 +442,21 @@ def _concrete(x):
         return np.asarray(x)
     except Exception:  # a tracer (init under jit/vmap): checks are skipped, as check_range does
         return None
+
+
+# One compiled program each (cached by shape) for the numeric parts of init: run eagerly they were ~90 tiny
+# programs per call, ~10 s of compilation for each new system size on a 2-core CPU.
+_forces_energy_virial_jit = jax.jit(forces_energy_virial, static_argnums=5)
+
+
+@jax.jit
+def _thermal_velocity(key, mass, kT):
+    """Gaussian velocities with zero total momentum, scaled to exactly kT per degree of freedom (3N - 3)."""
+    N = mass.shape[0]
+    velocity = jax.random.normal(key, (N, 3), mass.dtype) / jnp.sqrt(mass)[:, None]
+    velocity = velocity - jnp.sum(mass[:, None] * velocity, 0) / jnp.sum(mass)
+    ke = 0.5 * jnp.sum(mass[:, None] * velocity**2)
+    return velocity * jnp.sqrt(kT * (3 * N - 3) / (2.0 * ke))
 
 
 def _check_initial_configuration(position, idx, box, species, params, force, pe, min_separation):
