@@ -82,7 +82,7 @@ def test_allocation_in_one_program_equals_counting_then_rebuilding(monkeypatch):
     for min_capacity in (0, 1000):
         fns = nbr.neighbor_list(space.periodic(side)[0], side, 1.0, 0.2, min_capacity=min_capacity)
         one = fns.allocate(pos)
-        monkeypatch.setattr(nbr, "_ONE_PROGRAM_ELEMENTS", 0)
+        monkeypatch.setattr(nbr, "_HOST_TABLE_ELEMENTS", 0)
         two = fns.allocate(pos)
         monkeypatch.undo()
         assert one.max_occupancy == two.max_occupancy == one.idx.shape[1]

@@ -187,17 +187,9 @@ def neighbour_counts(position: jax.Array, grid: CellGrid, cutoff: float) -> tupl
 _neighbour_counts_jit = jax.jit(neighbour_counts, static_argnames=("grid", "cutoff"))
 
 
-def _full_table(position: jax.Array, grid: CellGrid, cutoff: float) -> tuple[jax.Array, jax.Array]:
-    """(the table with a column for every candidate, neighbour counts)."""
-    words, cand, cand_row, _ = _hits(position, grid, cutoff)
-    return _words_to_dense(words, cand, cand_row, 32 * words.shape[1], position.shape[0])
-
-
-_full_table_jit = jax.jit(_full_table, static_argnames=("grid", "cutoff"))
-
-# Largest (N x candidates) table that allocation builds whole in one program (~10 such int32/float32
-# arrays live at once in _words_to_dense: ~160 MB); larger systems count first, then build at capacity.
-_ONE_PROGRAM_ELEMENTS = 1 << 22
+# Largest (N x candidates) table that allocation builds on the host (~10 such arrays live at once: ~160 MB
+# and well under a second in numpy); larger systems count on the device, then build at capacity there.
+_HOST_TABLE_ELEMENTS = 1 << 22
 
 
 def _cell_ids_host(position: np.ndarray, grid: CellGrid) -> np.ndarray:
@@ -210,25 +202,63 @@ def _cell_ids_host(position: np.ndarray, grid: CellGrid) -> np.ndarray:
     return np.sum(c * strides, axis=-1)
 
 
+def _full_table_host(position: np.ndarray, grid: CellGrid, cutoff: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_hits` + :func:`_words_to_dense` at full width (a column per candidate) in numpy.
+
+    The same cell slots (stable sort by cell id), the same candidate order (stencil cell, then slot) and
+    the same float ops in the position's dtype, so the table is the device's; only a pair whose squared
+    distance rounds across ``cutoff**2`` could differ (XLA may fuse the sum into an FMA), and such a pair
+    sits at the list's outer edge (cutoff + skin), outside any interaction.  Returns ``(idx, counts)``.
+    """
+    n_particles, dim = position.shape
+    dtype = position.dtype
+    capacity = grid.cell_capacity
+    cell_id = _cell_ids_host(position, grid)
+    order = np.argsort(cell_id, kind="stable").astype(np.int32)
+    sorted_id = cell_id[order]
+    counts = np.bincount(cell_id, minlength=grid.n_cells)
+    slot = np.arange(n_particles) - (np.cumsum(counts) - counts)[sorted_id]
+    fits = slot < capacity  # always, at allocation (the capacity is sized from these counts)
+    cell_atoms = np.full((grid.n_cells + 1, capacity), n_particles, np.int32)
+    cell_atoms[sorted_id[fits], slot[fits]] = order[fits]
+    rows = cell_atoms[_stencil(grid)].reshape(grid.n_cells, -1)[cell_id]  # (N, candidates)
+    padded = np.concatenate([position, np.zeros((1, dim), dtype)], 0)
+    dist2 = np.zeros(rows.shape, dtype)
+    for axis in range(dim):
+        x = padded[:, axis]
+        d = x[:n_particles, None] - x[rows]
+        if grid.periodic:
+            side = dtype.type(grid.cell_size[axis] * grid.cells_per_side[axis])
+            d = d - side * np.round(d / side)
+        dist2 = dist2 + d * d
+    hit = (dist2 < dtype.type(cutoff * cutoff)) & (rows != np.arange(n_particles)[:, None]) & (rows < n_particles)
+    first = np.argsort(~hit, axis=1, kind="stable")  # hits first, in candidate order
+    count = hit.sum(1)
+    idx = np.take_along_axis(rows, first, 1)
+    idx[np.arange(rows.shape[1])[None, :] >= count[:, None]] = n_particles
+    return idx.astype(np.int32), count
+
+
 def _build_at_needed_capacity(position: jax.Array, template: partition.NeighborList,
                               capacity_of: Callable[[int], int]) -> partition.NeighborList:
     """The table of ``template.update_fn`` at ``position`` with ``capacity_of(most neighbours of a particle)`` columns.
 
-    For small systems this is one compiled program: the full-width table (a column for every candidate)
-    cut on the host, which is exact because :func:`_words_to_dense` puts the k-th hit of a particle in
-    column k whatever the width.  Counting first and then rebuilding at the capacity compiled two
-    programs (~2 s each on a 2-core CPU for every new scene shape); large systems still do that, to keep
-    the full-width table's memory bounded.  ``template``'s overflow flags must be clear.
+    For small systems no device program is compiled: the full-width table (a column for every candidate)
+    is built on the host (:func:`_full_table_host`) and cut at the capacity, which is exact because
+    :func:`_words_to_dense` puts the k-th hit of a particle in column k whatever the width.  Counting
+    and then rebuilding at the capacity on the device compiled two programs (~2 s each on a 2-core CPU)
+    for every new scene shape; large systems still do that, to keep the host's work and memory bounded.
+    ``template``'s overflow flags must be clear.
     """
     updater: Updater = template.update_fn
     grid = updater.grid
     n_particles = position.shape[0]
     width = 32 * -(-len(grid.offsets()) * grid.cell_capacity // 32)
-    if n_particles and n_particles * width <= _ONE_PROGRAM_ELEMENTS:
-        full, count = _full_table_jit(position, grid=grid, cutoff=updater.cutoff)
-        capacity = capacity_of(int(np.max(np.asarray(count))))
-        full = np.asarray(full)
-        idx = full[:, :capacity] if capacity <= width else np.pad(full, ((0, 0), (0, capacity - width)), constant_values=n_particles)
+    if n_particles and n_particles * width <= _HOST_TABLE_ELEMENTS:
+        full, count = _full_table_host(np.asarray(position), grid, updater.cutoff)
+        capacity = capacity_of(int(np.max(count)))
+        have = full.shape[1]
+        idx = full[:, :capacity] if capacity <= have else np.pad(full, ((0, 0), (0, capacity - have)), constant_values=n_particles)
         return dataclasses.replace(template, idx=jnp.asarray(idx), reference_position=position, max_occupancy=capacity)
     n_found = int(np.max(np.asarray(_neighbour_counts_jit(position, grid=grid, cutoff=updater.cutoff)[0]))) if n_particles else 0
     capacity = capacity_of(n_found)
