@@ -71,11 +71,12 @@ def test_rebuild_only_after_half_the_skin():
     assert not bool(rebuilt)
 
 
-def test_allocation_in_one_program_equals_counting_then_rebuilding(monkeypatch):
-    # allocate builds the full-width table (a column per candidate) in one program and cuts it at the
-    # capacity; that is exact only if the table at a smaller width is its prefix. Compare with the
-    # two-program path (count, then rebuild at the capacity) that large systems still take; a min_capacity
-    # beyond the full width exercises the padding.
+def test_allocation_on_the_host_equals_counting_then_rebuilding_on_the_device(monkeypatch):
+    # allocate builds small systems' full-width table (a column per candidate) in numpy and cuts it at
+    # the capacity; that is exact only if the host repeats the device's slots, candidate order and float
+    # ops, and the table at a smaller width is a prefix of the full one. Compare with the device path
+    # (count, then rebuild at the capacity) that large systems still take; a min_capacity beyond the
+    # full width exercises the padding.
     rng = np.random.default_rng(5)
     side, n = 6.0, 300
     pos = jnp.asarray(rng.uniform(0.0, side, (n, 3)), jnp.float32)
