@@ -194,8 +194,9 @@ def neighbour_vs_brute_force(size: str = "full") -> list[Row]:
         vel = np.random.default_rng(1).normal(size=pos.shape)
         state = init(pos, rad, params, dt=1e-4, velocity=vel, box=box if periodic else None, periodic=periodic,
                      max_initial_overlap=max_overlap)
-        state = step(state, params)  # builds some shear history
-        f_list, t_list, _, _ = forces(state, params)
+        # jitted: op by op the step and the two force evaluations compiled ~180 tiny programs (~50 s on 2 cores)
+        state = jax.jit(step)(state, params)  # builds some shear history
+        f_list, t_list, _, _ = jax.jit(forces)(state, params)
         n_p = state.n_particles
         all_pairs = jnp.asarray([[j for j in range(n_p) if j != i] for i in range(n_p)], dtype=jnp.int32)
         # The same contacts through an all-pairs table, history carried over by neighbour id.
@@ -204,7 +205,7 @@ def neighbour_vs_brute_force(size: str = "full") -> list[Row]:
             neighbors=dataclasses.replace(state.neighbors, idx=all_pairs, max_occupancy=n_p - 1),
             shear=remap_history(state.shear, state.neighbors.idx, all_pairs),
         )
-        f_all, t_all, _, _ = forces(brute, params)
+        f_all, t_all, _, _ = jax.jit(forces)(brute, params)
         contacts = int(np.sum(np.any(np.asarray(state.shear) != 0, axis=0))) // 2
         label = "periodic" if periodic else "free"
         case = f"neighbour list vs all pairs ({label})"
