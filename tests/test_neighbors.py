@@ -50,12 +50,13 @@ def test_matches_jax_md_and_flags_overflow():
     ref = partition.neighbor_list(disp, box, 1.0, 0.3, format=partition.Dense).allocate(pos)
     assert _pairs(ours.idx, 300) == _pairs(ref.idx, 300)
     # crowd every particle into one corner: both buffers overflow and say so
-    crowded = ours.update_fn.rebuild(pos * 0.3, ours)
+    # (rebuilds through the jitted rebuild: op by op each new table width compiled ~100 tiny programs)
+    crowded = nbr._rebuild_jit(ours.update_fn, pos * 0.3, ours)
     assert crowded.did_buffer_overflow
     grown = crowded
     for _ in range(8):
         grown = nbr.grow(grown, pos * 0.3)
-        grown = grown.update_fn.rebuild(pos * 0.3, grown)
+        grown = nbr._rebuild_jit(grown.update_fn, pos * 0.3, grown)
         if not grown.did_buffer_overflow:
             break
     assert not grown.did_buffer_overflow
