@@ -1,6 +1,5 @@
 """particlejax.calibrate: spaces, targets, losses, optimisers, Laplace uncertainty, gradients of the scene losses."""
 
-import dataclasses
 import math
 
 import jax
