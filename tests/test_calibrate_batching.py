@@ -10,6 +10,7 @@ import pytest
 from particlejax import dem
 from particlejax.calibrate import batching, scenes
 from particlejax.core import ParameterError
+from particlejax.core import neighbors as nbr
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +63,7 @@ def test_sync_rebuild_policies_count_and_match(compression, policy):
     moved = ~np.all(np.asarray(synced.neighbors.reference_position) == np.asarray(states.neighbors.reference_position), axis=(1, 2))
     assert moved.tolist() == ([True, True] if policy == "any" else [False, True])
     # member 1's rebuilt list equals the unbatched rebuild
-    ref = jax.jit(updater.rebuild)(states.position[1], jax.tree_util.tree_map(lambda a: a[1], states.neighbors))  # op by op: ~100 programs
+    ref = nbr._rebuild_jit(updater, states.position[1], jax.tree_util.tree_map(lambda a: a[1], states.neighbors))  # jitted: op by op ~100 programs
     np.testing.assert_array_equal(synced.neighbors.idx[1], ref.idx)
     with pytest.raises(ParameterError, match="policy"):
         batching.sync_neighbors(states, "sometimes")
