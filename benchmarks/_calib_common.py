@@ -11,7 +11,8 @@ NOTE = ("machine shared with other engineers' jobs (load average reported); timi
 def machine() -> dict:
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     return {"cpus_allowed": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-            "load_average": load, "platform": platform.platform(), "note": NOTE}
+            "load_average": load, "platform": platform.platform(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "note": NOTE}
 
 
 def write_json(path: str, payload: dict) -> None:
