@@ -231,3 +231,89 @@ def dataclasses_replace(obj, **kw):
     import dataclasses
 
     return dataclasses.replace(obj, **kw)
+
+
+# -- several templates in one state --------------------------------------------
+
+_TRIMER = ([[-0.05, 0.0, 0.0], [0.0, 0.0, 0.0], [0.03, 0.04, 0.0]], [0.04, 0.05, 0.03])  # bent, overlapping pebbles
+_SPHERE = ([[0.0, 0.0, 0.0]], [0.05])
+
+
+def _floor_drop(centres, templates, template, orientation, n=800):
+    contact = dem.LinearContact.create(normal_stiffness=1e5, shear_stiffness=5e4, friction=0.5, normal_damping=0.5,
+                                       gravity=(0.0, 0.0, -9.81))
+    offsets = [t[0] for t in templates]
+    radii = [t[1] for t in templates]
+    state = clumps.init_clumps(centres, offsets, radii, contact, dt=2e-4, density=2500.0, orientation=orientation,
+                               template=template, method="pebbles", walls=dem.make_walls([[0, 0, 0]], [[0, 0, 1]]),
+                               box=[1.0, 1.0, 1.0], origin=[-0.5, -0.5, -0.1])
+    end, (x, ang) = _clump_trajectory(state, contact, n)
+    return state, end, np.asarray(x), np.asarray(ang)
+
+
+def test_several_templates_in_one_state_move_as_each_clump_alone():
+    """A bent trimer and a sphere (a one-pebble template) dropped tilted on a frictional floor, apart, in one state:
+    each clump's mass, inertia and trajectory equal those of the same clump in a state of its own template (float32
+    round-off), and the sphere's inertia is 2/5 m r^2."""
+    tilt = [math.cos(0.2), 0.0, math.sin(0.2), 0.0]
+    centres = [[-0.2, 0.0, 0.08], [0.2, 0.1, 0.07]]
+    mixed, end, x, ang = _floor_drop(centres, [_SPHERE, _TRIMER], [1, 0], [tilt, tilt])
+    np.testing.assert_array_equal(np.asarray(mixed.body), [0, 0, 0, 1])
+    np.testing.assert_allclose(np.asarray(mixed.pebbles.radius), [0.04, 0.05, 0.03, 0.05])
+    m_sphere = 2500.0 * 4.0 / 3.0 * math.pi * 0.05**3
+    np.testing.assert_allclose(float(mixed.mass[1]), m_sphere, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(mixed.inertia[1]), 0.4 * m_sphere * 0.05**2, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(mixed.pebbles.mass), float(mixed.mass[0]) * np.array([1, 1, 1, 0]) +
+                               m_sphere * np.array([0, 0, 0, 1]), rtol=1e-6)  # each pebble's dashpot mass: its clump's
+    assert np.min(x[:, :3, 2] - np.array(_TRIMER[1])) < 0 and np.min(x[:, 3, 2]) < 0.05  # both landed
+    assert np.abs(ang[-1, 0]).max() > 1e-3 * np.abs(ang).max()  # ... and the trimer tipped over: not a trivial check
+    for k, (template, pebbles) in enumerate([(_TRIMER, slice(0, 3)), (_SPHERE, slice(3, 4))]):
+        alone, _, x_alone, ang_alone = _floor_drop([centres[k]], [template], None, [tilt])
+        np.testing.assert_allclose(float(alone.mass[0]), float(mixed.mass[k]), rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(alone.inertia[0]), np.asarray(mixed.inertia[k]), rtol=1e-12)
+        assert np.max(np.abs(x[:, pebbles] - x_alone)) < 1e-5  # coordinates ~0.1: float32 round-off
+        assert np.max(np.abs(ang[:, k] - ang_alone[:, 0])) < 1e-4 * np.max(np.abs(ang_alone)) + 1e-12
+
+
+def test_collision_of_clumps_of_different_templates_conserves_momentum_and_energy():
+    """An off-centre elastic hit of a sphere on a dumbbell in free space (no gravity, friction or damping): total
+    linear and angular momentum are conserved to float64 round-off, kinetic energy to the leapfrog's O(dt^2), and the
+    dumbbell is set spinning (the hit happened)."""
+    with precision("float64"):
+        r = 0.05
+        contact = dem.LinearContact.create(normal_stiffness=1e5, friction=0.0, gravity=(0.0, 0.0, 0.0))
+        state = clumps.init_clumps([[0.0, 0.0, 0.0], [-0.3, 0.04, 0.0]], [[[-r, 0, 0], [r, 0, 0]], [[0, 0, 0]]],
+                                   r, contact, dt=5e-5, density=2500.0, template=[0, 1], method="pebbles",
+                                   velocity=[[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]], box=[2.0, 2.0, 2.0],
+                                   origin=[-1.0, -1.0, -1.0])
+        assert float(state.mass[0]) == pytest.approx(2 * float(state.mass[1]), rel=1e-12)
+        p0 = np.asarray(jnp.sum(state.mass[:, None] * state.velocity, axis=0))
+        l0 = np.asarray(clumps.total_angular_momentum(state))
+        e0 = float(clumps.kinetic_energy(state)["total"])
+        end = run(clumps.clump_step, state, contact, 2000, save_every=2000, keep_frames=False).state
+        p1 = np.asarray(jnp.sum(end.mass[:, None] * end.velocity, axis=0))
+        np.testing.assert_allclose(p1, p0, atol=1e-12 * np.abs(p0).max())
+        np.testing.assert_allclose(np.asarray(clumps.total_angular_momentum(end)), l0, atol=1e-12 * np.abs(l0).max())
+        np.testing.assert_allclose(float(clumps.kinetic_energy(end)["total"]), e0, rtol=1e-3)
+        spin = np.asarray(clumps.angular_velocity(end))[0]
+        assert abs(spin[2]) > 1.0  # rad/s: the off-centre hit turned the dumbbell about z
+        gap = np.linalg.norm(np.asarray(end.pebbles.position)[2] - np.asarray(end.pebbles.position)[:2], axis=1)
+        assert gap.min() > 2 * r  # separated again, so the energy above is all kinetic
+
+
+def test_bad_templates_are_refused():
+    contact = dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0, 0.0))
+    two = [[[-0.5, 0, 0], [0.5, 0, 0]], [[0, 0, 0]]]
+    centres = [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]
+    with pytest.raises(ParameterError, match=r"0 <= template < 2"):
+        clumps.init_clumps(centres, two, 0.5, contact, dt=1e-3, template=[0, 2], box=[8, 8, 8], origin=[-4, -4, -4])
+    with pytest.raises(ParameterError, match=r"template must be \(2,\) integers"):
+        clumps.init_clumps(centres, two, 0.5, contact, dt=1e-3, template=[0.0, 1.0], box=[8, 8, 8], origin=[-4, -4, -4])
+    with pytest.raises(ParameterError, match="one entry per template"):
+        clumps.init_clumps(centres, two, [0.5], contact, dt=1e-3, template=[0, 1], box=[8, 8, 8], origin=[-4, -4, -4])
+    with pytest.raises(ParameterError, match=r"template_radii\[0\] must be one radius or 2"):
+        clumps.init_clumps(centres, two, [[0.5, 0.5, 0.5], 0.5], contact, dt=1e-3, template=[0, 1])
+    with pytest.raises(ParameterError, match=r"template_offsets\[1\] must be \(P, 3\)"):
+        clumps.init_clumps(centres, [two[0], [[0, 0]]], 0.5, contact, dt=1e-3, template=[0, 1])
+    with pytest.raises(ParameterError, match="template_radii.* must be > 0"):
+        clumps.init_clumps(centres, two, [0.5, -0.1], contact, dt=1e-3, template=[0, 1])

@@ -298,12 +298,16 @@ def _arms(state: ClumpState) -> jax.Array:
 
 def init_clumps(position, template_offsets, template_radii, params, *, dt: float, density: float = 1.0,
                 orientation=None, velocity=None, angular_velocity=None, walls=None, method: str = "voxel",
-                resolution: int = 64, **init_kwargs) -> ClumpState:
-    """Identical clumps of one template placed with their centres of mass at ``position`` (C, dim).
+                resolution: int = 64, template=None, **init_kwargs) -> ClumpState:
+    """Clumps of one or several templates placed with their centres of mass at ``position`` (C, dim).
 
     Args:
       template_offsets, template_radii: (P, dim), (P,) pebbles of the template in any frame; the body frame
-        is moved to the template's centre of mass and principal axes (:func:`clump_properties`).
+        is moved to the template's centre of mass and principal axes (:func:`clump_properties`).  Several
+        templates (PFC's clump templates in one sample): a list of (P_k, dim) arrays and a list of (P_k,)
+        radii (or one radius for all), with ``template`` choosing each clump's.  A one-pebble template is a
+        sphere (with ``method="pebbles"`` its inertia is exactly 2/5 m r^2), so spheres and clumps mix.
+      template: (C,) index of each clump's template, 0 <= template < number of templates; default 0 for all.
       params: contact parameters (or DEMParams), as for :func:`particlejax.dem.init`.
       orientation: (C, 4) unit quaternions (3D) or (C,) angles (2D) of the principal frame; default identity.
       velocity, angular_velocity: initial (half-step) centre velocities (C, dim) and world angular
@@ -312,16 +316,16 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
       init_kwargs: passed on to :func:`particlejax.dem.init` for the pebbles (walls, local_damping, ...).
     """
     position = np.atleast_2d(np.asarray(position, float))
-    offsets = np.atleast_2d(np.asarray(template_offsets, float))
-    radii = np.broadcast_to(np.asarray(template_radii, float), (len(offsets),)).copy()
     c, dim = position.shape
-    if offsets.shape[1] != dim:
-        raise ParameterError(f"template_offsets must be {dim}D like position; got shape {offsets.shape}")
-    props = clump_properties(offsets, radii, density, method=method, resolution=resolution)
-    body_offsets = offsets - props["centre"]
+    templates = _templates(template_offsets, template_radii, dim)
+    template = _template_index(template, c, len(templates))
+    body_offsets, props = [], []
+    for offsets, radii in templates:
+        props.append(clump_properties(offsets, radii, density, method=method, resolution=resolution))
+        moved = offsets - props[-1]["centre"]
+        body_offsets.append(moved @ props[-1]["axes"] if dim == 3 else moved)  # along the principal axes (3D)
     if dim == 3:
-        body_offsets = body_offsets @ props["axes"]  # coordinates along the principal axes
-        inertia = np.broadcast_to(props["principal"], (c, 3)).copy()
+        inertia = np.stack([props[t]["principal"] for t in template]).reshape(c, 3)
         if orientation is None:
             orientation = np.tile([1.0, 0.0, 0.0, 0.0], (c, 1))
         orientation = np.asarray(orientation, float).reshape(c, 4)
@@ -330,16 +334,17 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
             raise ParameterError("orientation must hold unit quaternions (w, x, y, z), |q| = 1")
         rot = np.asarray(quat_to_matrix(jnp.asarray(orientation)))
     else:
-        inertia = np.full(c, props["inertia"])
+        inertia = np.array([props[t]["inertia"] for t in template], float).reshape(c)
         orientation = np.zeros(c) if orientation is None else np.broadcast_to(np.asarray(orientation, float), (c,)).copy()
         cs, sn = np.cos(orientation), np.sin(orientation)
         rot = np.stack([np.stack([cs, -sn], -1), np.stack([sn, cs], -1)], -2)
-    p = len(radii)
-    body = np.repeat(np.arange(c), p)
-    offset = np.tile(body_offsets, (c, 1))
+    # pebbles clump by clump: body (N,) is sorted, each clump's pebbles in its template's order
+    body = np.repeat(np.arange(c), [len(templates[t][1]) for t in template])
+    offset = np.concatenate([body_offsets[t] for t in template]).reshape(len(body), dim)
+    radius = np.concatenate([templates[t][1] for t in template]).reshape(len(body))
     arms = np.einsum("nij,nj->ni", rot[body], offset)
     peb_pos = position[body] + arms
-    mass = np.full(c, props["mass"])
+    mass = np.array([props[t]["mass"] for t in template], float).reshape(c)
     velocity = np.zeros((c, dim)) if velocity is None else np.asarray(velocity, float).reshape(c, dim)
     spin_shape = (c, 3) if dim == 3 else (c,)
     omega = np.zeros(spin_shape) if angular_velocity is None else np.asarray(angular_velocity, float).reshape(spin_shape)
@@ -354,16 +359,16 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
     overlap_limit = init_kwargs.pop("max_initial_overlap", 0.1)
     allow_unstable_dt = bool(init_kwargs.pop("allow_unstable_dt", False))
     # dem.init's time-step check sees single pebbles; the clump estimate below replaces it.
-    pebbles = init(peb_pos, np.tile(radii, c), params, dt=dt, density=density, walls=walls, velocity=peb_vel,
+    pebbles = init(peb_pos, radius, params, dt=dt, density=density, walls=walls, velocity=peb_vel,
                    max_initial_overlap=10.0, allow_unstable_dt=True, **init_kwargs)
     # Each pebble's dashpot sees the clump's mass (PFC: contact effective mass from the bodies); the overlap check
     # above is relaxed because pebbles of one clump overlap by design, so check the inter-clump overlaps here,
     # and the pebbles against plane and mesh walls.
-    _check_clump_overlaps(peb_pos, np.tile(radii, c), body, overlap_limit)
+    _check_clump_overlaps(peb_pos, radius, body, overlap_limit)
     if walls is not None:
         from particlejax.dem.init import _check_walls
 
-        _check_walls(walls, peb_pos, np.tile(radii, c), overlap_limit)
+        _check_walls(walls, peb_pos, radius, overlap_limit)
     if pebbles.meshes is not None:
         from particlejax.dem.mesh import check_initial_overlap
 
@@ -377,6 +382,55 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
                        mass=jnp.asarray(mass, f), inertia=jnp.asarray(inertia, f))
     check_clump_time_step(state, params, density, allow_unstable_dt)
     return state
+
+
+def _templates(template_offsets, template_radii, dim: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """One template ((P, dim) offsets, (P,) radii) or several (lists of them) as a list of (offsets, radii)."""
+    # several templates: a sequence whose items are (P_k, dim) arrays (a list, or a (K, P, dim) array)
+    if isinstance(template_offsets, (list, tuple)):
+        several = len(template_offsets) > 0 and np.ndim(template_offsets[0]) == 2
+    else:
+        several = np.ndim(template_offsets) == 3
+    offset_list = list(template_offsets) if several else [template_offsets]
+    if several and isinstance(template_radii, (list, tuple)):
+        if len(template_radii) != len(offset_list):
+            raise ParameterError(f"template_radii must give one entry per template ({len(offset_list)}); "
+                                 f"got {len(template_radii)}")
+        radius_list = list(template_radii)
+    else:
+        radius_list = [template_radii] * len(offset_list)
+    out = []
+    for k, (offsets, radii) in enumerate(zip(offset_list, radius_list)):
+        offsets = np.atleast_2d(np.asarray(offsets, float))
+        name = f"template_offsets[{k}]" if several else "template_offsets"
+        if offsets.ndim != 2 or offsets.shape[1] != dim or len(offsets) == 0:
+            raise ParameterError(f"{name} must be (P, {dim}) with P >= 1 pebbles, {dim}D like position; "
+                                 f"got shape {offsets.shape}")
+        try:
+            radii = np.broadcast_to(np.asarray(radii, float), (len(offsets),)).copy()
+        except ValueError:
+            raise ParameterError(f"template_radii{f'[{k}]' if several else ''} must be one radius or {len(offsets)} "
+                                 f"(one per pebble); got shape {np.shape(radii)}") from None
+        if not np.all(radii > 0):
+            raise ParameterError(f"template_radii{f'[{k}]' if several else ''} must be > 0; got {radii}")
+        out.append((offsets, radii))
+    return out
+
+
+def _template_index(template, c: int, n_templates: int) -> np.ndarray:
+    """Each clump's template index, checked: (C,) integers in [0, n_templates)."""
+    if template is None:
+        return np.zeros(c, int)
+    index = np.asarray(template)
+    if index.ndim == 0:
+        index = np.full(c, index)
+    if index.shape != (c,) or not np.issubdtype(index.dtype, np.integer):
+        raise ParameterError(f"template must be ({c},) integers, one template index per clump; "
+                             f"got shape {index.shape}, dtype {index.dtype}")
+    if index.size and (index.min() < 0 or index.max() >= n_templates):
+        raise ParameterError(f"template indices must lie in 0 <= template < {n_templates} (the number of templates); "
+                             f"got {index.min()} .. {index.max()}")
+    return index.astype(int)
 
 
 def check_clump_time_step(state: ClumpState, params, density=None, allow_unstable_dt: bool = False) -> float:
