@@ -1,4 +1,5 @@
-"""A pour of rigid clumps (bent three-sphere trimers) onto a triangle-mesh floor (PFC-style clumps, ``particlejax.dem.clumps``).
+"""A pour of rigid clumps (bent three-sphere trimers and two-sphere dimers, two clump templates in one
+sample) onto a triangle-mesh floor (PFC-style clumps, ``particlejax.dem.clumps``).
 
     python examples/clump_pour.py --quick     # 27 clumps
     python examples/clump_pour.py             # 125 clumps
@@ -68,7 +69,8 @@ def main(argv=None):
         args.per_side, args.time = 3, 0.8
     os.makedirs(args.out_dir, exist_ok=True)
     r = 0.01  # pebble radius [m]
-    template = np.array([[-1.2 * r, 0.0, 0.0], [0.0, 0.0, 0.0], [0.9 * r, 0.9 * r, 0.0]])  # overlapping, bent
+    trimer = np.array([[-1.2 * r, 0.0, 0.0], [0.0, 0.0, 0.0], [0.9 * r, 0.9 * r, 0.0]])  # overlapping, bent
+    dimer = np.array([[-0.6 * r, 0.0, 0.0], [0.6 * r, 0.0, 0.0]])  # overlapping, straight
     spacing = 5.0 * r
     n = args.per_side
     side = n * spacing
@@ -76,6 +78,7 @@ def main(argv=None):
     centres = np.array([[x, y, 0.1 + z] for z in grid for y in grid for x in grid])
     rng = np.random.default_rng(1)
     quats = random_quaternions(len(centres), rng)
+    kind = np.arange(len(centres)) % 2  # alternate: template 0 = trimer, 1 = dimer
     contact = dem.LinearContact.create(normal_stiffness=2e4, shear_stiffness=1e4, friction=0.5, normal_damping=0.3,
                                        local_damping=0.1, gravity=(0.0, 0.0, -9.81))
     slope = math.tan(math.radians(args.trough))
@@ -87,14 +90,17 @@ def main(argv=None):
     walls = dem.make_walls([[0, 0, 0], [side, 0, 0], [0, 0, 0], [0, side, 0], [0, 0, height]],
                            [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, -1]])
     dt = 5e-5
-    state = clumps.init_clumps(centres, template, r, contact, dt=dt, density=2500.0, orientation=quats, walls=walls,
-                               meshes=floor, local_damping=True, box=[side, side, height], origin=[0.0, 0.0, 0.0])
+    state = clumps.init_clumps(centres, [trimer, dimer], r, contact, dt=dt, density=2500.0, orientation=quats,
+                               template=kind, walls=walls, meshes=floor, local_damping=True, box=[side, side, height],
+                               origin=[0.0, 0.0, 0.0])
     print(f"mesh floor: {floor.triangles.shape[0]} triangles (V-trough, faces at {args.trough:g} degrees); "
           f"clump time step estimate {clumps.check_clump_time_step(state, contact, 2500.0, True):.3g} s, dt = {dt:g} s")
-    props = clumps.clump_properties(template, r, 2500.0)
-    summed = clumps.clump_properties(template, r, 2500.0, method="pebbles")
-    print(f"{state.n_clumps} clumps of 3 overlapping pebbles; clump mass {props['mass']:.4g} kg (voxel, union) vs "
-          f"{summed['mass']:.4g} kg (pebble sum counts overlaps twice); principal moments {np.round(props['principal'], 8)}")
+    for name, template in (("trimers", trimer), ("dimers", dimer)):
+        props = clumps.clump_properties(template, r, 2500.0)
+        summed = clumps.clump_properties(template, r, 2500.0, method="pebbles")
+        print(f"{int(np.sum(kind == (name == 'dimers')))} {name} of {len(template)} overlapping pebbles; mass "
+              f"{props['mass']:.4g} kg (voxel, union) vs {summed['mass']:.4g} kg (pebble sum counts overlaps twice); "
+              f"principal moments {np.round(props['principal'], 8)}")
     n_steps = int(round(args.time / dt))
     save_every = max(n_steps // 40, 1)
     n_steps = save_every * (n_steps // save_every)
@@ -106,8 +112,8 @@ def main(argv=None):
     wall = time.perf_counter() - t0
     times = np.asarray(result.times)
     cv = np.asarray(result.frames["observables/clump_velocity"])
-    mass = float(final.mass[0])
-    kinetic = 0.5 * mass * np.sum(cv**2, axis=(1, 2))
+    mass = np.asarray(final.mass)
+    kinetic = 0.5 * np.sum(mass[None, :] * np.sum(cv**2, axis=2), axis=1)
     z = np.asarray(final.position)[:, 2]
     in_reach = int(np.sum(np.asarray(mesh.active_contact_count(final.pebbles))))
     print(f"{n_steps} steps in {wall:.0f} s; {in_reach} pebble-mesh contacts at the end; final kinetic energy {kinetic[-1]:.3g} J (peak {kinetic.max():.3g} J); "
