@@ -317,3 +317,81 @@ def test_bad_templates_are_refused():
         clumps.init_clumps(centres, [two[0], [[0, 0]]], 0.5, contact, dt=1e-3, template=[0, 1])
     with pytest.raises(ParameterError, match="template_radii.* must be > 0"):
         clumps.init_clumps(centres, two, [0.5, -0.1], contact, dt=1e-3, template=[0, 1])
+
+
+# -- servo walls and bonds in clump_step ------------------------------------------
+
+
+def _servo_box(n_side=5, r=0.5):
+    spacing = 2.6 * 2 * r  # a loose lattice: the servo has to compact it
+    centres = np.array([[(i + 0.5) * spacing, (j + 0.5) * spacing * 0.6] for j in range(n_side) for i in range(n_side)])
+    angles = np.random.default_rng(0).uniform(0.0, np.pi, len(centres))
+    contact = dem.LinearContact.create(normal_stiffness=1e4, shear_stiffness=3e3, friction=0.3, normal_damping=0.3,
+                                       local_damping=0.5, gravity=(0.0, 0.0))
+    walls = dem.box_walls([0.0, 0.0], [n_side * spacing, n_side * spacing * 0.6])
+    return centres, angles, contact, walls
+
+
+def test_servo_walls_compact_a_clump_sample_to_the_target_stress():
+    """Dimers and discs (two templates) in a loose 2D box under an isotropic servo (frictionless walls, no gravity):
+    every wall reaches the target within 0.5% and the sample comes to rest, so the two walls of each axis carry the
+    same load (the assembly's force balance); the box shrank by a third (the servo did the compaction)."""
+    r, target = 0.5, 100.0
+    centres, angles, contact, walls = _servo_box(r=r)
+    state = clumps.init_clumps(centres, [[[-0.6 * r, 0], [0.6 * r, 0]], [[0.0, 0.0]]], r, contact, dt=2e-3,
+                               orientation=angles, template=np.arange(len(centres)) % 2, walls=walls, local_damping=True,
+                               wall_friction=False, method="pebbles")
+    state = clumps.add_servo(state, contact, target, relaxation=0.5)
+    extent0 = np.asarray(dem.servo.box_extent(state.pebbles.walls, state.pebbles.servo))
+    end = run(clumps.clump_step, state, contact, 4000, save_every=4000, keep_frames=False).state
+    stress = np.asarray(end.pebbles.servo.stress)
+    np.testing.assert_allclose(stress, target, rtol=5e-3)
+    np.testing.assert_allclose(stress[[0, 2]], stress[[1, 3]], rtol=1e-3)  # lower/upper wall of x, y (box_walls order)
+    assert np.abs(np.asarray(end.velocity)).max() < 1e-2 * 0.05 * r / 2e-3  # 1% of the servo's speed cap
+    extent = np.asarray(dem.servo.box_extent(end.pebbles.walls, end.pebbles.servo))
+    assert np.all(extent < 0.7 * extent0)
+
+
+def test_one_pebble_clumps_under_a_servo_follow_dem_step():
+    """Discs as one-pebble clumps and the same discs in the plain dem.step, both in a servo box: the same wall
+    stresses and positions (float32 round-off), so clump_step's servo and walls are those of dem.step."""
+    r = 0.5
+    centres, angles, contact, walls = _servo_box(n_side=4, r=r)
+    kw = dict(walls=walls, local_damping=True, wall_friction=False)
+    as_clumps = clumps.init_clumps(centres, [[0.0, 0.0]], r, contact, dt=2e-3, method="pebbles", **kw)
+    as_clumps = clumps.add_servo(as_clumps, contact, 100.0, relaxation=0.5)
+    plain = dem.init(centres, np.full(len(centres), r), contact, dt=2e-3, rotation=True, **kw)
+    plain = dem.servo.add_servo(plain, contact, 100.0, relaxation=0.5)
+    np.testing.assert_allclose(float(as_clumps.inertia[0]), float(plain.inertia[0]), rtol=1e-6)
+    a = run(clumps.clump_step, as_clumps, contact, 1500, save_every=1500, keep_frames=False).state
+    b = run(dem.step, plain, contact, 1500, save_every=1500, keep_frames=False).state
+    np.testing.assert_allclose(np.asarray(a.pebbles.servo.stress), np.asarray(b.servo.stress), rtol=1e-4)
+    assert np.max(np.abs(np.asarray(a.pebbles.position) - np.asarray(b.position))) < 1e-5 * 10  # box ~5-10
+    assert float(np.asarray(b.servo.stress).min()) > 50.0  # the sample was loaded (not a comparison of two rests)
+
+
+def test_fixed_pebbles_are_refused():
+    contact = dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0, 0.0))
+    with pytest.raises(ParameterError, match="init_clumps does not take 'fixed'"):
+        clumps.init_clumps([[0.0, 0.0, 0.0]], [[0, 0, 0], [1, 0, 0]], 0.5, contact, dt=1e-3, fixed=[True, True])
+
+
+def test_bond_between_one_pebble_clumps_breaks_at_the_step_dem_step_gives():
+    """Two discs bonded (parallel bond) and flying apart, as one-pebble clumps and in dem.step: the bond breaks in
+    tension at the same step, which clump_step stamps on it, and the discs separate alike afterwards."""
+    r = 0.5
+    contact = dem.LinearContact.create(normal_stiffness=1e4, shear_stiffness=3e3, gravity=(0.0, 0.0))
+    bond = dem.ParallelBond.create(normal_stiffness=1e6, shear_stiffness=4e5, tensile_strength=1e3, shear_strength=1.5e3)
+    params = dem.DEMParams(contact, bond=bond)
+    x = [[0.0, 0.0], [2 * r, 0.0]]
+    v = [[-1.5, 0.0], [1.5, 0.0]]  # kinetic energy of the pair above the bond's elastic energy at its strength
+    kw = dict(box=[6.0, 6.0], origin=[-3.0, -3.0])
+    as_clumps = clumps.init_clumps(x, [[0.0, 0.0]], r, params, dt=1e-5, velocity=v, method="pebbles", **kw)
+    as_clumps = dataclasses_replace(as_clumps, pebbles=dem.bond_contacts(as_clumps.pebbles, params, gap=0.0))
+    plain = dem.bond_contacts(dem.init(x, r, params, dt=1e-5, velocity=v, rotation=True, **kw), params, gap=0.0)
+    a = run(clumps.clump_step, as_clumps, params, 200, save_every=200, keep_frames=False).state
+    b = run(dem.step, plain, params, 200, save_every=200, keep_frames=False).state
+    assert int(b.bonds.broken_mode[0]) == 1 and int(b.bonds.broken_step[0]) > 0  # tensile, during the run
+    assert int(a.pebbles.bonds.broken_mode[0]) == 1
+    assert int(a.pebbles.bonds.broken_step[0]) == int(b.bonds.broken_step[0])
+    np.testing.assert_allclose(np.asarray(a.pebbles.position), np.asarray(b.position), atol=1e-6)

@@ -34,6 +34,13 @@ Integration (leapfrog, second order, time-reversible):
 Contact dashpots use the half-step velocities (``V(n-1/2) + omega x r``), an
 O(dt) offset like the plain step without ``predict_velocity``.  PFC local
 damping (``init(..., local_damping=True)``) acts on the body force and torque.
+
+What else ``clump_step`` carries over from ``dem.step``: plane walls moving with
+their velocity, servo-controlled box walls (:func:`add_servo`; wall stresses from
+the pebbles' wall contacts), triangle meshes, rolling resistance and parallel
+bonds between pebbles of different clumps (with the step of breakage stamped).
+Several templates share one state (:func:`init_clumps`).  Fixed (kinematic)
+pebbles are refused.
 """
 
 from __future__ import annotations
@@ -355,6 +362,10 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
         ang_mom = inertia * omega
     peb_vel = velocity[body] + (np.cross(omega[body], arms) if dim == 3 else
                                 omega[body][:, None] * np.stack([-arms[:, 1], arms[:, 0]], -1))
+    for unsupported in ("fixed",):
+        if unsupported in init_kwargs:
+            raise ParameterError(f"init_clumps does not take {unsupported!r}: clump_step moves every body (kinematic "
+                                 "clumps are not implemented); prescribe wall or mesh motion instead")
     init_kwargs.setdefault("rotation", True)
     overlap_limit = init_kwargs.pop("max_initial_overlap", 0.1)
     allow_unstable_dt = bool(init_kwargs.pop("allow_unstable_dt", False))
@@ -477,6 +488,14 @@ def _check_clump_overlaps(pos, radius, body, limit: float = 0.1):
                              f"{ratio[a]:.1%} of the smaller radius (allowed up to {limit:.0%}); place the clumps apart")
 
 
+def add_servo(state: ClumpState, params, target_stress, **kwargs) -> ClumpState:
+    """Put the box walls of a clump sample under stress control (:func:`particlejax.dem.servo.add_servo`, same
+    arguments); :func:`clump_step` then moves them as ``dem.step`` does, from the pebbles' wall contacts."""
+    from particlejax.dem.servo import add_servo as add_pebble_servo
+
+    return dataclasses.replace(state, pebbles=add_pebble_servo(state.pebbles, params, target_stress, **kwargs))
+
+
 # -- step --------------------------------------------------------------------
 
 
@@ -487,6 +506,7 @@ def clump_step(state: ClumpState, params) -> ClumpState:
     dim = config.dim
     dt = peb.dt
     c = state.n_clumps
+    full_params = params
     contact = split(params)[0]
     arms = _arms(state)
     omega = angular_velocity(state)
@@ -513,6 +533,11 @@ def clump_step(state: ClumpState, params) -> ClumpState:
         acceleration=None if peb.acceleration is None else jnp.zeros_like(peb.acceleration),
         angular_acceleration=None if peb.angular_acceleration is None else jnp.zeros_like(peb.angular_acceleration))
     result = compute_forces(peb, params)
+    bonds = result.bonds
+    if bonds is not None:
+        from particlejax.dem.bonds import record_breakage
+
+        bonds = record_breakage(bonds, peb.step_count)  # as dem.step: the step each bond broke in
     force = jax.ops.segment_sum(result.force, state.body, num_segments=c) + state.mass[:, None] * contact.gravity
     moment = _cross(arms, result.force, dim)
     if result.torque is not None:
@@ -533,6 +558,15 @@ def clump_step(state: ClumpState, params) -> ClumpState:
     new_arms = _arms(new)
     new_omega = angular_velocity(new)
     walls = peb.walls
+    servo = peb.servo
+    if servo is not None:
+        from particlejax.dem.servo import servo_update
+
+        # wall stresses from this step's pebble contacts, as dem.step; the quasi-static gain cap's bulk density
+        # from the bodies' masses (each pebble carries its whole clump's mass for the dashpots: share it out)
+        count = jax.ops.segment_sum(jnp.ones_like(state.mass[state.body]), state.body, num_segments=c)
+        share = (state.mass / count)[state.body]
+        walls, servo = servo_update(dataclasses.replace(peb, mass=share), full_params)
     if walls is not None:
         walls = dataclasses.replace(walls, point=walls.point + walls.velocity * dt)
     if meshes is not None:
@@ -545,7 +579,7 @@ def clump_step(state: ClumpState, params) -> ClumpState:
         velocity=velocity[state.body] + _spin_cross(new_omega[state.body], new_arms, dim),
         angular_velocity=new_omega[state.body] if peb.angular_velocity is not None else None,
         shear=result.shear, wall_shear=result.wall_shear, rolling=result.rolling, wall_rolling=result.wall_rolling,
-        bonds=result.bonds, walls=walls, meshes=meshes, time=peb.time + dt, step_count=peb.step_count + 1,
+        bonds=bonds, walls=walls, servo=servo, meshes=meshes, time=peb.time + dt, step_count=peb.step_count + 1,
         overflow=peb.overflow | (neighbors.did_buffer_overflow != 0))
     return dataclasses.replace(new, pebbles=pebbles)
 
