@@ -350,6 +350,15 @@ def test_servo_walls_compact_a_clump_sample_to_the_target_stress():
     assert np.abs(np.asarray(end.velocity)).max() < 1e-2 * 0.05 * r / 2e-3  # 1% of the servo's speed cap
     extent = np.asarray(dem.servo.box_extent(end.pebbles.walls, end.pebbles.servo))
     assert np.all(extent < 0.7 * extent0)
+    # Love-Weber: in static equilibrium without body forces the average stress is the boundary traction (2%, as for
+    # spheres in tests/test_dem_analysis_servo.py); branch vectors between the bodies' centres of mass
+    from particlejax.dem import analysis
+
+    wall_stress = np.array([stress[:2].mean(), stress[2:].mean()])
+    np.testing.assert_allclose(np.diag(analysis.love_weber_stress(end, contact)), wall_stress, rtol=2e-2)
+    # the pebbles' own centres leave out the clumps' internal forces: far off here
+    pebble_centred = np.diag(analysis.love_weber_stress(end.pebbles, contact))
+    assert np.max(np.abs(pebble_centred / wall_stress - 1.0)) > 0.05
 
 
 def test_one_pebble_clumps_under_a_servo_follow_dem_step():

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import ParameterError
-from particlejax.dem.contact import contact_response, moment, spin_velocity
+from particlejax.dem.contact import contact_response, spin_velocity
 from particlejax.dem.params import split
 from particlejax.dem.state import DEMState, Walls
 
@@ -164,7 +164,17 @@ def box_volume(walls: Walls) -> float:
 
 def love_weber_stress(state: DEMState, params, volume: float | None = None, include_walls: bool = True,
                       include_bonds: bool = True) -> np.ndarray:
-    """Average stress tensor (dim, dim), compression-positive (module doc); ``volume`` defaults to the box walls'."""
+    """Average stress tensor (dim, dim), compression-positive (module doc); ``volume`` defaults to the box walls'.
+
+    A clump sample (a :class:`~particlejax.dem.clumps.ClumpState`) sums its pebbles' contacts with branch
+    vectors and wall arms from the bodies' centres of mass: a rigid body's contacts share one reference
+    point, and the pebble centres would leave out the forces the pebbles of a clump exert on each other."""
+    from particlejax.dem.clumps import ClumpState
+
+    centre = None
+    if isinstance(state, ClumpState):
+        centre = np.asarray(state.position)[np.asarray(state.body)]
+        state = state.pebbles
     if volume is None:
         if state.walls is None:
             if not state.config.periodic:
@@ -174,21 +184,25 @@ def love_weber_stress(state: DEMState, params, volume: float | None = None, incl
             volume = box_volume(state.walls)
     if not volume > 0:
         raise ParameterError(f"volume must be > 0; got {volume}")
-    c = contact_list(state, params)
-    # pair form: f on j times branch l = x_j - x_i, compression positive
-    sigma = np.einsum("ma,mb->ab", c["force"], c["branch"])
-    if include_bonds and state.bonds is not None:
-        b = bond_list(state, params)
-        pos = np.asarray(state.position)
-        branch = pos[b["j"]] - pos[b["i"]]
+    pos = np.asarray(state.position) if centre is None else centre
+
+    def branch_of(i, j):
+        branch = pos[j] - pos[i]
         if state.config.periodic:
             box = np.asarray(state.config.box)
             branch -= box * np.round(branch / box)
+        return branch
+
+    c = contact_list(state, params)
+    # pair form: f on j times branch l = x_j - x_i, compression positive
+    sigma = np.einsum("ma,mb->ab", c["force"], c["branch"] if centre is None else branch_of(c["i"], c["j"]))
+    if include_bonds and state.bonds is not None:
+        b = bond_list(state, params)
         f_on_j = -b["normal_force"][:, None] * b["normal"] + b["shear_force"]
-        sigma += np.einsum("ma,mb->ab", f_on_j, branch)
+        sigma += np.einsum("ma,mb->ab", f_on_j, branch_of(b["i"], b["j"]))
     if include_walls and state.walls is not None:
         w = wall_contact_list(state, params)
-        arm = w["point"] - np.asarray(state.position)[w["particle"]]
+        arm = w["point"] - pos[w["particle"]]
         sigma -= np.einsum("ma,mb->ab", w["force"], arm)
     sigma = sigma / volume
     return 0.5 * (sigma + sigma.T)
