@@ -404,3 +404,20 @@ def test_bond_between_one_pebble_clumps_breaks_at_the_step_dem_step_gives():
     assert int(a.pebbles.bonds.broken_mode[0]) == 1
     assert int(a.pebbles.bonds.broken_step[0]) == int(b.bonds.broken_step[0])
     np.testing.assert_allclose(np.asarray(a.pebbles.position), np.asarray(b.position), atol=1e-6)
+
+
+def test_porosity_of_a_clump_sample_counts_the_union_of_its_pebbles():
+    """Two dimers of overlapping discs (r = 0.5, centres 0.6 apart) in a 4 x 4 box: each clump's area is the union
+    2 pi r^2 - lens, lens = 2 r^2 acos(d / 2r) - (d / 2) sqrt(4 r^2 - d^2) (voxel integration, 1%); the porosity uses
+    it, where the pebbles' own porosity counts the lens twice."""
+    from particlejax.dem import analysis
+
+    r, d = 0.5, 0.6
+    lens = 2 * r**2 * math.acos(d / (2 * r)) - 0.5 * d * math.sqrt(4 * r**2 - d**2)
+    union = 2 * math.pi * r**2 - lens
+    contact = dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0))
+    state = clumps.init_clumps([[1.0, 1.0], [3.0, 3.0]], [[-d / 2, 0.0], [d / 2, 0.0]], r, contact, dt=1e-3,
+                               walls=dem.box_walls([0.0, 0.0], [4.0, 4.0]), resolution=128)
+    np.testing.assert_allclose(np.asarray(state.volume), union, rtol=1e-2)
+    np.testing.assert_allclose(analysis.porosity(state), 1.0 - 2 * union / 16.0, rtol=1e-2)
+    np.testing.assert_allclose(analysis.porosity(state.pebbles), 1.0 - 4 * math.pi * r**2 / 16.0, rtol=1e-6)

@@ -262,9 +262,20 @@ def coordination_number(state: DEMState, params, include_bonds: bool = False) ->
 
 
 def porosity(state: DEMState, volume: float | None = None) -> float:
-    """1 - (volume of the particles) / ``volume`` (default: the box walls' or the periodic box's)."""
+    """1 - (volume of the particles) / ``volume`` (default: the box walls' or the periodic box's).
+
+    A clump sample (:class:`~particlejax.dem.clumps.ClumpState`) counts each clump's own solid volume
+    (``state.volume``: the union of its overlapping pebbles), not the pebbles' sum."""
+    from particlejax.dem.clumps import ClumpState
+
+    clump_volume = None
+    if isinstance(state, ClumpState):
+        clump_volume = np.asarray(state.volume, float)
+        state = state.pebbles
     if volume is None:
         volume = box_volume(state.walls) if state.walls is not None else float(np.prod(state.config.box))
+    if clump_volume is not None:
+        return float(1.0 - np.sum(clump_volume) / volume)
     r = np.asarray(state.radius, float)
     solid = np.sum(4.0 / 3.0 * np.pi * r**3) if state.config.dim == 3 else np.sum(np.pi * r**2)
     return float(1.0 - solid / volume)

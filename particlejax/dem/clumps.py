@@ -228,6 +228,8 @@ class ClumpState:
       orientation: (C, 4) unit quaternions body -> world in 3D, (C,) angles in 2D.
       angular_momentum: (C, 3) world-frame (3D), (C,) (2D), half-step values.
       mass: (C,); inertia: (C, 3) principal moments (3D), (C,) (2D).
+      volume: (C,) solid volume (area in 2D) of each clump: the union of its pebbles (``method="voxel"``) or
+        their sum (``"pebbles"``, overlaps counted twice); what :func:`particlejax.dem.analysis.porosity` uses.
     """
 
     pebbles: DEMState
@@ -239,6 +241,7 @@ class ClumpState:
     angular_momentum: jax.Array
     mass: jax.Array
     inertia: jax.Array
+    volume: jax.Array
 
     @property
     def n_clumps(self) -> int:
@@ -352,6 +355,7 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
     arms = np.einsum("nij,nj->ni", rot[body], offset)
     peb_pos = position[body] + arms
     mass = np.array([props[t]["mass"] for t in template], float).reshape(c)
+    solid = np.array([props[t]["volume"] for t in template], float).reshape(c)
     velocity = np.zeros((c, dim)) if velocity is None else np.asarray(velocity, float).reshape(c, dim)
     spin_shape = (c, 3) if dim == 3 else (c,)
     omega = np.zeros(spin_shape) if angular_velocity is None else np.asarray(angular_velocity, float).reshape(spin_shape)
@@ -390,7 +394,7 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
     state = ClumpState(pebbles=pebbles, body=jnp.asarray(body, jnp.int32), offset=jnp.asarray(offset, f),
                        position=jnp.asarray(position, f), velocity=jnp.asarray(velocity, f),
                        orientation=jnp.asarray(orientation, f), angular_momentum=jnp.asarray(ang_mom, f),
-                       mass=jnp.asarray(mass, f), inertia=jnp.asarray(inertia, f))
+                       mass=jnp.asarray(mass, f), inertia=jnp.asarray(inertia, f), volume=jnp.asarray(solid, f))
     check_clump_time_step(state, params, density, allow_unstable_dt)
     return state
 
