@@ -48,7 +48,6 @@ from jax_md import partition
 
 from particlejax import dem
 from particlejax.core.runner import run
-from particlejax.dem import generate
 
 HERE = Path(__file__).resolve().parent
 PEERS = HERE.parent.parent / "shared" / "peers"

@@ -10,7 +10,7 @@ Writes calibration/results/lj_sigma_derivative_<N>.json.  Results: docs/calibrat
 """
 import os
 import sys, math, time, json
-import numpy as np, jax, jax.numpy as jnp
+import numpy as np, jax.numpy as jnp
 from particlejax.calibrate import md as cmd
 from particlejax.core import precision
 

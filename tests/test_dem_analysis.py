@@ -6,7 +6,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

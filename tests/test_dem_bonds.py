@@ -14,7 +14,7 @@ from particlejax import dem
 from particlejax.core import ParameterError
 from particlejax.core.precision import precision
 from particlejax.core.runner import rollout, run
-from particlejax.dem.bonds import bond_loads, section
+from particlejax.dem.bonds import section
 from particlejax.dem.step import compute_forces
 
 R = 0.5

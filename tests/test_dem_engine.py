@@ -1,6 +1,5 @@
 """DEM engine behaviour: history across rebuilds, overflow redo, blow-up messages, input validation."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp

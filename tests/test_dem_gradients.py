@@ -1,12 +1,10 @@
 """jax.grad of DEM observables against central finite differences, in float64."""
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from particlejax import dem
 from particlejax.core.precision import precision

@@ -1,6 +1,5 @@
 """SPH tests: kernels, bad input, gradients vs finite differences, and every verification case at size "small"."""
 
-import warnings
 
 import jax
 import jax.numpy as jnp

@@ -11,7 +11,7 @@ import pytest
 
 from particlejax.core import ParameterError, precision, replace
 from particlejax.core.runner import _advance
-from particlejax.sph import Scene, native, step
+from particlejax.sph import native, step
 from particlejax.sph.cases import dam_break, poiseuille, toy_star
 
 pytestmark = pytest.mark.skipif(not native.available(), reason="no C++ compiler for the native SPH kernel")

@@ -33,7 +33,6 @@ so :func:`particlejax.calibrate.optimize.calibrate_curves` and
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import jax

@@ -33,7 +33,7 @@ import numpy as np
 
 from particlejax.core.runner import run
 from particlejax.core.verify import Case, Row
-from particlejax.dem.init import box_walls, init, make_walls
+from particlejax.dem.init import init, make_walls
 from particlejax.dem.params import HertzMindlin, LinearContact
 from particlejax.dem.step import energy, forces, step
 
