@@ -366,10 +366,9 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
         ang_mom = inertia * omega
     peb_vel = velocity[body] + (np.cross(omega[body], arms) if dim == 3 else
                                 omega[body][:, None] * np.stack([-arms[:, 1], arms[:, 0]], -1))
-    for unsupported in ("fixed",):
-        if unsupported in init_kwargs:
-            raise ParameterError(f"init_clumps does not take {unsupported!r}: clump_step moves every body (kinematic "
-                                 "clumps are not implemented); prescribe wall or mesh motion instead")
+    if "fixed" in init_kwargs:
+        raise ParameterError("init_clumps does not take 'fixed': clump_step moves every body (kinematic clumps are not "
+                             "implemented); prescribe wall or mesh motion instead")
     init_kwargs.setdefault("rotation", True)
     overlap_limit = init_kwargs.pop("max_initial_overlap", 0.1)
     allow_unstable_dt = bool(init_kwargs.pop("allow_unstable_dt", False))
@@ -567,10 +566,8 @@ def clump_step(state: ClumpState, params) -> ClumpState:
         from particlejax.dem.servo import servo_update
 
         # wall stresses from this step's pebble contacts, as dem.step; the quasi-static gain cap's bulk density
-        # from the bodies' masses (each pebble carries its whole clump's mass for the dashpots: share it out)
-        count = jax.ops.segment_sum(jnp.ones_like(state.mass[state.body]), state.body, num_segments=c)
-        share = (state.mass / count)[state.body]
-        walls, servo = servo_update(dataclasses.replace(peb, mass=share), full_params)
+        # from the bodies' masses (each pebble carries its whole clump's mass for the dashpots)
+        walls, servo = servo_update(peb, full_params, total_mass=jnp.sum(state.mass))
     if walls is not None:
         walls = dataclasses.replace(walls, point=walls.point + walls.velocity * dt)
     if meshes is not None:

@@ -125,24 +125,28 @@ def dense_modulus(state: DEMState, params) -> jax.Array:
     return 0.5 * z * k_mean * jnp.sum((2.0 * state.radius) ** 2) / (dim * jnp.prod(box_extent_of(state.walls)))
 
 
-def bulk_density(state: DEMState) -> jax.Array:
-    return jnp.sum(state.mass) / jnp.prod(box_extent_of(state.walls))
+def bulk_density(state: DEMState, total_mass=None) -> jax.Array:
+    """Particle mass / box volume; ``total_mass`` overrides the sum of ``state.mass`` (clumps: the bodies' masses)."""
+    return (jnp.sum(state.mass) if total_mass is None else total_mass) / jnp.prod(box_extent_of(state.walls))
 
 
-def quasi_static_gain(state: DEMState, params, beta) -> jax.Array:
+def quasi_static_gain(state: DEMState, params, beta, total_mass=None) -> jax.Array:
     """``beta / sqrt(rho_bulk M)`` (module doc): the largest wall gain whose time constant spans 1 / beta wave transits."""
-    return beta / jnp.sqrt(bulk_density(state) * dense_modulus(state, params))
+    return beta / jnp.sqrt(bulk_density(state, total_mass) * dense_modulus(state, params))
 
 
-def servo_update(state: DEMState, params) -> tuple[Walls, Servo]:
-    """New wall velocities from this step's wall stresses (called by ``step``)."""
+def servo_update(state: DEMState, params, total_mass=None) -> tuple[Walls, Servo]:
+    """New wall velocities from this step's wall stresses (called by ``step`` and ``clumps.clump_step``).
+
+    ``total_mass``: the sample's mass for the quasi-static gain cap, where ``state.mass`` does not sum to it (a
+    clump sample's pebbles each carry their whole clump's mass); default ``sum(state.mass)``."""
     contact = split(params)[0]
     servo, walls = state.servo, state.walls
     load, k_sum, _ = wall_loads(state, contact)
     area = wall_areas(walls, servo.lower, servo.upper)
     stress = load / area
     limit = area / (jnp.where(k_sum > 0, k_sum, 1.0) * state.dt)  # gain giving alpha = 1
-    gain = jnp.minimum(jnp.minimum(servo.gain, servo.relaxation * limit), quasi_static_gain(state, params, servo.quasi_static))
+    gain = jnp.minimum(jnp.minimum(servo.gain, servo.relaxation * limit), quasi_static_gain(state, params, servo.quasi_static, total_mass))
     # no contact yet: approach at max_speed, unless the target is zero (an unconfined side stays put)
     speed = jnp.where(k_sum > 0, gain * (servo.target - stress), jnp.where(servo.target > 0, servo.max_speed, 0.0))
     speed = jnp.clip(speed, -servo.max_speed, servo.max_speed)
