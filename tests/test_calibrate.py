@@ -1,5 +1,6 @@
 """particlejax.calibrate: spaces, targets, losses, optimisers, Laplace uncertainty, gradients of the scene losses."""
 
+import dataclasses
 import math
 
 import jax
@@ -208,6 +209,43 @@ def test_compression_loss_gradient_matches_finite_differences():
             fd = _fd(lambda v: vg(v, target)[0][0], point, name)
             assert fd != 0.0
             assert float(grad[name]) == pytest.approx(fd, rel=1e-3), name
+
+
+def test_compression_curves_are_nan_when_the_neighbour_table_overflowed(monkeypatch):
+    # A 2D jammed sample never outgrows its table at these sizes (a disc has at most ~8 listed partners), so
+    # the overflow is injected: every test state starts with the sticky flag set, as after a step that overflowed.
+    kw = dict(n_side=3, load_time=0.2, n_points=20)
+    scenes.compression(**kw)  # prepares (and caches) the packing with the real dem.init
+    real_init = scenes.dem.init
+    monkeypatch.setattr(scenes.dem, "init", lambda *a, **k: dataclasses.replace(real_init(*a, **k), overflow=jnp.array(True)))
+    model = scenes.compression(**kw, capacity_multiplier=2.0)
+    two = {k: jnp.full(2, v) for k, v in model.truth.items()}
+    for curves in (jax.jit(model.curves)(model.truth), jax.jit(model.batch_curves)(two)):
+        assert set(curves) == set(model.units)
+        assert all(np.all(np.isnan(np.asarray(c))) for c in curves.values())
+    # (the same scene's curves without the flag are finite: every other compression test evaluates them)
+    with pytest.raises(ParameterError, match=r"capacity_multiplier must be in \[1, inf\)"):
+        scenes.compression(**kw, capacity_multiplier=0.5)
+
+
+def test_a_start_whose_loss_is_nan_stops_unconverged_and_says_why():
+    space = spaces.ParameterSpace([spaces.Parameter("k", 0.0, math.inf, "log")])
+    loss = lambda v: jnp.where(v["k"] > 5.0, jnp.nan, jnp.log(v["k"] / 2.0) ** 2)  # noqa: E731
+    res = optimize.calibrate(loss, space, {"k": np.array([8.0, 1.0])}, max_iterations=30, progress=False)
+    assert list(res.converged) == [False, True]
+    assert "NaN/Inf" in res.reason[0] and "neighbour table overflowed" in res.reason[0]
+    assert res.start_values["k"][1] == pytest.approx(2.0, rel=1e-4)
+
+
+def test_sweep_warns_of_nan_outputs_and_keeps_their_rows():
+    from particlejax.calibrate import sweep
+
+    space = spaces.ParameterSpace([spaces.Parameter("k", 1.0, 10.0, "linear", "")])
+    fn = lambda v: {"y": jnp.where(v["k"] > 5.0, jnp.nan, v["k"]) * jnp.ones(3)}  # noqa: E731
+    with pytest.warns(RuntimeWarning, match=r"2 of 4 points gave NaN/Inf outputs.*neighbour table overflowed"):
+        res = sweep.sweep(fn, space, points={"k": np.array([1.0, 6.0, 2.0, 9.0])}, chunk_size=2, plot=False)
+    assert res.outputs["y"].shape == (4, 3)
+    np.testing.assert_array_equal(np.isnan(res.outputs["y"][:, 0]), [False, True, False, True])
 
 
 @pytest.mark.parametrize("method", ["lbfgs", "adam"])

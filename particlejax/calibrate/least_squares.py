@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.calibrate.optimize import CalibrationResult
+from particlejax.calibrate.optimize import NAN_CAUSE, CalibrationResult
 from particlejax.calibrate.spaces import ParameterSpace
 from particlejax.core import ParameterError
 
@@ -92,7 +92,7 @@ def levenberg_marquardt(
     reason, it = f"max_iterations ({max_iterations}) reached", 0
     for it in range(1, max_iterations + 1):
         if not np.isfinite(loss):
-            reason = "residual is NaN/Inf at the start point"
+            reason = f"residual is NaN/Inf at the start point: {NAN_CAUSE}"
             break
         if loss <= ftol:
             reason = f"loss <= ftol ({ftol:g})"

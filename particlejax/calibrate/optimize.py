@@ -35,6 +35,9 @@ from particlejax.calibrate.spaces import ParameterSpace
 from particlejax.core import ParameterError
 
 METHODS = ("adam", "lbfgs")
+# what a NaN/Inf loss or output means, in the messages of the optimisers and the sweep
+NAN_CAUSE = ("the simulation blew up (check dt against the stiffest parameters) or a scene's fixed-capacity "
+             "neighbour table overflowed (scenes.compression: raise capacity_multiplier)")
 
 
 @dataclasses.dataclass
@@ -269,7 +272,7 @@ def calibrate(
         hist["evaluations"].append(evaluations.copy())
         for s in np.nonzero(active)[0]:
             if not np.isfinite(value[s]):
-                done[s], reason[s] = True, "loss is NaN/Inf (simulation blew up: check dt against the stiffest parameters)"
+                done[s], reason[s] = True, f"loss is NaN/Inf: {NAN_CAUSE}"
                 continue
             if value[s] <= loss_tol:
                 done[s], reason[s] = True, f"loss <= loss_tol ({loss_tol:g})"
@@ -319,7 +322,7 @@ def calibrate(
         history=history,
         evaluations=evaluations,
         iterations=it,
-        converged=np.array([r.startswith(("loss", "|grad|", "no relative")) for r in reason]),
+        converged=np.array([r.startswith(("loss <=", "|grad|", "no relative")) for r in reason]),  # not "loss is NaN"
         reason=reason,
         names=space.names,
         method=method,

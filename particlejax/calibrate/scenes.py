@@ -34,6 +34,7 @@ from particlejax import dem
 from particlejax.calibrate.batching import batched_rollout, stack
 from particlejax.calibrate.spaces import Parameter, ParameterSpace
 from particlejax.core import ParameterError
+from particlejax.core.validation import check_range
 from particlejax.core.runner import rollout
 from particlejax.dem.step import wall_contacts
 
@@ -235,7 +236,8 @@ def _prepare(n_side: int, seed: int, r_mean: float, poly: float, stiffness: floa
 
 def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: float = 0.02, unload: float = 0.5,
                 load_time: float = 0.8, dt: float = 2e-3, save_every: int = 10, shear_ratio: float = 0.5,
-                pressure: float = 5.0, truth=None, initial=None, n_points: int = 40) -> CurveModel:
+                pressure: float = 5.0, truth=None, initial=None, n_points: int = 40, capacity_multiplier: float = 3.0,
+                min_neighbours: int | None = None) -> CurveModel:
     """Strain-controlled load-unload test of ``n_side**2`` polydisperse discs (mean radius 0.5, density 1) in a walled box.
 
     Preparation (fixed, not calibrated): a jittered triangular lattice is
@@ -248,7 +250,16 @@ def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: 
     (force per unit length, 2D); ``setup["strain"]`` is the axial strain at ``x``.
     With ``n_packings > 1`` the test runs (vmapped) on that many packings
     (seeds ``seed ... seed + n_packings - 1``) and the curves are ensemble means.
+
+    ``capacity_multiplier`` and ``min_neighbours`` size the neighbour table as in
+    :func:`particlejax.dem.init`; inside the compiled curves it cannot grow.  A run
+    whose table overflowed would miss contacts, so its curves are NaN (never
+    plausible but wrong numbers); the optimisers and the sweep report NaN results
+    with this cause.  A host callback that raised instead would cost ~0.1-0.7 ms
+    per call (1 core), 10-40 % of a small test's forward, for an overflow that a
+    2D jammed sample (at most ~8 listed partners per disc) does not reach at the defaults.
     """
+    check_range("capacity_multiplier", capacity_multiplier, 1.0)
     truth = dict(truth or {"normal_stiffness": 2e3, "friction": 0.4, "normal_damping": 0.3})
     initial = dict(initial or {"normal_stiffness": 3e3, "friction": 0.2, "normal_damping": 0.45})
     space = ParameterSpace([
@@ -274,7 +285,7 @@ def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: 
         return dem.init(position, radius, stiff, dt=dt, density=1.0, walls=walls, box=(width, height * 1.05),
                         origin=(0.0, 0.0), rotation=True, friction=True, max_initial_overlap=0.2, **capacity)
 
-    states = [build(*sample, capacity_multiplier=3.0) for sample in samples]
+    states = [build(*sample, capacity_multiplier=capacity_multiplier, min_neighbours=min_neighbours) for sample in samples]
     if n_packings > 1:  # one neighbour-table width for the ensemble (the widest packing's)
         width_max = max(int(s.neighbors.idx.shape[1]) for s in states)
         states = [build(*sample, capacity_multiplier=1.0, min_neighbours=width_max) for sample in samples]
@@ -292,13 +303,15 @@ def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: 
 
     def one(state, params):
         state, s1 = observed_rollout(dem.step, with_wall_speed(state, -speed), params, n_load, save_every, wall_stress)
-        _, s2 = observed_rollout(dem.step, with_wall_speed(state, speed), params, n_unload, save_every, wall_stress)
-        return jnp.concatenate([s1, s2])  # (frames, 2): sigma_xx, sigma_yy
+        state, s2 = observed_rollout(dem.step, with_wall_speed(state, speed), params, n_unload, save_every, wall_stress)
+        # the flag is sticky (any step of either stage); a table that overflowed dropped contacts: no curve
+        return jnp.where(state.overflowed(), jnp.nan, jnp.concatenate([s1, s2]))  # (frames, 2): sigma_xx, sigma_yy
 
     def many(states, params):  # stacked states and params (K,): one neighbour decision for all K runs
         states, s1 = batched_rollout(dem.step, with_wall_speed(states, -speed), params, n_load, save_every, wall_stress)
-        _, s2 = batched_rollout(dem.step, with_wall_speed(states, speed), params, n_unload, save_every, wall_stress)
-        return jnp.concatenate([s1, s2], axis=1)  # (K, frames, 2)
+        states, s2 = batched_rollout(dem.step, with_wall_speed(states, speed), params, n_unload, save_every, wall_stress)
+        stress = jnp.concatenate([s1, s2], axis=1)  # (K, frames, 2)
+        return jnp.where(states.overflowed()[:, None, None], jnp.nan, stress)
 
     def contact(values):
         return _linear(ref, normal_stiffness=values["normal_stiffness"],

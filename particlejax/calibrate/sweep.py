@@ -26,12 +26,14 @@ import itertools
 import math
 import os
 import sys
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from particlejax.calibrate.optimize import NAN_CAUSE
 from particlejax.calibrate.spaces import ParameterSpace
 from particlejax.core import ParameterError
 
@@ -173,6 +175,14 @@ def sweep(
         bar.close()
     res = SweepResult(pts, {k: np.concatenate(v) for k, v in outputs.items()}, design if points is None else "points",
                       n_dev, jax.process_count(), chunk)
+    bad = np.zeros(m, bool)
+    for v in res.outputs.values():
+        if np.issubdtype(v.dtype, np.inexact):
+            bad |= ~np.all(np.isfinite(v.reshape(m, -1)), axis=1)
+    if np.any(bad):  # kept (as NaN/Inf) in the results and files: a row per design point
+        first = {k: float(pts[k][np.argmax(bad)]) for k in space.names}
+        warnings.warn(f"sweep {name!r}: {int(bad.sum())} of {m} points gave NaN/Inf outputs (the first at {first}): "
+                      f"{NAN_CAUSE}", RuntimeWarning, stacklevel=2)
     if out_dir is not None and jax.process_index() == 0:
         write(res, out_dir, name, plot=plot)
     return res
