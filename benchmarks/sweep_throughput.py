@@ -9,14 +9,18 @@ Three ways to run the 64 sets: ``sequential`` (the jitted single run called 64 t
 select, so every member rebuilds every step) and ``batched`` (``model.batch_curves``: one
 rebuild decision per step for the batch, :mod:`particlejax.calibrate.batching`; for the lone
 sphere a plain vmap, since a one-particle scene keeps no neighbour list).
+A reference row times the same sphere written by hand as three scalars (``minimal_ball``): the
+most that batching gives this scene on XLA's CPU backend.
 Compilation excluded; best of ``--repeats`` timings.  Target (issue 7): >= 10x on this CPU for a small scene.
 """
 
 import argparse
 from pathlib import Path
 import time
+import types
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from _calib_common import machine, write_json
@@ -76,17 +80,56 @@ def measure(model, n=64, repeats=3):
             "speedup_batched_cpu": cpu[0] / cpu[2], "batch_scaling": scaling}
 
 
+def minimal_ball(model):
+    """The bouncing sphere written by hand as three scalars (z, v, a): same contact law, leapfrog and
+    predicted dashpot velocity as ``dem.step``, none of its generality (no walls array, no fixed mask,
+    no (N, dim) layout).  Its speedup is the ceiling that batching reaches for this scene on XLA's CPU
+    backend, whatever the library's step does."""
+    setup = model.setup
+    dt, radius, z0 = setup["dt"], setup["radius"], setup["drop_height"]
+    mass = float(setup["state"].mass[0])
+    n_steps, save_every = int(setup["n_steps"]), int(setup["save_every"])
+
+    def curves(values):
+        k = values["normal_stiffness"]
+        c = 2.0 * scenes.restitution_to_damping_ratio(values["restitution"]) * jnp.sqrt(k * mass)
+
+        def step(carry, _):
+            z, v, a = carry
+            overlap = radius - z
+            force = jnp.where(overlap > 0, k * overlap - c * (v + 0.5 * dt * a), 0.0)
+            a = force / mass - 9.81
+            v = v + a * dt
+            return (z + v * dt, v, a), None
+
+        def segment(carry, _):
+            carry = jax.lax.scan(step, carry, None, length=save_every)[0]
+            return carry, carry[0]
+
+        zero = jnp.zeros((), jnp.float32)
+        _, z = jax.lax.scan(segment, (zero + z0, zero, zero), None, length=n_steps // save_every)
+        return {"height": jnp.concatenate([jnp.array([z0], jnp.float32), z])}
+
+    return types.SimpleNamespace(name="hand-written ball", truth=model.truth, setup=setup, curves=curves,
+                                 batch_curves=jax.vmap(curves))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--json", default=str(RESULTS / "sweep_throughput.json"))
     ap.add_argument("--n", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    results = [measure(scenes.bouncing_sphere(duration=0.5, dt=5e-4, save_every=10), args.n, args.repeats),
+    sphere = scenes.bouncing_sphere(duration=0.5, dt=5e-4, save_every=10)
+    results = [measure(sphere, args.n, args.repeats),
                measure(scenes.compression(n_side=3, load_time=0.2, n_points=20), args.n, args.repeats)]
+    minimal = minimal_ball(sphere)
+    reference = measure(minimal, args.n, args.repeats)
+    ref_sphere = float(np.max(np.abs(np.asarray(jax.jit(minimal.curves)(sphere.truth)["height"])
+                                     - np.asarray(jax.jit(sphere.curves)(sphere.truth)["height"]))))
     print(f"{'scene':<16} {'steps':>5} {'sequential [s]':>14} {'naive vmap [s]':>14} {'batched [s]':>11} "
           f"{'speedup':>8} {'(naive)':>8} {'rel diff':>9}")
-    for r in results:
+    for r in results + [reference]:
         print(f"{r['scene']:<16} {r['steps']:>5} {r['sequential_s']:>14.3f} {r['naive_vmap_s']:>14.3f} {r['batched_s']:>11.3f} "
               f"{r['speedup_batched']:>8.1f} {r['speedup_naive_vmap']:>8.2f} {r['max_rel_diff_batched_vs_sequential']:>9.1e}")
     for r in results:
@@ -97,7 +140,11 @@ def main():
           "batch amortises per-kernel overhead only: a single run whose step is already a few fused loops (the lone "
           f"sphere: {results[0]['per_step_single_us']:.2g} us/step) or arithmetic-bound (9 discs x 18 slots) has "
           "little to amortise on a CPU.")
-    write_json(args.json, {"benchmark": "sweep_throughput", "results": results, "target_speedup": 10.0, "machine": machine()})
+    print(f"reference: the same sphere as three hand-written scalars (benchmark's minimal_ball; its height curve "
+          f"differs from the library's by at most {ref_sphere:.1e} m): {reference['speedup_batched']:.1f}x, "
+          f"single run {reference['per_step_single_us']:.2g} us/step -- the ceiling of batching for this scene here.")
+    write_json(args.json, {"benchmark": "sweep_throughput", "results": results, "reference_minimal_ball": reference,
+                           "reference_max_height_diff_m": ref_sphere, "target_speedup": 10.0, "machine": machine()})
 
 
 if __name__ == "__main__":
