@@ -101,7 +101,6 @@ def main() -> None:
           f"{unc.correlation[0, 1]:+.3f}; {res.samples_drawn} configurations sampled; {time.perf_counter() - t0:.0f} s")
     # identifiability: the same Jacobian restricted to the energies or to the pressures
     ident = {}
-    m = len(points)
     for label, rows in (("energy only", slice(0, None, 2)), ("pressure only", slice(1, None, 2)), ("both", slice(None))):
         jac = res.jacobian[rows]
         h = jac.T @ jac

@@ -35,6 +35,7 @@ __all__ = [
     "flows",
     "io",
     "lattice",
+    "native",
     "UnitConverter",
     "TRT_MAGIC_HALFWAY",
     "Geometry",
