@@ -86,6 +86,28 @@ def test_sph_gradient_matches_finite_differences():
     _grad_vs_fd(lambda: fluids.sph_channel(particles_across=8, times=(0.05,)))
 
 
+def test_sph_profiles_are_nan_when_the_neighbour_table_overflowed(monkeypatch):
+    # a start-up channel keeps its rows, so its table never overflows: the sticky flag is injected at the start
+    import dataclasses
+
+    from jax_md import partition
+
+    from particlejax.sph import cases
+
+    real = cases.poiseuille
+
+    def overflowed(*a, **k):
+        state, params, force = real(*a, **k)
+        error = state.nbrs.error.update(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW, True)
+        return dataclasses.replace(state, nbrs=dataclasses.replace(state.nbrs, error=error)), params, force
+
+    clean = fluids.sph_channel(particles_across=8, times=(0.05,))
+    monkeypatch.setattr(cases, "poiseuille", overflowed)
+    model = fluids.sph_channel(particles_across=8, times=(0.05,))
+    assert all(np.all(np.isfinite(np.asarray(c))) for c in jax.jit(clean.curves)(clean.truth).values())
+    assert all(np.all(np.isnan(np.asarray(c))) for c in jax.jit(model.curves)(model.truth).values())
+
+
 def test_bad_inputs_raise():
     with pytest.raises(ParameterError, match="viscosity"):
         fluids.lbm_channel(viscosity=-1.0)

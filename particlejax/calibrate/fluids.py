@@ -77,7 +77,7 @@ def _profiles_at(step_fn, state, steps: list[int], observe):
 
     One ``lax.scan`` over segments of ``gcd(steps)`` steps (one compiled loop body whatever
     the number of save times; unrolling a loop per save time multiplied the compile time),
-    then the requested segments are picked.
+    then the requested segments are picked.  Returns ``(final_state, observed)``.
     """
     seg = math.gcd(*steps)
     n_seg = steps[-1] // seg
@@ -86,9 +86,9 @@ def _profiles_at(step_fn, state, steps: list[int], observe):
         s = jax.lax.fori_loop(0, seg, lambda _, x: step_fn(x), s)
         return s, observe(s)
 
-    _, obs = jax.lax.scan(body, state, None, length=n_seg)
+    final, obs = jax.lax.scan(body, state, None, length=n_seg)
     pick = np.asarray(steps) // seg - 1
-    return obs[pick]
+    return final, obs[pick]
 
 
 # ---------------------------------------------------------------------------------------------- LBM
@@ -144,7 +144,7 @@ def lbm_channel(
             tau=tau, body_force=jnp.stack([force_lat, jnp.zeros((), dtype)]),
         )
         state = lbm.init(geo, dtype=dtype)
-        profiles = _profiles_at(lambda s: lbm.step(s, params), state, steps,
+        _, profiles = _profiles_at(lambda s: lbm.step(s, params), state, steps,
                                 lambda s: lbm.macroscopic(s, params)[1][1:-1, 0, 0] * (dx / dt))
         return {name: profiles[i] for i, name in enumerate(names)}
 
@@ -225,7 +225,9 @@ def sph_channel(
         # (a change far below float32 resolution of the profiles).
         state = replace(state, velocity=state.velocity.at[:nf, 0].add(jnp.asarray(1e-9 * v_max, dtype)))
         avg = jnp.asarray(one_hot, dtype)
-        profiles = _profiles_at(lambda s: sph.step(s, params), state, steps, lambda s: avg @ s.velocity[:nf, 0])
+        final, profiles = _profiles_at(lambda s: sph.step(s, params), state, steps, lambda s: avg @ s.velocity[:nf, 0])
+        # a neighbour table that overflowed (sticky flag) dropped neighbours: NaN, not plausible wrong profiles
+        profiles = jnp.where(final.overflowed(), jnp.nan, profiles)
         return {name: profiles[i] for i, name in enumerate(names)}
 
     truth = {"viscosity": float(viscosity)}
