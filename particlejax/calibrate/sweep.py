@@ -120,6 +120,9 @@ def sweep(
       batch_fn: optional batched form of ``fn`` (dict of (B,) arrays -> outputs with a leading B axis),
         used instead of ``jax.vmap(fn)``; for DEM scenes ``CurveModel.batch_curves`` makes one
         neighbour-list decision per step for the whole chunk (see :mod:`particlejax.calibrate.batching`).
+
+    Points whose outputs hold NaN/Inf (a run that blew up, or a scene whose fixed-capacity neighbour table
+    overflowed) keep their rows in the result and the files; a ``RuntimeWarning`` says how many and where.
     """
     if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
         raise ParameterError(f"chunk_size must be an integer >= 1; got {chunk_size!r}")
