@@ -44,6 +44,31 @@ def test_space_rejects_bad_input_naming_the_parameter():
         space.inverse({"nu": 0.5})
 
 
+@pytest.mark.parametrize("scene, kwargs, message", [
+    ("compression", dict(n_side=1), r"n_side must be an integer >= 2"),
+    ("compression", dict(n_side=2.5), r"n_side must be an integer >= 2"),
+    ("compression", dict(n_packings=0), r"n_packings must be an integer >= 1"),
+    ("compression", dict(strain=0.0), r"strain must be in \(0, 1\)"),
+    ("compression", dict(unload=-1.0), r"unload \(fraction of the strain taken back\) must be in \(0, 1\]"),
+    ("compression", dict(load_time=0.0), r"load_time must be in \(0, inf\)"),
+    ("compression", dict(save_every=0), r"save_every must be an integer >= 1"),
+    ("compression", dict(pressure=-1.0), r"pressure must be in \(0, inf\)"),
+    ("compression", dict(shear_ratio=-1.0), r"shear_ratio must be in \[0, inf\)"),
+    ("compression", dict(n_points=1), r"n_points must be an integer >= 2"),
+    ("compression", dict(truth={"normal_stiffness": 2e3, "friction": 0.4}), r"truth must give exactly.*missing \['normal_damping'\]"),
+    ("compression", dict(initial={"normal_stiffness": 2e3, "friction": 2.5, "normal_damping": 0.3}), r"initial: friction must be in \(0, 2\)"),
+    ("bouncing_sphere", dict(dt=0.0), r"dt must be in \(0, inf\)"),
+    ("bouncing_sphere", dict(save_every=0), r"save_every must be an integer >= 1"),
+    ("bouncing_sphere", dict(duration=-1.0), r"duration must be in \(0, inf\)"),
+    ("bouncing_sphere", dict(truth={"restitution": 1.5, "normal_stiffness": 2e4}), r"truth: restitution must be in \(0.05, 0.995\)"),
+])
+def test_scenes_refuse_bad_settings_naming_the_parameter_and_range(scene, kwargs, message):
+    # each is refused before any preparation runs (these used to raise ZeroDivisionError, IndexError,
+    # UnboundLocalError, or to build a meaningless scene: no discs, strain 0, restitution 1.5)
+    with pytest.raises(ParameterError, match=message):
+        scenes.MODELS[scene](**kwargs)
+
+
 def test_csv_target_round_trip_with_units_and_resampling(tmp_path):
     path = tmp_path / "t.csv"
     x = np.linspace(0, 1, 11)
