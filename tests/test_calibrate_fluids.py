@@ -115,3 +115,15 @@ def test_bad_inputs_raise():
         fluids.lbm_channel(times=(0.1, 0.05))
     with pytest.raises(ParameterError, match="dt_fraction"):
         fluids.sph_channel(dt_fraction=0.3)
+    # these used to pass silently (a negative start viscosity, a misspelt name) or divide by zero
+    with pytest.raises(ParameterError, match=r"initial: viscosity must be in \(0, inf\]"):
+        fluids.sph_channel(initial={"viscosity": -1.0})
+    with pytest.raises(ParameterError, match=r"initial must give exactly.*unknown \['visc'\]"):
+        fluids.lbm_channel(initial={"visc": 1e-6, "pressure_gradient": 8.0})
+    with pytest.raises(ParameterError, match=r"particles_across must be an integer >= 4; got 0"):
+        fluids.sph_channel(particles_across=0)
+    for name in ("width", "v_max"):
+        with pytest.raises(ParameterError, match=rf"{name} must be in \(0, inf\)"):
+            fluids.sph_channel(**{name: 0.0})
+    with pytest.raises(ParameterError, match=r"nodes must be an integer >= 4; got 16.0"):
+        fluids.lbm_channel(nodes=16.0)

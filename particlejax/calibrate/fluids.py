@@ -41,7 +41,7 @@ import numpy as np
 
 from particlejax.calibrate.scenes import CurveModel
 from particlejax.calibrate.spaces import Parameter, ParameterSpace
-from particlejax.core import ParameterError, check_positive, replace
+from particlejax.core import ParameterError, check_integer, check_positive, replace
 
 
 def startup_poiseuille(y, t, width: float, pressure_gradient: float, viscosity: float, density: float = 1.0, terms: int = 200):
@@ -120,8 +120,7 @@ def lbm_channel(
 
     for name, value in (("width", width), ("viscosity", viscosity), ("pressure_gradient", pressure_gradient), ("density", density)):
         check_positive(name, value)
-    if not isinstance(nodes, int) or nodes < 4:
-        raise ParameterError(f"nodes must be an integer >= 4; got {nodes!r}")
+    check_integer("nodes", nodes, 4)
     if not reference_tau > 0.5:
         raise ParameterError(f"reference_tau must be in (0.5, inf); got {reference_tau}")
     dx = width / nodes
@@ -153,7 +152,7 @@ def lbm_channel(
         Parameter("viscosity", 0.0, math.inf, "log", "m^2/s"),
         Parameter("pressure_gradient", 0.0, math.inf, "log", "Pa/m"),
     ])
-    start = initial or {"viscosity": 1.5 * viscosity, "pressure_gradient": 0.5 * pressure_gradient}
+    start = space.point(initial or {"viscosity": 1.5 * viscosity, "pressure_gradient": 0.5 * pressure_gradient}, "initial")
     units = {n: "m/s" for n in names}
     return CurveModel("lbm_channel", space, y, "y", "m", units, curves, truth, start,
                       setup={"dx": dx, "dt": dt, "steps": steps, "times": snapped, "width": width,
@@ -183,8 +182,9 @@ def sph_channel(
     """
     from particlejax.sph import cases
 
-    check_positive("viscosity", viscosity)
-    check_positive("dt_fraction", dt_fraction)
+    check_integer("particles_across", particles_across, 4)  # the SPH case's smallest resolvable channel
+    for name, value in (("width", width), ("viscosity", viscosity), ("v_max", v_max), ("dt_fraction", dt_fraction)):
+        check_positive(name, value)
     if dt_fraction >= 0.25:
         raise ParameterError(f"dt_fraction must be in (0, 0.25) (below the CFL number); got {dt_fraction}")
     state0, params0, force = cases.poiseuille(particles_across, width=width, nu=viscosity, v_max=v_max)
@@ -232,7 +232,7 @@ def sph_channel(
 
     truth = {"viscosity": float(viscosity)}
     space = ParameterSpace([Parameter("viscosity", 0.0, math.inf, "log", "m^2/s")])
-    start = initial or {"viscosity": 1.5 * viscosity}
+    start = space.point(initial or {"viscosity": 1.5 * viscosity}, "initial")
     return CurveModel("sph_channel", space, y, "y", "m", {n: "m/s" for n in names}, curves, truth, start,
                       setup={"dt": dt, "steps": steps, "times": snapped, "width": width, "force": float(force),
                              "particles_across": particles_across, "dx": dx, "n_particles": cfg.n_total,

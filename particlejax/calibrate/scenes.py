@@ -34,7 +34,7 @@ from particlejax import dem
 from particlejax.calibrate.batching import batched_rollout, stack
 from particlejax.calibrate.spaces import Parameter, ParameterSpace
 from particlejax.core import ParameterError
-from particlejax.core.validation import check_positive, check_range
+from particlejax.core.validation import check_integer, check_positive, check_range
 from particlejax.core.runner import rollout
 from particlejax.dem.step import wall_contacts
 
@@ -65,25 +65,6 @@ class CurveModel:
         return jax.vmap(self.curves)(values)
 
 
-def _check_integer(name: str, value, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ParameterError(f"{name} must be an integer >= {low}; got {value!r}")
-
-
-def _check_point(space: ParameterSpace, values: Mapping[str, float], what: str) -> dict:
-    """``values`` as a dict of floats for every parameter of ``space``, each inside its bounds."""
-    values = dict(values)
-    missing, extra = set(space.names) - set(values), set(values) - set(space.names)
-    if missing or extra:
-        raise ParameterError(f"{what} must give exactly the parameters {space.names}; "
-                             f"missing {sorted(missing)}, unknown {sorted(extra)}")
-    try:
-        space.check(values)
-    except ParameterError as err:
-        raise ParameterError(f"{what}: {err}") from None
-    return {k: float(values[k]) for k in space.names}
-
-
 def restitution_to_damping_ratio(e):
     """Damping ratio beta of a linear spring-dashpot with restitution coefficient e (0 < e <= 1)."""
     log_e = jnp.log(e)
@@ -105,7 +86,7 @@ def bouncing_sphere(*, duration: float = 1.0, dt: float = 5e-4, save_every: int 
     """A sphere of ``radius`` dropped from centre height ``drop_height`` onto the plane z = 0 (g = 9.81 m/s^2)."""
     check_positive("dt", dt)
     check_positive("duration", duration)
-    _check_integer("save_every", save_every, 1)
+    check_integer("save_every", save_every, 1)
     n_steps = int(round(duration / dt))
     n_steps -= n_steps % save_every
     if n_steps < save_every:
@@ -114,8 +95,8 @@ def bouncing_sphere(*, duration: float = 1.0, dt: float = 5e-4, save_every: int 
         Parameter("restitution", 0.05, 0.995, "logit", ""),
         Parameter("normal_stiffness", 0.0, math.inf, "log", "N/m"),
     ])
-    truth = _check_point(space, truth or {"restitution": 0.7, "normal_stiffness": 2e4}, "truth")
-    initial = _check_point(space, initial or {"restitution": 0.35, "normal_stiffness": 3e4}, "initial")
+    truth = space.point(truth or {"restitution": 0.7, "normal_stiffness": 2e4}, "truth")
+    initial = space.point(initial or {"restitution": 0.35, "normal_stiffness": 3e4}, "initial")
     template = dem.LinearContact.create(normal_stiffness=truth["normal_stiffness"], normal_damping=0.1, gravity=(0.0, 0.0, -9.81))
     walls = dem.make_walls([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])
     # dt checked against the stiffest contact the space may reach in practice (10x the truth)
@@ -281,10 +262,10 @@ def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: 
     per call (1 core), 10-40 % of a small test's forward, for an overflow that a
     2D jammed sample (at most ~8 listed partners per disc) does not reach at the defaults.
     """
-    _check_integer("n_side", n_side, 2)
-    _check_integer("n_packings", n_packings, 1)
-    _check_integer("save_every", save_every, 1)
-    _check_integer("n_points", n_points, 2)
+    check_integer("n_side", n_side, 2)
+    check_integer("n_packings", n_packings, 1)
+    check_integer("save_every", save_every, 1)
+    check_integer("n_points", n_points, 2)
     check_range("strain", strain, 0.0, 1.0, low_inclusive=False, high_inclusive=False)
     check_range("unload (fraction of the strain taken back)", unload, 0.0, 1.0, low_inclusive=False)
     for name, value in (("load_time", load_time), ("dt", dt), ("pressure", pressure)):
@@ -296,8 +277,8 @@ def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: 
         Parameter("friction", 0.0, 2.0, "logit", ""),
         Parameter("normal_damping", 0.0, 1.0, "logit", ""),
     ])
-    truth = _check_point(space, truth or {"normal_stiffness": 2e3, "friction": 0.4, "normal_damping": 0.3}, "truth")
-    initial = _check_point(space, initial or {"normal_stiffness": 3e3, "friction": 0.2, "normal_damping": 0.45}, "initial")
+    truth = space.point(truth or {"normal_stiffness": 2e3, "friction": 0.4, "normal_damping": 0.3}, "truth")
+    initial = space.point(initial or {"normal_stiffness": 3e3, "friction": 0.2, "normal_damping": 0.45}, "initial")
     r_mean, poly = 0.5, 0.1
     ref = dem.LinearContact.create(normal_stiffness=truth["normal_stiffness"], shear_stiffness=shear_ratio * truth["normal_stiffness"],
                                    normal_damping=truth["normal_damping"], friction=truth["friction"], gravity=(0.0, 0.0))

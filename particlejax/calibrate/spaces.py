@@ -167,6 +167,19 @@ class ParameterSpace:
         for p in self.parameters:
             p.check(values[p.name])
 
+    def point(self, values: Mapping[str, float], what: str = "values") -> dict[str, float]:
+        """``values`` as floats, refused (naming ``what``) unless they give exactly this space's parameters,
+        each inside its bounds (a scene's ``truth`` or ``initial``)."""
+        missing, extra = set(self.names) - set(values), set(values) - set(self.names)
+        if missing or extra:
+            raise ParameterError(f"{what} must give exactly the parameters {self.names}; "
+                                 f"missing {sorted(missing)}, unknown {sorted(extra)}")
+        try:
+            self.check(values)
+        except ParameterError as err:
+            raise ParameterError(f"{what}: {err}") from None
+        return {n: float(values[n]) for n in self.names}
+
     def from_unit(self, u) -> dict[str, np.ndarray]:
         """Points ``u[n, P]`` of the unit cube -> dict of physical arrays (n,)."""
         u = np.atleast_2d(np.asarray(u, dtype=float))

@@ -58,6 +58,12 @@ def check_range(
         raise ParameterError(f"{name} must be in {interval}; got {_show(arr[bad] if arr.ndim else arr)}")
 
 
+def check_integer(name: str, value: Any, low: int) -> None:
+    """Raise :class:`ParameterError` unless ``value`` is an integer (not a bool or a float) ``>= low``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ParameterError(f"{name} must be an integer >= {low}; got {value!r}")
+
+
 def check_positive(name: str, value: Any) -> None:
     """``value > 0`` elementwise."""
     check_range(name, value, 0.0, None, low_inclusive=False)
