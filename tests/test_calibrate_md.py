@@ -77,5 +77,11 @@ def test_bad_inputs_raise():
         cmd.Sampler(cmd.LJSystem(100, r_cut=2.0 * SIG), cmd.StatePoint(TEMPERATURE, 0.5 / SIG**3))
     with pytest.raises(ParameterError, match="temperature"):
         cmd.StatePoint(-1.0, 0.01)
+    with pytest.raises(ParameterError, match=r"melt_steps must be an integer >= 0; got -5"):
+        cmd.LJSystem(melt_steps=-5)
+    with pytest.raises(ParameterError, match=r"melt_temperature must be in \(0, inf\)"):
+        cmd.LJSystem(melt_temperature=0.0)
+    with pytest.raises(ParameterError, match=r"n_particles must be an integer >= 4; got 108.0"):
+        cmd.LJSystem(108.0)
     with pytest.raises(ParameterError, match="use"):
         cmd.gauss_newton_ensemble(SYSTEM, POINTS, np.zeros((2, 2)), {"epsilon": EPS, "sigma": SIG}, use="virial")

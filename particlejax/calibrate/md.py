@@ -49,7 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError, check_positive
+from particlejax.core import ParameterError, check_integer, check_positive
 
 K_B = 1.380649e-23  # J/K
 AVOGADRO = 6.02214076e23
@@ -91,12 +91,10 @@ class LJSystem:
     melt_steps: int = 200
 
     def __post_init__(self):
-        if not isinstance(self.n_particles, int) or self.n_particles < 4:
-            raise ParameterError(f"n_particles must be an integer >= 4; got {self.n_particles!r}")
-        check_positive("r_cut", self.r_cut)
-        check_positive("dt_reduced", self.dt_reduced)
-        check_positive("gamma_reduced", self.gamma_reduced)
-        check_positive("mass", self.mass)
+        check_integer("n_particles", self.n_particles, 4)
+        check_integer("melt_steps", self.melt_steps, 0)
+        for name in ("r_cut", "dt_reduced", "gamma_reduced", "mass", "melt_temperature"):
+            check_positive(name, getattr(self, name))
 
     def box(self, point: StatePoint) -> float:
         edge = (self.n_particles / point.density) ** (1.0 / 3.0)
