@@ -144,7 +144,7 @@ def lbm_channel(
         )
         state = lbm.init(geo, dtype=dtype)
         _, profiles = _profiles_at(lambda s: lbm.step(s, params), state, steps,
-                                lambda s: lbm.macroscopic(s, params)[1][1:-1, 0, 0] * (dx / dt))
+                                   lambda s: lbm.macroscopic(s, params)[1][1:-1, 0, 0] * (dx / dt))
         return {name: profiles[i] for i, name in enumerate(names)}
 
     truth = {"viscosity": float(viscosity), "pressure_gradient": float(pressure_gradient)}
