@@ -32,7 +32,7 @@ import numpy as np
 import optax
 
 from particlejax.calibrate.spaces import ParameterSpace
-from particlejax.core import ParameterError
+from particlejax.core import ParameterError, check_integer
 
 METHODS = ("adam", "lbfgs")
 # what a NaN/Inf loss or output means, in the messages of the optimisers and the sweep
@@ -231,8 +231,7 @@ def calibrate(
     """
     if method not in METHODS:
         raise ParameterError(f"method must be one of {METHODS}; got {method!r}")
-    if not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
-        raise ParameterError(f"max_iterations must be an integer >= 1; got {max_iterations!r}")
+    check_integer("max_iterations", max_iterations, 1)
     if learning_rate <= 0:
         raise ParameterError(f"learning_rate must be > 0; got {learning_rate}")
     if patience < 1:

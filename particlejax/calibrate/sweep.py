@@ -35,7 +35,7 @@ import numpy as np
 
 from particlejax.calibrate.optimize import NAN_CAUSE
 from particlejax.calibrate.spaces import ParameterSpace
-from particlejax.core import ParameterError
+from particlejax.core import ParameterError, check_integer
 
 DESIGNS = ("grid", "lhs", "sobol")
 
@@ -124,8 +124,7 @@ def sweep(
     Points whose outputs hold NaN/Inf (a run that blew up, or a scene whose fixed-capacity neighbour table
     overflowed) keep their rows in the result and the files; a ``RuntimeWarning`` says how many and where.
     """
-    if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
-        raise ParameterError(f"chunk_size must be an integer >= 1; got {chunk_size!r}")
+    check_integer("chunk_size", chunk_size, 1)
     pts = design_points(space, design, n, seed) if points is None else {k: np.asarray(points[k], float) for k in space.names}
     matrix = np.stack([pts[k] for k in space.names], -1).astype(np.asarray(jnp.zeros(())).dtype)
     m = matrix.shape[0]

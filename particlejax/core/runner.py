@@ -31,7 +31,7 @@ from typing import Any, Protocol
 import jax
 import numpy as np
 
-from particlejax.core.validation import ParameterError, SimulationError
+from particlejax.core.validation import ParameterError, SimulationError, check_integer
 
 Step = Callable[[Any, Any], Any]
 
@@ -176,10 +176,8 @@ def run(
       keep_frames: keep all frames in memory in the result (turn off for long
         runs that only write to ``output``).
     """
-    if not isinstance(n_steps, (int, np.integer)) or n_steps < 0:
-        raise ParameterError(f"n_steps must be an integer >= 0; got {n_steps!r}")
-    if not isinstance(save_every, (int, np.integer)) or save_every < 1:
-        raise ParameterError(f"save_every must be an integer >= 1; got {save_every!r}")
+    check_integer("n_steps", n_steps, 0)
+    check_integer("save_every", save_every, 1)
     if n_steps % save_every:
         raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
     if frames_per_chunk < 1:
