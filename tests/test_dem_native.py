@@ -153,6 +153,7 @@ def test_native_gradient_equals_xla_and_finite_differences_float64():
         x = (params.normal_stiffness, params.normal_damping, params.friction)
         loss_native = _loss_fn(_with_backend(state, "native"))
         loss_xla = _loss_fn(state)
+        assert _reverse_uses_kernel(jax.grad(loss_native, argnums=(0, 1, 2)), *x, params)
         g_native = jax.jit(jax.grad(loss_native, argnums=(0, 1, 2)))(*x, params)
         g_xla = jax.jit(jax.grad(loss_xla, argnums=(0, 1, 2)))(*x, params)
         f = jax.jit(loss_native)
@@ -167,6 +168,119 @@ def test_native_gradient_equals_xla_and_finite_differences_float64():
             assert abs(gn) > 1e-6, f"{name}: the loss must depend on it (gradient {gn})"
             assert gn == pytest.approx(gx, rel=1e-9), f"{name}: native {gn} vs XLA {gx}"
             assert gn == pytest.approx(fd, rel=1e-5), f"{name}: native {gn} vs central difference {fd}"
+
+
+def _reverse_uses_kernel(fn, *args) -> bool:
+    """Whether the compiled gradient calls the C++ reverse pass (not autodiff of the XLA step)."""
+    return "particlejax_dem_step_vjp" in jax.jit(fn).lower(*args).as_text()
+
+
+# (dim, damping, predict, friction, rotation, wall_friction, fixed): each branch of the reverse pass
+_REVERSE_CASES = [
+    (3, "ratio", True, 0.5, None, True, False),
+    (3, "per_unit_mass", False, 0.5, None, False, True),
+    (2, "ratio", True, 0.3, None, True, True),
+    (2, "per_unit_mass", True, 0.0, None, True, False),  # frictionless, rotation kept
+    (3, "ratio", True, 0.0, False, True, False),  # no rotation, no friction
+]
+
+
+@pytest.mark.parametrize("dim, damping, predict, mu, rotation, wall_friction, fixed", _REVERSE_CASES)
+def test_native_reverse_pass_equals_autodiff_of_the_xla_step_float64(dim, damping, predict, mu, rotation,
+                                                                      wall_friction, fixed):
+    """One step's VJP, for every dynamic input and every law parameter, against autodiff of the XLA step.
+
+    The state is taken mid-run (contacts touching, sticking and sliding, histories loaded), and the
+    reference positions are moved so that this step rebuilds the table and remaps the histories.
+    Tolerance 1e-9 of each cotangent's largest magnitude: the two passes are the same derivative in
+    float64, differing by the order of sums over slots (~1e-14 here)."""
+    with precision("float64"):
+        state, params = _scene(dim=dim, side=4 if dim == 3 else 6, damping=damping, friction=mu, predict=predict,
+                               speed=0.6, fixed=fixed, rotation=rotation, wall_friction=wall_friction)
+        assert (state.shear is not None) == (mu > 0)
+        state = _roll(state, params, 40)
+        if mu > 0:
+            assert float(jnp.max(jnp.abs(state.shear))) > 0, "the histories must be loaded"
+        # this step rebuilds (reference positions moved) from a table whose rows list their partners in
+        # reverse order (histories with them), so the remap is a true permutation of the slots
+        nb = state.neighbors
+        idx = np.asarray(nb.idx)
+        valid = idx < state.n_particles
+        order = np.argsort(~valid, axis=1, kind="stable")  # valid slots first, in their order
+        counts = valid.sum(axis=1)
+        for i, k in enumerate(counts):
+            order[i, :k] = order[i, :k][::-1]
+        assert np.any(counts > 1)
+        rows = np.arange(idx.shape[0])[:, None]
+        nb = dataclasses.replace(nb, idx=jnp.asarray(idx[rows, order]), reference_position=nb.reference_position + 1.0)
+        shear = None if state.shear is None else state.shear[:, rows, order]
+        state = dataclasses.replace(state, neighbors=nb, shear=shear)
+        fields = ["position", "velocity", "acceleration", "angular_velocity", "angular_acceleration", "shear", "wall_shear"]
+        fields = [f for f in fields if getattr(state, f) is not None]
+        law = ["normal_stiffness", "shear_stiffness", "normal_damping", "shear_damping", "friction", "gravity"]
+        rng = np.random.default_rng(7)
+        out_weights = {f: jnp.asarray(rng.standard_normal(getattr(state, f).shape)) for f in fields}
+
+        def make(backend):
+            base = _with_backend(state, backend)
+
+            def f(dynamic, values):
+                s = dataclasses.replace(base, **dynamic)
+                p = dataclasses.replace(params, **values)
+                new = dem.step(s, p)
+                return sum(jnp.sum(out_weights[k] * getattr(new, k)) for k in fields)
+            return f
+
+        dynamic = {f: getattr(state, f) for f in fields}
+        values = {k: getattr(params, k) for k in law}
+        native_fn = jax.grad(make("native"), argnums=(0, 1))
+        assert _reverse_uses_kernel(native_fn, dynamic, values)
+        g_native = jax.jit(native_fn)(dynamic, values)
+        g_xla = jax.jit(jax.grad(make("xla"), argnums=(0, 1)))(dynamic, values)
+        for part_n, part_x in zip(g_native, g_xla):
+            for key in part_x:
+                a, b = np.asarray(part_n[key]), np.asarray(part_x[key])
+                scale = max(float(np.max(np.abs(b))), 1e-300)
+                assert float(np.max(np.abs(a - b))) <= 1e-9 * scale, f"{key}: {a} vs {b}"
+        assert float(jnp.max(jnp.abs(g_native[0]["position"]))) > 0
+        if mu > 0:
+            assert float(jnp.max(jnp.abs(g_native[0]["shear"]))) > 0
+            assert abs(float(g_native[1]["friction"])) > 0, "some contact must slide"
+
+
+def test_native_gradient_of_a_constant_falls_back_to_autodiff_float64():
+    """A cotangent asked of a radius (or the Hertz law) is autodiff of the XLA step, not the kernel's pass."""
+    with precision("float64"):
+        state, params = _grad_scene()
+        native_state = _with_backend(state, "native")
+
+        def loss(radius, s):
+            final = rollout(dem.step, dataclasses.replace(s, radius=radius), params, 20, save_every=10).state
+            return jnp.sum(final.position * jnp.arange(final.position.size).reshape(final.position.shape))
+
+        assert not _reverse_uses_kernel(jax.grad(loss), state.radius, native_state)
+        g_native = jax.jit(jax.grad(loss))(state.radius, native_state)
+        g_xla = jax.jit(jax.grad(loss))(state.radius, state)
+        np.testing.assert_allclose(np.asarray(g_native), np.asarray(g_xla), rtol=1e-9)
+        assert float(jnp.max(jnp.abs(g_native))) > 0
+
+
+def test_native_reverse_pass_under_vmap_equals_the_loop():
+    """Gradients of a batch of parameter sets (as calibrate's vmapped starts take them): the C++ reverse
+    pass once per member, the same as member by member."""
+    state, params = _grad_scene()
+    loss = _loss_fn(_with_backend(state, "native"), n_steps=20)
+    grad = jax.grad(loss, argnums=(0, 1, 2))
+    kn = jnp.asarray([1500.0, 2000.0, 2600.0], jnp.float32)
+    beta = jnp.asarray([0.1, 0.2, 0.3], jnp.float32)
+    mu = jnp.asarray([0.2, 0.4, 0.6], jnp.float32)
+    assert _reverse_uses_kernel(jax.vmap(grad, in_axes=(0, 0, 0, None)), kn, beta, mu, params)
+    batched = jax.jit(jax.vmap(grad, in_axes=(0, 0, 0, None)))(kn, beta, mu, params)
+    single = jax.jit(grad)
+    for k in range(3):
+        one = single(kn[k], beta[k], mu[k], params)
+        for b, o in zip(batched, one):
+            np.testing.assert_allclose(float(b[k]), float(o), rtol=1e-5)
 
 
 def test_native_vmap_over_params_equals_loop():

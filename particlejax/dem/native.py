@@ -28,16 +28,24 @@ ctypes and registered once per process.  No compiler: :class:`NativeBuildError`
 with the reason.  Threads: OpenMP over particles, one per 1000 particles at
 most, as many as the CPU affinity (``taskset``) allows.
 
-Differentiation: :func:`native_step` is a ``jax.custom_vjp`` whose backward
-pass is ``jax.vjp`` of the XLA step at the same state (so gradients are the XLA
-step's); forward mode (``jax.jvp``) is not available through it.  vmap runs the
-kernel once per batch member (``vmap_method="sequential"``).
+Differentiation: the kernel call is a ``jax.custom_vjp``.  For the linear law,
+when no cotangent is asked of the radii, masses, inertias, walls or dt (the usual
+case: gradients with respect to the contact parameters, the initial positions,
+velocities, spins or histories), the backward pass is a second C++ kernel
+(``dem_step_vjp``: the step's reverse mode written by hand, one thread,
+recomputing each slot's forward from the step's inputs).  Otherwise -- the
+Hertz-Mindlin law, or a gradient with respect to a radius, a mass, a wall or dt
+-- it is ``jax.vjp`` of the XLA step at the same state.  Both give the XLA
+step's gradient (tests/test_dem_native.py); forward mode (``jax.jvp``) is not
+available.  vmap runs the kernels once per batch member
+(``vmap_method="sequential"``).
 """
 
 from __future__ import annotations
 
 import ctypes
 import dataclasses
+import functools
 import os
 import threading
 from pathlib import Path
@@ -45,6 +53,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import CustomVJPPrimal, SymbolicZero
 from jax_md import partition
 
 from particlejax.core import native_build
@@ -54,8 +63,10 @@ SOURCE = Path(__file__).with_name("_native") / "dem_step.cc"
 COMPILER = os.environ.get("CXX", "g++")  # module attribute: tests monkeypatch it to simulate a missing compiler
 # -ffp-contract=off: no fused multiply-adds, so the arithmetic rounds like the XLA step's
 FLAGS = ("-O3", "-march=native", "-fopenmp", "-shared", "-fPIC", "-std=c++17", "-fno-math-errno", "-ffp-contract=off")
-TARGETS = {"float32": "particlejax_dem_step_f32", "float64": "particlejax_dem_step_f64"}
-_SYMBOLS = {"float32": "PjxDemStepF32", "float64": "PjxDemStepF64"}
+TARGETS = {"float32": "particlejax_dem_step_f32", "float64": "particlejax_dem_step_f64",
+           "float32_vjp": "particlejax_dem_step_vjp_f32", "float64_vjp": "particlejax_dem_step_vjp_f64"}
+_SYMBOLS = {"float32": "PjxDemStepF32", "float64": "PjxDemStepF64",
+            "float32_vjp": "PjxDemStepVjpF32", "float64_vjp": "PjxDemStepVjpF64"}
 BACKENDS = ("xla", "native")
 
 
@@ -187,11 +198,26 @@ def _dummy(dtype):
     return jnp.zeros((0,), dtype)
 
 
-def _forward(state, params):
+def _law_vector(params, dtype, dim: int, contact_law: str):
+    """The law's differentiable parameters as the kernel reads them: [a, b, damping_n, damping_s, mu, g (dim)]."""
     from particlejax.dem.params import split
 
-    config = state.config
     contact = split(params)[0]
+    cast = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    if contact_law == "linear":
+        a, b = contact.normal_stiffness, contact.shear_stiffness
+    else:
+        a, b = contact.shear_modulus, contact.poisson_ratio
+    return jnp.concatenate([jnp.stack([cast(a), cast(b), cast(contact.normal_damping), cast(contact.shear_damping),
+                                       cast(contact.friction)]), cast(contact.gravity).reshape(dim)])
+
+
+def _kernel_outputs(state, params, residuals: bool = False):
+    """The kernel's results for ``state``: position, velocity, acceleration, spin (N, S), angular
+    acceleration, table, reference positions, shear, wall shear, int32 [rebuilt, overflow bits]
+    (zero-size for what the scene does not hold).  ``residuals``: also (inputs, flags) for the
+    reverse pass."""
+    config = state.config
     dtype = state.position.dtype
     n, dim = state.position.shape
     nb = state.neighbors
@@ -203,22 +229,16 @@ def _forward(state, params):
     wall_friction = state.wall_shear is not None
     predict = state.acceleration is not None
     predict_spin = rotation and state.angular_acceleration is not None
-    cast = lambda v: jnp.asarray(v, dtype)  # noqa: E731
     spin = state.angular_velocity
     if rotation and dim == 2:
         spin = spin[:, None]
     alpha = state.angular_acceleration
     if predict_spin and dim == 2:
         alpha = alpha[:, None]
-    if config.contact == "linear":
-        a, b = contact.normal_stiffness, contact.shear_stiffness
-    else:
-        a, b = contact.shear_modulus, contact.poisson_ratio
     cutoff = float(updater.cutoff)
     pvec = jnp.concatenate([
-        jnp.stack([cast(state.dt), cast(a), cast(b), cast(contact.normal_damping), cast(contact.shear_damping),
-                   cast(contact.friction)]),
-        cast(contact.gravity).reshape(dim),
+        jnp.asarray(state.dt, dtype).reshape(1),
+        _law_vector(params, dtype, dim, config.contact),
         jnp.asarray([cutoff * cutoff, 0.5 * float(updater.dr_threshold)], dtype),
         jnp.asarray(grid.origin, dtype), jnp.asarray(grid.cell_size, dtype),
     ])
@@ -249,6 +269,21 @@ def _forward(state, params):
                 friction=np.int64(friction), wall_friction=np.int64(wall_friction), predict=np.int64(predict),
                 cells_x=np.int64(cells[0]), cells_y=np.int64(cells[1]), cells_z=np.int64(cells[2]),
                 cell_capacity=np.int64(grid.cell_capacity))
+    if residuals:  # what the native reverse pass reads: the inputs and whether the table was rebuilt
+        return tuple(outs), (ins, outs[9])
+    return tuple(outs)
+
+
+def _assemble(state, outs):
+    """The state after the step, from the kernel's results (the constants carried over)."""
+    n, dim = state.position.shape
+    nb = state.neighbors
+    rotation = bool(state.config.rotation)
+    friction = state.shear is not None
+    walls = state.walls
+    wall_friction = state.wall_shear is not None
+    predict = state.acceleration is not None
+    predict_spin = rotation and state.angular_acceleration is not None
     position, velocity, acceleration, spin, alpha, idx, reference, shear, wall_shear, flags = outs
     if rotation and dim == 2:
         spin = spin[:, 0]
@@ -259,7 +294,7 @@ def _forward(state, params):
     new_walls = walls
     if walls is not None:
         new_walls = dataclasses.replace(walls, point=walls.point + walls.velocity * state.dt)
-    return dataclasses.replace(
+    new_state = dataclasses.replace(
         state,
         position=position,
         velocity=velocity,
@@ -274,6 +309,7 @@ def _forward(state, params):
         step_count=state.step_count + 1,
         overflow=state.overflow | (neighbors.did_buffer_overflow != 0),
     )
+    return new_state
 
 
 def _with_backend(tree, backend: str):
@@ -287,26 +323,131 @@ def xla_step(state, params):
     return _with_backend(step(_with_backend(state, "xla"), params), state.config.backend)
 
 
-@jax.custom_vjp
-def _native_step(state, params):
-    return _forward(state, params)
+# The custom VJP wraps the kernel's results only, not the assembled state: the radii, masses,
+# walls and dt pass around it unchanged, so under a scan (the runner) they stay unperturbed
+# and the C++ reverse pass applies (a custom_vjp marks all its outputs perturbed).
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _kernel(structure, state, params):
+    return _kernel_outputs(state, params)
 
 
-def _fwd(state, params):
-    return _forward(state, params), (state, params)
+def _is_primal(x) -> bool:
+    return isinstance(x, CustomVJPPrimal)
 
 
-def _bwd(res, ct):
-    state, params = res
-    _, vjp = jax.vjp(xla_step, state, params)
-    return vjp(ct)
+def _values(tree):
+    return jax.tree.map(lambda p: p.value, tree, is_leaf=_is_primal)
 
 
-_native_step.defvjp(_fwd, _bwd)
+def _native_reverse_applies(state_p) -> bool:
+    """The C++ reverse pass applies: the linear law, and no cotangent asked of the radii, masses,
+    inertias, walls or dt (the kernel's reverse pass treats them as constants)."""
+    if state_p.config.contact != "linear":
+        return False
+    constants = (state_p.radius, state_p.mass, state_p.inertia, state_p.walls, state_p.dt)
+    return not any(p.perturbed for p in jax.tree.leaves(constants, is_leaf=_is_primal))
+
+
+def _fwd(structure, state_p, params_p):
+    # symbolic_zeros=True: the leaves arrive as CustomVJPPrimal(value, perturbed)
+    state, params = _values(state_p), _values(params_p)
+    if _native_reverse_applies(state_p):
+        outs, (ins, flags) = _kernel_outputs(state, params, residuals=True)
+        return outs, ((params, ins, outs[5], flags), None)
+    return _kernel_outputs(state, params), (None, (state, params))
+
+
+def _zeros(c):
+    if c.dtype == jax.dtypes.float0:
+        return np.zeros(c.shape, jax.dtypes.float0)
+    return jnp.zeros(c.shape, c.dtype)
+
+
+def _instantiate(ct):
+    return jax.tree.map(lambda c: _zeros(c) if isinstance(c, SymbolicZero) else c, ct,
+                        is_leaf=lambda x: isinstance(x, SymbolicZero))
+
+
+def _xla_outputs(state, params):
+    """The XLA step's state as the kernel's results (the reference of the reverse pass)."""
+    new = xla_step(state, params)
+    dtype = state.position.dtype
+    n, dim = state.position.shape
+    rotation = bool(state.config.rotation)
+    spin = new.angular_velocity.reshape(n, -1) if rotation else _dummy(dtype)
+    alpha = new.angular_acceleration
+    alpha = alpha.reshape(n, -1) if rotation and alpha is not None else _dummy(dtype)
+    return (new.position, new.velocity, new.acceleration if new.acceleration is not None else _dummy(dtype), spin,
+            alpha, new.neighbors.idx, new.neighbors.reference_position,
+            new.shear if new.shear is not None else _dummy(dtype),
+            new.wall_shear if new.wall_shear is not None else _dummy(dtype), jnp.zeros((2,), jnp.int32))
+
+
+def _bwd(structure, res, ct):
+    fast, slow = res
+    if slow is not None:  # a cotangent of a constant is asked for, or the Hertz law: autodiff of the XLA step
+        state, params = slow
+        _, vjp = jax.vjp(_xla_outputs, state, params)
+        return vjp(_instantiate(ct))
+    return _native_reverse(structure, ct, *fast)
+
+
+_kernel.defvjp(_fwd, _bwd, symbolic_zeros=True)
+
+
+def _native_reverse(structure, ct, params, ins, new_idx, flags):
+    """Cotangents of (state, params) from the C++ reverse pass (``dem_step_vjp``) of one step.
+
+    ``ct``: cotangents of the kernel's results (SymbolicZero where none flows)."""
+    position_ct, velocity_ct, acceleration_ct, spin_ct, alpha_ct, _, reference_ct, shear_ct, wall_shear_ct, _ = ct
+    dtype = ins[0].dtype
+    n, dim = ins[0].shape
+    blank = jax.tree.unflatten(structure, [None] * structure.num_leaves)  # None: a zero cotangent
+    config = blank.config
+    rotation = bool(config.rotation)
+    friction = ins[11].size > 0
+    wall_friction = ins[15].size > 0
+    predict = ins[2].size > 0
+    predict_spin = ins[4].size > 0
+
+    def given(c, like):
+        return jnp.zeros(like.shape, dtype) if isinstance(c, SymbolicZero) else c.astype(dtype)
+
+    g_x = given(position_ct, ins[0])
+    g_reference_in = None
+    if not isinstance(reference_ct, SymbolicZero):  # reference_position = position where the table was rebuilt
+        rebuilt = flags[0] != 0
+        g_x = g_x + jnp.where(rebuilt, reference_ct, 0).astype(dtype)
+        g_reference_in = jnp.where(rebuilt, 0, reference_ct).astype(reference_ct.dtype)
+    cts = [g_x, given(velocity_ct, ins[1]), given(acceleration_ct, ins[2]), given(spin_ct, ins[3]),
+           given(alpha_ct, ins[4]), given(shear_ct, ins[11]), given(wall_shear_ct, ins[15])]
+    out_types = [jax.ShapeDtypeStruct(ins[k].shape, dtype) for k in (0, 1, 2, 3, 4, 11, 15)]
+    out_types.append(jax.ShapeDtypeStruct((5 + dim,), dtype))
+    call = jax.ffi.ffi_call(TARGETS[jnp.dtype(dtype).name + "_vjp"], out_types, vmap_method="sequential")
+    g_pos, g_vel, g_acc, g_spin, g_alpha, g_shear, g_wall_shear, g_law = call(
+        *ins[:10], new_idx, *ins[11:], flags, *cts,
+        dim=np.int64(dim), hertz=np.int64(0), per_unit_mass=np.int64(config.damping == "per_unit_mass"),
+        rotation=np.int64(rotation), friction=np.int64(friction), wall_friction=np.int64(wall_friction),
+        predict=np.int64(predict))
+    _, law_vjp = jax.vjp(lambda p: _law_vector(p, dtype, dim, "linear"), params)
+    (g_params,) = law_vjp(g_law)
+    spin_shape = (n,) if dim == 2 else (n, 3)
+    g_state = dataclasses.replace(
+        blank,
+        position=g_pos,
+        velocity=g_vel,
+        acceleration=g_acc if predict else None,
+        angular_velocity=g_spin.reshape(spin_shape) if rotation else None,
+        angular_acceleration=g_alpha.reshape(spin_shape) if predict_spin else None,
+        neighbors=dataclasses.replace(blank.neighbors, reference_position=g_reference_in),
+        shear=g_shear if friction else None,
+        wall_shear=g_wall_shear if wall_friction else None,
+    )
+    return g_state, g_params
 
 
 def native_step(state, params):
     """One DEM step with the C++ kernel: the same result as the XLA step (to roundoff), differentiable."""
     check_supported(state, params)
     load()
-    return _native_step(state, params)
+    return _assemble(state, _kernel(jax.tree.structure(state), state, params))

@@ -27,6 +27,9 @@
 // Results 0..9: arguments 0, 1, 2, 3, 4, 9, 10, 11, 15 updated in place (aliased), and
 //   9: int32 [rebuilt, overflow bits of this step's rebuild].
 // S = 3 in 3D, 1 in 2D (the spin about z). Threads: OpenMP over particles (see step_threads).
+//
+// A second handler, DemStepVjpImpl, is the step's reverse mode for the linear law (advance_adjoint,
+// below): the cotangents of the dynamic inputs and of the law's parameters from those of the results.
 
 #include <atomic>
 #include <ctime>
@@ -524,6 +527,461 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
   g_profile[4] += 1;
 }
 
+// ---------------------------------------------------------------------------------------------
+// Reverse mode of one step (the VJP of `advance`), for the linear contact law.
+//
+// Given the step's inputs and the cotangents of its outputs (position, velocity, acceleration,
+// spin, angular acceleration, shear and wall-shear histories), returns the cotangents of those
+// inputs and of the law's parameters [k_n, k_s, damping_n, damping_s, mu, g_0..g_{D-1}].  The
+// radii, masses, inertias, walls and dt are constants here (particlejax.dem.native falls back to
+// autodiff of the XLA step when their cotangents are needed).  The forward quantities are
+// recomputed slot by slot from the inputs (nothing is stored between the two passes); the
+// neighbour table after this step's update (`new_idx`) and whether it was rebuilt come from the
+// forward call, so the history remap is the same permutation and is transposed here.
+// Derivatives follow the forward's branches (touching or not, sticking or sliding) as autodiff of
+// the XLA step does; at sign(f_n) = 0 and k_s = 0 (no shear dashpot derivative) the same limits.
+// One thread: the reverse pass scatters each slot's cotangent to both partners.
+
+// Reverse of spin_velocity (out = omega x arm): accumulates g_w, g_arm from g_out.
+template <typename T, int D>
+inline void spin_velocity_adjoint(const T* w, const T* arm, const T* g_out, T* g_w, T* g_arm) {
+  if constexpr (D == 3) {
+    g_w[0] += arm[1] * g_out[2] - arm[2] * g_out[1];
+    g_w[1] += arm[2] * g_out[0] - arm[0] * g_out[2];
+    g_w[2] += arm[0] * g_out[1] - arm[1] * g_out[0];
+    g_arm[0] += g_out[1] * w[2] - g_out[2] * w[1];
+    g_arm[1] += g_out[2] * w[0] - g_out[0] * w[2];
+    g_arm[2] += g_out[0] * w[1] - g_out[1] * w[0];
+  } else {
+    g_w[0] += arm[0] * g_out[1] - arm[1] * g_out[0];
+    g_arm[0] += w[0] * g_out[1];
+    g_arm[1] -= w[0] * g_out[0];
+  }
+}
+
+// Reverse of moment (out = arm x f): accumulates g_arm, g_f from g_out.
+template <typename T, int D>
+inline void moment_adjoint(const T* arm, const T* f, const T* g_out, T* g_arm, T* g_f) {
+  if constexpr (D == 3) {
+    g_arm[0] += f[1] * g_out[2] - f[2] * g_out[1];
+    g_arm[1] += f[2] * g_out[0] - f[0] * g_out[2];
+    g_arm[2] += f[0] * g_out[1] - f[1] * g_out[0];
+    g_f[0] += g_out[1] * arm[2] - g_out[2] * arm[1];
+    g_f[1] += g_out[2] * arm[0] - g_out[0] * arm[2];
+    g_f[2] += g_out[0] * arm[1] - g_out[1] * arm[0];
+  } else {
+    g_arm[0] += f[1] * g_out[0];
+    g_arm[1] -= f[0] * g_out[0];
+    g_f[0] -= arm[1] * g_out[0];
+    g_f[1] += arm[0] * g_out[0];
+  }
+}
+
+template <typename T>
+struct LawGrad {
+  T k_n = T(0), k_s = T(0), damp_n = T(0), damp_s = T(0), mu = T(0);
+};
+
+// Reverse of `contact` (linear law only): g_f, g_ft are the cotangents of the force and
+// tangential force, g_shear (null without friction) of the updated history. With `g_moment`
+// (the torque's cotangent; null without rotation) also the moment normal x (lever ft) that the
+// caller adds, whose lever's cotangent goes to g_lever. Accumulates into g_normal, g_overlap,
+// g_relvel and the law's cotangents; writes g_hist (the input history's).
+template <typename T, int D>
+inline void contact_adjoint(const Law<T>& L, const T* normal, T overlap, const T* relvel, T effective_mass,
+                            const T* hist, const T* g_f, const T* g_ft_in, const T* g_shear, const T* g_moment,
+                            T lever, T* g_normal, T& g_overlap, T* g_relvel, T* g_hist, T& g_lever, LawGrad<T>& G) {
+  const T k_n = L.a, k_s = L.b;
+  const T elastic = k_n * overlap;
+  T approach = relvel[0] * normal[0];
+  for (int c = 1; c < D; ++c) approach = approach + relvel[c] * normal[c];
+  T sq_n = T(0), c_n;
+  if (L.per_unit_mass) {
+    c_n = L.damp_n * effective_mass;
+  } else {
+    sq_n = std::sqrt(effective_mass * k_n);
+    c_n = (T(2) * L.damp_n) * sq_n;
+  }
+  const T f_n = elastic - c_n * approach;
+  // force = -f_n normal
+  T g_fn = T(0);
+  for (int c = 0; c < D; ++c) {
+    g_fn -= g_f[c] * normal[c];
+    g_normal[c] -= f_n * g_f[c];
+  }
+  T g_approach = T(0);
+  if (hist != nullptr) {
+    // forward of the tangential part
+    T vt[D], projected[D], spring[D], dashpot[D], trial[D];
+    for (int c = 0; c < D; ++c) vt[c] = relvel[c] - approach * normal[c];
+    T old_sq = hist[0] * hist[0], sn = hist[0] * normal[0];
+    for (int c = 1; c < D; ++c) {
+      old_sq = old_sq + hist[c] * hist[c];
+      sn = sn + hist[c] * normal[c];
+    }
+    for (int c = 0; c < D; ++c) projected[c] = hist[c] - sn * normal[c];
+    T new_sq = projected[0] * projected[0];
+    for (int c = 1; c < D; ++c) new_sq = new_sq + projected[c] * projected[c];
+    const T ratio = new_sq > T(0) ? std::sqrt(old_sq) / std::sqrt(new_sq) : T(0);
+    const T increment = k_s * L.dt;
+    T sq_s = T(0), c_s;
+    if (L.per_unit_mass) {
+      c_s = L.damp_s * effective_mass;
+    } else {
+      sq_s = std::sqrt(effective_mass * k_s);
+      c_s = (T(2) * L.damp_s) * sq_s;
+    }
+    for (int c = 0; c < D; ++c) {
+      spring[c] = projected[c] * ratio + increment * vt[c];
+      dashpot[c] = c_s * vt[c];
+      trial[c] = spring[c] + dashpot[c];
+    }
+    T trial_sq = trial[0] * trial[0];
+    for (int c = 1; c < D; ++c) trial_sq = trial_sq + trial[c] * trial[c];
+    const T limit = L.mu * std::fabs(f_n);
+    const bool sliding = trial_sq > limit * limit;
+    const T cap = sliding ? limit / std::sqrt(trial_sq) : T(1);
+    T g_ft[D];
+    for (int c = 0; c < D; ++c) g_ft[c] = g_ft_in[c];
+    if (g_moment != nullptr) {  // moment normal x (lever ft), ft = cap trial
+      T ft[D], arm_f[D], g_arm_f[D] = {};
+      for (int c = 0; c < D; ++c) {
+        ft[c] = cap * trial[c];
+        arm_f[c] = lever * ft[c];
+      }
+      moment_adjoint<T, D>(normal, arm_f, g_moment, g_normal, g_arm_f);
+      for (int c = 0; c < D; ++c) {
+        g_ft[c] += lever * g_arm_f[c];
+        g_lever += g_arm_f[c] * ft[c];
+      }
+    }
+    // reverse: shear = sliding ? cap trial - dashpot : spring;  tangential = cap trial
+    T g_tang[D], g_spring[D], g_dash[D], g_trial[D];
+    for (int c = 0; c < D; ++c) {
+      g_tang[c] = g_ft[c] + (sliding ? g_shear[c] : T(0));
+      g_dash[c] = sliding ? -g_shear[c] : T(0);
+      g_spring[c] = sliding ? T(0) : g_shear[c];
+    }
+    T g_cap = T(0);
+    for (int c = 0; c < D; ++c) {
+      g_cap += g_tang[c] * trial[c];
+      g_trial[c] = cap * g_tang[c];
+    }
+    if (sliding) {  // cap = limit / |trial|, limit = mu |f_n|
+      const T length = std::sqrt(trial_sq);
+      const T g_limit = g_cap / length;
+      const T g_trial_sq = -g_cap * limit / (T(2) * length * trial_sq);
+      for (int c = 0; c < D; ++c) g_trial[c] += T(2) * trial[c] * g_trial_sq;
+      G.mu += g_limit * std::fabs(f_n);
+      const T sign = f_n > T(0) ? T(1) : (f_n < T(0) ? T(-1) : T(0));
+      g_fn += g_limit * L.mu * sign;
+    }
+    T g_cs = T(0), g_ratio = T(0), g_increment = T(0), g_vt[D], g_proj[D];
+    for (int c = 0; c < D; ++c) {
+      g_spring[c] += g_trial[c];
+      g_dash[c] += g_trial[c];
+      g_cs += g_dash[c] * vt[c];
+      g_ratio += g_spring[c] * projected[c];
+      g_increment += g_spring[c] * vt[c];
+      g_vt[c] = c_s * g_dash[c] + increment * g_spring[c];
+      g_proj[c] = ratio * g_spring[c];
+    }
+    if (L.per_unit_mass) {
+      G.damp_s += g_cs * effective_mass;
+    } else {
+      G.damp_s += g_cs * (T(2) * sq_s);
+      if (sq_s > T(0)) G.k_s += g_cs * L.damp_s * effective_mass / sq_s;
+    }
+    G.k_s += g_increment * L.dt;
+    T g_old_sq = T(0);
+    if (new_sq > T(0)) {  // ratio = sqrt(old_sq) / sqrt(new_sq): the rotated spring keeps its length
+      const T old_len = std::sqrt(old_sq), new_len = std::sqrt(new_sq);
+      g_old_sq = g_ratio / (T(2) * old_len * new_len);
+      const T g_new_sq = -g_ratio * old_len / (T(2) * new_len * new_sq);
+      for (int c = 0; c < D; ++c) g_proj[c] += T(2) * projected[c] * g_new_sq;
+    }
+    T g_sn = T(0);
+    for (int c = 0; c < D; ++c) g_sn -= g_proj[c] * normal[c];
+    for (int c = 0; c < D; ++c) {
+      g_normal[c] += g_sn * hist[c] - sn * g_proj[c] - approach * g_vt[c];
+      g_hist[c] = g_proj[c] + g_sn * normal[c] + T(2) * hist[c] * g_old_sq;
+      g_relvel[c] += g_vt[c];
+      g_approach -= g_vt[c] * normal[c];
+    }
+  }
+  // f_n = k_n overlap - c_n approach
+  const T g_cn = -g_fn * approach;
+  g_approach -= g_fn * c_n;
+  if (L.per_unit_mass) {
+    G.damp_n += g_cn * effective_mass;
+  } else {
+    G.damp_n += g_cn * (T(2) * sq_n);
+    if (sq_n > T(0)) G.k_n += g_cn * L.damp_n * effective_mass / sq_n;
+  }
+  for (int c = 0; c < D; ++c) {
+    g_relvel[c] += g_approach * normal[c];
+    g_normal[c] += g_approach * relvel[c];
+  }
+  G.k_n += g_fn * overlap;
+  g_overlap += g_fn * k_n;
+}
+
+template <typename T, int D>
+struct AdjointArgs {
+  // step inputs (the forward's arguments before the call) and the table after its update
+  const T *x, *v, *a, *w, *alpha, *shear, *wshear;
+  const T *radius, *mass, *inertia, *wpoint, *wnormal, *wvel;
+  const bool* fixed;
+  const int32_t *old_idx, *new_idx;
+  bool rebuilt;
+  // cotangents of the outputs
+  const T *gx_out, *gv_out, *ga_out, *gw_out, *galpha_out, *gshear_out, *gwshear_out;
+  // cotangents of the inputs (written)
+  T *gx, *gv, *ga, *gw, *galpha, *gshear, *gwshear, *gp;
+  int64_t n, m, nw;
+};
+
+template <typename T, int D>
+void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
+  constexpr int S = D == 3 ? 3 : 1;
+  const int64_t n = A.n, m = A.m, nw = A.nw;
+  Law<T> L;
+  L.dt = p[0];
+  L.a = p[1];
+  L.b = p[2];
+  L.damp_n = p[3];
+  L.damp_s = p[4];
+  L.mu = p[5];
+  L.hertz = false;
+  L.per_unit_mass = F.per_unit_mass != 0;
+  const T dt = L.dt, half_dt = T(0.5) * dt;
+  const bool rotation = F.rotation != 0, friction = F.friction != 0, wall_friction = F.wall_friction != 0;
+  const bool predict = F.predict != 0;
+  LawGrad<T> G;
+  T g_gravity[D] = {};
+
+  // history after this step's neighbour update (remap_history) and where each slot's came from
+  // per-thread scratch kept between calls (no allocation per step once sized)
+  thread_local std::vector<T> hist, g_hist, vcur, wcur, g_force, g_torque, g_vel, g_spin, offset;
+  thread_local std::vector<int64_t> from;
+  hist.assign(friction ? D * n * m : 0, T(0));
+  g_hist.assign(friction ? D * n * m : 0, T(0));
+  from.assign(friction ? n * m : 0, 0);
+  if (friction) {
+    for (int64_t i = 0; i < n; ++i) {
+      const int32_t* old = A.old_idx + i * m;
+      for (int64_t s = 0; s < m; ++s) {
+        int64_t f = s;
+        if (A.rebuilt) {
+          f = -1;
+          const int32_t j = A.new_idx[i * m + s];
+          if (j < n)
+            for (int64_t q = 0; q < m && old[q] < n; ++q)
+              if (old[q] == j) {
+                f = q;
+                break;
+              }
+        }
+        from[i * m + s] = f;
+        for (int c = 0; c < D; ++c) hist[(c * n + i) * m + s] = f >= 0 ? A.shear[(c * n + i) * m + f] : T(0);
+      }
+    }
+  }
+  // velocities the forces saw (predict_velocity)
+  vcur.assign(n * D, T(0));
+  wcur.assign(rotation ? n * S : 0, T(0));
+  for (int64_t q = 0; q < n * D; ++q) vcur[q] = predict ? A.v[q] + half_dt * A.a[q] : A.v[q];
+  for (int64_t q = 0; q < (rotation ? n * S : 0); ++q) wcur[q] = predict ? A.w[q] + half_dt * A.alpha[q] : A.w[q];
+
+  // 3. reverse of the leapfrog: x' = x + v' dt, v' = v + acc dt, acc = (F + m g) / m (0 if fixed)
+  g_force.assign(n * D, T(0));
+  g_torque.assign(rotation ? n * S : 0, T(0));
+  for (int64_t i = 0; i < n; ++i) {
+    const bool moving = !A.fixed[i];
+    const T mi = A.mass[i];
+    for (int c = 0; c < D; ++c) {
+      const int64_t q = i * D + c;
+      const T g_v_new = A.gv_out[q] + dt * A.gx_out[q];
+      A.gx[q] = A.gx_out[q];
+      A.gv[q] = g_v_new;
+      const T g_acc = dt * g_v_new + (predict ? A.ga_out[q] : T(0));
+      const T g_f = moving ? g_acc / mi : T(0);
+      g_force[q] = g_f;
+      g_gravity[c] += g_f * mi;
+      if (predict) A.ga[q] = T(0);
+    }
+    if (rotation) {
+      const T inertia = A.inertia[i];
+      for (int c = 0; c < S; ++c) {
+        const int64_t q = i * S + c;
+        A.gw[q] = A.gw_out[q];
+        const T g_acc = dt * A.gw_out[q] + (predict ? A.galpha_out[q] : T(0));
+        g_torque[q] = moving ? g_acc / inertia : T(0);
+        if (predict) A.galpha[q] = T(0);
+      }
+    }
+  }
+
+  // 2. reverse of the pair and wall contacts
+  g_vel.assign(n * D, T(0));
+  g_spin.assign(rotation ? n * S : 0, T(0));
+  offset.assign(nw, T(0));
+  for (int64_t w = 0; w < nw; ++w) {
+    T o = A.wpoint[w * D] * A.wnormal[w * D];
+    for (int c = 1; c < D; ++c) o = o + A.wpoint[w * D + c] * A.wnormal[w * D + c];
+    offset[w] = o;
+  }
+  const T zero[D] = {};
+  for (int64_t i = 0; i < n; ++i) {
+    const T ri = A.radius[i], mi = A.mass[i];
+    const T* xi = A.x + i * D;
+    const T* vi = vcur.data() + i * D;
+    const T* wi = rotation ? wcur.data() + i * S : nullptr;
+    const T* Gi = g_force.data() + i * D;
+    const T* Hi = rotation ? g_torque.data() + i * S : nullptr;
+    const int32_t* row = A.new_idx + i * m;
+    for (int64_t s = 0; s < m; ++s) {
+      const int32_t j = row[s];
+      if (j >= n) break;
+      const T* xj = A.x + int64_t(j) * D;
+      T dx[D];
+      for (int c = 0; c < D; ++c) dx[c] = xj[c] - xi[c];
+      T dist2 = dx[0] * dx[0];
+      for (int c = 1; c < D; ++c) dist2 = dist2 + dx[c] * dx[c];
+      const T rj = A.radius[j];
+      const T reach = ri + rj;
+      if (!(dist2 < reach * reach)) continue;  // the history is reset: no cotangent flows back
+      const T dist = std::sqrt(dist2);
+      const T inv = T(1) / dist;
+      T normal[D], relvel[D];
+      for (int c = 0; c < D; ++c) normal[c] = inv * dx[c];
+      const T overlap = reach - dist;
+      const T lever_i = ri - T(0.5) * overlap, lever_j = rj - T(0.5) * overlap;
+      const T* vj = vcur.data() + int64_t(j) * D;
+      const T* wj = rotation ? wcur.data() + int64_t(j) * S : nullptr;
+      T lever_w[S] = {};
+      for (int c = 0; c < D; ++c) relvel[c] = vj[c] - vi[c];
+      if (rotation) {
+        T sv[D];
+        for (int c = 0; c < S; ++c) lever_w[c] = lever_j * wj[c] + lever_i * wi[c];
+        spin_velocity<T, D>(lever_w, normal, sv);
+        for (int c = 0; c < D; ++c) relvel[c] = relvel[c] - sv[c];
+      }
+      const T mj = A.mass[j];
+      const T effective_mass = mi * mj / (mi + mj);
+      const T* h = nullptr;
+      T h_in[D], g_h[D] = {}, g_sh[D];
+      if (friction) {
+        for (int c = 0; c < D; ++c) {
+          h_in[c] = hist[(c * n + i) * m + s];
+          g_sh[c] = A.gshear_out[(c * n + i) * m + s];
+        }
+        h = h_in;
+      }
+      T g_normal[D] = {}, g_relvel[D] = {}, g_overlap = T(0), g_lever_i = T(0), g_lever_j = T(0);
+      contact_adjoint<T, D>(L, normal, overlap, relvel, effective_mass, h, Gi, Gi, friction ? g_sh : zero,
+                            friction && rotation ? Hi : nullptr, lever_i, g_normal, g_overlap, g_relvel, g_h, g_lever_i, G);
+      // relvel = v_j - v_i - (lever_j w_j + lever_i w_i) x normal
+      for (int c = 0; c < D; ++c) {
+        g_vel[int64_t(j) * D + c] += g_relvel[c];
+        g_vel[i * D + c] -= g_relvel[c];
+      }
+      if (rotation) {
+        T g_sv[D], g_lw[S] = {};
+        for (int c = 0; c < D; ++c) g_sv[c] = -g_relvel[c];
+        spin_velocity_adjoint<T, D>(lever_w, normal, g_sv, g_lw, g_normal);
+        for (int c = 0; c < S; ++c) {
+          g_spin[int64_t(j) * S + c] += lever_j * g_lw[c];
+          g_spin[i * S + c] += lever_i * g_lw[c];
+          g_lever_j += g_lw[c] * wj[c];
+          g_lever_i += g_lw[c] * wi[c];
+        }
+      }
+      g_overlap -= T(0.5) * (g_lever_i + g_lever_j);
+      // normal = dx / dist, overlap = reach - dist
+      T g_dist = -g_overlap, g_inv = T(0);
+      for (int c = 0; c < D; ++c) g_inv += g_normal[c] * dx[c];
+      g_dist -= g_inv * inv * inv;
+      for (int c = 0; c < D; ++c) {
+        const T g_dx = inv * g_normal[c] + g_dist * dx[c] * inv;
+        A.gx[int64_t(j) * D + c] += g_dx;
+        A.gx[i * D + c] -= g_dx;
+      }
+      if (friction)
+        for (int c = 0; c < D; ++c) g_hist[(c * n + i) * m + s] = g_h[c];
+    }
+    // plane walls
+    for (int64_t w = 0; w < nw; ++w) {
+      const T* wn = A.wnormal + w * D;
+      T gap = xi[0] * wn[0];
+      for (int c = 1; c < D; ++c) gap = gap + xi[c] * wn[c];
+      gap = gap - offset[w];
+      if (!(gap < ri)) continue;
+      const T overlap = ri - gap;
+      T normal[D], relvel[D], vp[D], arm[D];
+      for (int c = 0; c < D; ++c) normal[c] = -wn[c];
+      const T lever = ri - T(0.5) * overlap;
+      for (int c = 0; c < D; ++c) {
+        vp[c] = vi[c];
+        arm[c] = lever * normal[c];
+      }
+      if (rotation) {
+        T sv[D];
+        spin_velocity<T, D>(wi, arm, sv);
+        for (int c = 0; c < D; ++c) vp[c] = vp[c] + sv[c];
+      }
+      for (int c = 0; c < D; ++c) relvel[c] = A.wvel[w * D + c] - vp[c];
+      const T* h = nullptr;
+      T h_in[D], g_h[D] = {}, g_sh[D];
+      if (wall_friction) {
+        for (int c = 0; c < D; ++c) {
+          h_in[c] = A.wshear[(c * n + i) * nw + w];
+          g_sh[c] = A.gwshear_out[(c * n + i) * nw + w];
+        }
+        h = h_in;
+      }
+      T g_normal[D] = {}, g_relvel[D] = {}, g_overlap = T(0), g_lever = T(0);
+      contact_adjoint<T, D>(L, normal, overlap, relvel, mi, h, Gi, Gi, wall_friction ? g_sh : zero,
+                            wall_friction && rotation ? Hi : nullptr, lever, g_normal, g_overlap, g_relvel, g_h, g_lever, G);
+      // relvel = v_wall - (v_i + w_i x (lever normal))
+      for (int c = 0; c < D; ++c) g_vel[i * D + c] -= g_relvel[c];
+      if (rotation) {
+        T g_vp[D], g_arm[D] = {};
+        for (int c = 0; c < D; ++c) g_vp[c] = -g_relvel[c];
+        spin_velocity_adjoint<T, D>(wi, arm, g_vp, g_spin.data() + i * S, g_arm);
+        for (int c = 0; c < D; ++c) g_lever += g_arm[c] * normal[c];
+      }
+      g_overlap -= T(0.5) * g_lever;
+      // overlap = r_i - (x_i . n_wall - offset)
+      for (int c = 0; c < D; ++c) A.gx[i * D + c] -= g_overlap * wn[c];
+      if (wall_friction)
+        for (int c = 0; c < D; ++c) A.gwshear[(c * n + i) * nw + w] = g_h[c];
+    }
+  }
+  // 1b. reverse of the predicted velocities and of the history remap
+  for (int64_t q = 0; q < n * D; ++q) {
+    A.gv[q] += g_vel[q];
+    if (predict) A.ga[q] += half_dt * g_vel[q];
+  }
+  for (int64_t q = 0; q < (rotation ? n * S : 0); ++q) {
+    A.gw[q] += g_spin[q];
+    if (predict) A.galpha[q] += half_dt * g_spin[q];
+  }
+  if (friction)
+    for (int64_t i = 0; i < n; ++i)
+      for (int64_t s = 0; s < m; ++s) {
+        const int64_t f = from[i * m + s];
+        if (f >= 0)
+          for (int c = 0; c < D; ++c) A.gshear[(c * n + i) * m + f] += g_hist[(c * n + i) * m + s];
+      }
+  A.gp[0] = G.k_n;
+  A.gp[1] = G.k_s;
+  A.gp[2] = G.damp_n;
+  A.gp[3] = G.damp_s;
+  A.gp[4] = G.mu;
+  for (int c = 0; c < D; ++c) A.gp[5 + c] = g_gravity[c];
+}
+
 template <typename T>
 T* data_of(ffi::AnyBuffer& b) {
   return b.element_count() ? b.template typed_data<T>() : nullptr;
@@ -596,6 +1054,90 @@ ffi::Error DemStepImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t
   return ffi::Error::Success();
 }
 
+// Arguments: 0..16 as DemStepImpl's (the step's inputs), except 10: idx after the step's update;
+// 17 the forward call's int32 [rebuilt, overflow] result; 18..24 cotangents of position, velocity,
+// acceleration, spin, angular acceleration, shear and wall shear after the step.  Results: the
+// cotangents of those seven inputs and of the law [k_n, k_s, damping_n, damping_s, mu, g (D)].
+template <ffi::DataType DT>
+ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t dim, int64_t hertz,
+                          int64_t per_unit_mass, int64_t rotation, int64_t friction, int64_t wall_friction,
+                          int64_t predict) {
+  using T = ffi::NativeType<DT>;
+  if (args.size() != 25 || rets.size() != 8) return ffi::Error::InvalidArgument("dem_step_vjp: expected 25 arguments and 8 results");
+  if (hertz) return ffi::Error::InvalidArgument("dem_step_vjp: the native reverse pass is for the linear law only");
+  std::vector<ffi::AnyBuffer> a;
+  for (size_t k = 0; k < 25; ++k) {
+    auto b = args.get<ffi::AnyBuffer>(k);
+    if (!b.has_value()) return b.error();
+    a.push_back(*b);
+  }
+  std::vector<ffi::AnyBuffer> r;
+  for (size_t k = 0; k < 8; ++k) {
+    auto b = rets.get<ffi::AnyBuffer>(k);
+    if (!b.has_value()) return b.error();
+    r.push_back(**b);
+    if (r.back().size_bytes()) std::memset(r.back().untyped_data(), 0, r.back().size_bytes());
+  }
+  if (a[0].element_type() != DT) return ffi::Error::InvalidArgument("dem_step_vjp: position dtype mismatch");
+  auto dims = a[0].dimensions();
+  if (dims.size() != 2 || dims[1] != dim) return ffi::Error::InvalidArgument("dem_step_vjp: position must be (N, dim)");
+  const int64_t n = dims[0];
+  auto idims = a[10].dimensions();
+  if (idims.size() != 2 || idims[0] != n) return ffi::Error::InvalidArgument("dem_step_vjp: idx must be (N, M)");
+  const int64_t m = idims[1];
+  const int64_t nw = a[12].dimensions().size() == 2 ? a[12].dimensions()[0] : 0;
+  Flags F{0, per_unit_mass, rotation, friction, wall_friction, predict, {1, 1, 1}, 0};
+  const T* p = a[16].template typed_data<T>();
+  const int32_t* forward_flags = a[17].template typed_data<int32_t>();
+  auto run = [&](auto dimc) {
+    constexpr int D = decltype(dimc)::value;
+    AdjointArgs<T, D> A;
+    A.x = data_of<T>(a[0]);
+    A.v = data_of<T>(a[1]);
+    A.a = data_of<T>(a[2]);
+    A.w = data_of<T>(a[3]);
+    A.alpha = data_of<T>(a[4]);
+    A.radius = data_of<T>(a[5]);
+    A.mass = data_of<T>(a[6]);
+    A.inertia = data_of<T>(a[7]);
+    A.fixed = reinterpret_cast<const bool*>(a[8].untyped_data());
+    A.old_idx = a[9].element_count() ? a[9].template typed_data<int32_t>() : nullptr;
+    A.new_idx = a[10].element_count() ? a[10].template typed_data<int32_t>() : nullptr;
+    A.shear = data_of<T>(a[11]);
+    A.wpoint = data_of<T>(a[12]);
+    A.wnormal = data_of<T>(a[13]);
+    A.wvel = data_of<T>(a[14]);
+    A.wshear = data_of<T>(a[15]);
+    A.rebuilt = forward_flags[0] != 0;
+    A.gx_out = data_of<T>(a[18]);
+    A.gv_out = data_of<T>(a[19]);
+    A.ga_out = data_of<T>(a[20]);
+    A.gw_out = data_of<T>(a[21]);
+    A.galpha_out = data_of<T>(a[22]);
+    A.gshear_out = data_of<T>(a[23]);
+    A.gwshear_out = data_of<T>(a[24]);
+    A.gx = data_of<T>(r[0]);
+    A.gv = data_of<T>(r[1]);
+    A.ga = data_of<T>(r[2]);
+    A.gw = data_of<T>(r[3]);
+    A.galpha = data_of<T>(r[4]);
+    A.gshear = data_of<T>(r[5]);
+    A.gwshear = data_of<T>(r[6]);
+    A.gp = data_of<T>(r[7]);
+    A.n = n;
+    A.m = m;
+    A.nw = nw;
+    advance_adjoint<T, D>(A, p, F);
+  };
+  if (dim == 3)
+    run(std::integral_constant<int, 3>());
+  else if (dim == 2)
+    run(std::integral_constant<int, 2>());
+  else
+    return ffi::Error::InvalidArgument("dem_step_vjp: dim must be 2 or 3");
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 #define PJX_DEM_BIND                                                                                                 \
@@ -616,6 +1158,21 @@ ffi::Error DemStepImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepF32, DemStepImpl<ffi::DataType::F32>, PJX_DEM_BIND);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepF64, DemStepImpl<ffi::DataType::F64>, PJX_DEM_BIND);
+
+#define PJX_DEM_VJP_BIND                                                                                             \
+  ffi::Ffi::Bind()                                                                                                   \
+      .RemainingArgs()                                                                                               \
+      .RemainingRets()                                                                                               \
+      .Attr<int64_t>("dim")                                                                                          \
+      .Attr<int64_t>("hertz")                                                                                        \
+      .Attr<int64_t>("per_unit_mass")                                                                                \
+      .Attr<int64_t>("rotation")                                                                                     \
+      .Attr<int64_t>("friction")                                                                                     \
+      .Attr<int64_t>("wall_friction")                                                                                \
+      .Attr<int64_t>("predict")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepVjpF32, DemStepVjpImpl<ffi::DataType::F32>, PJX_DEM_VJP_BIND);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepVjpF64, DemStepVjpImpl<ffi::DataType::F64>, PJX_DEM_VJP_BIND);
 
 extern "C" void pjx_dem_profile(int64_t* out, int reset) {
   for (int k = 0; k < 6; ++k) out[k] = reset ? g_profile[k].exchange(0) : g_profile[k].load();
