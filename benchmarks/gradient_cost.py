@@ -5,7 +5,8 @@
 
 Scene: the 3x3x2 spheres in an open box of tests/test_dem_gradients.py (18 spheres, friction, walls);
 by size: side x side x 2 spheres (default 18, 72, 200), checkpointed and plain (no checkpoint) reverse mode
-and forward mode, wall and process-CPU-time ratios.
+and forward mode, wall and process-CPU-time ratios, for each backend (``--backends xla,native``): the XLA
+step (autodiff) and the fused C++ step with its C++ reverse pass (``dem.native``; no forward mode).
 Memory: XLA's compiled ``memory_analysis()`` (temp + argument + output bytes) of the jitted
 value_and_grad, with ``jax.checkpoint`` per segment of ``sqrt(n)`` steps and without checkpointing.
 Target (issue 7): ratio <= 4, memory sublinear in the rollout length with checkpointing.
@@ -28,7 +29,7 @@ from particlejax.core.runner import rollout
 RESULTS = Path(__file__).resolve().parent / "results"  # default output, wherever the script is run from
 
 
-def scene(side: int = 3):
+def scene(side: int = 3, backend: str = "xla"):
     """side x side x 2 spheres in an open box (side 3: the 18 spheres of tests/test_dem_gradients.py)."""
     params = dem.LinearContact.create(normal_stiffness=2e3, shear_stiffness=600.0, normal_damping=0.3, friction=0.4,
                                       gravity=(0.0, 0.0, -9.81))
@@ -36,7 +37,8 @@ def scene(side: int = 3):
     rng = np.random.default_rng(0)
     position = 0.5 + g * 1.02 + 0.01 * rng.normal(size=g.shape)
     walls = dem.box_walls([-0.1, -0.1, 0.0], [side * 1.02 + 0.2, side * 1.02 + 0.2, 3.0], open_top=True)
-    state = dem.init(position, 0.5, params, dt=5e-4, density=1.0, walls=walls, velocity=0.5 * rng.normal(size=g.shape))
+    state = dem.init(position, 0.5, params, dt=5e-4, density=1.0, walls=walls, velocity=0.5 * rng.normal(size=g.shape),
+                     backend=backend)
     return state, params
 
 
@@ -75,10 +77,10 @@ def interleaved(fns, arg, repeats=5, cpu=False):
     return (best, best_cpu) if cpu else best
 
 
-def modes(side: int, n: int, save_every: int, forward_mode: bool = True):
+def modes(side: int, n: int, save_every: int, forward_mode: bool = True, backend: str = "xla"):
     """Forward, reverse-mode value_and_grad (checkpointed and plain) and forward-mode (two jvps, vmapped)
     gradient of (log k_n, gamma_n)."""
-    state, params = scene(side)
+    state, params = scene(side, backend)
 
     def make(checkpoint):
         def f(theta):
@@ -99,7 +101,7 @@ def modes(side: int, n: int, save_every: int, forward_mode: bool = True):
     if forward_mode:
         fns.append(jax.jit(forward_mode_fn))
     wall, cpu = interleaved(fns, theta, cpu=True)
-    row = {"spheres": state.n_particles, "steps": n, "save_every": save_every, "forward_s": wall[0], "reverse_s": wall[1],
+    row = {"backend": backend, "spheres": state.n_particles, "steps": n, "save_every": save_every, "forward_s": wall[0], "reverse_s": wall[1],
            "reverse_plain_s": wall[2], "reverse_ratio": wall[1] / wall[0], "reverse_plain_ratio": wall[2] / wall[0],
            "forward_cpu_s": cpu[0], "reverse_cpu_ratio": cpu[1] / cpu[0], "reverse_plain_cpu_ratio": cpu[2] / cpu[0]}
     if forward_mode:
@@ -122,7 +124,15 @@ def main():
     ap.add_argument("--lengths", default="250,1000,4000")
     ap.add_argument("--sides", default="3,6,10", help="scene sizes for the ratio by size: side x side x 2 spheres "
                     "(the plain rollout keeps every step's residuals: ~6 MB per sphere at 1000 steps)")
+    ap.add_argument("--backends", default="xla,native", help="dem backends to time (native: skipped with a note "
+                    "when the kernel cannot be built here)")
     args = ap.parse_args()
+    backends = [b for b in args.backends.split(",") if b]
+    if "native" in backends:
+        from particlejax.dem import native
+        if not native.available():
+            print(f"native backend skipped: {native._state['error']}")
+            backends.remove("native")
     state, params = scene()
     n = args.steps
     save_every = int(round(math.sqrt(n)))
@@ -132,6 +142,13 @@ def main():
     fwd = best_time(jax.jit(f), params)
     vg = best_time(jax.jit(jax.value_and_grad(f)), params)
     print(f"{n}-step rollout, 18 spheres: forward {fwd * 1e3:.1f} ms, value_and_grad {vg * 1e3:.1f} ms, ratio {vg / fwd:.2f} (target <= 4)")
+    native_top = None
+    if "native" in backends:
+        fn = objective(scene(3, "native")[0], n, save_every, True)
+        fwd_n, vg_n = interleaved([jax.jit(fn), jax.jit(jax.value_and_grad(fn))], params)
+        native_top = {"forward_s": fwd_n, "value_and_grad_s": vg_n, "ratio": vg_n / fwd_n}
+        print(f"  native backend (C++ step and C++ reverse pass): forward {fwd_n * 1e3:.1f} ms, value_and_grad "
+              f"{vg_n * 1e3:.1f} ms, ratio {vg_n / fwd_n:.2f}")
     mem = []
     print(f"{'steps':>6} {'checkpointed [MB]':>18} {'plain [MB]':>11}")
     for length in [int(v) for v in args.lengths.split(",")]:
@@ -144,20 +161,23 @@ def main():
         show = lambda b: f"{b / 1e6:.2f}" if b is not None else "n/a"  # noqa: E731
         print(f"{length:>6} {show(with_cp):>18} {show(without):>11}")
     by_size = []
-    print(f"{'spheres':>7} {'forward [s]':>11} {'checkpointed/fwd':>16} {'plain/fwd':>9} {'fwd-mode/fwd':>12}   "
+    print(f"{'backend':>7} {'spheres':>7} {'forward [s]':>11} {'checkpointed/fwd':>16} {'plain/fwd':>9} {'fwd-mode/fwd':>12}   "
           f"(CPU time: {'checkpointed':>12} {'plain':>6} {'fwd-mode':>8})")
     for side in [int(v) for v in args.sides.split(",")]:
-        r = modes(side, n, save_every)
-        by_size.append(r)
-        print(f"{r['spheres']:>7} {r['forward_s']:>11.3f} {r['reverse_ratio']:>16.2f} {r['reverse_plain_ratio']:>9.2f} "
-              f"{r['forward_mode_ratio']:>12.2f}   (           {r['reverse_cpu_ratio']:>12.2f} {r['reverse_plain_cpu_ratio']:>6.2f} "
-              f"{r['forward_mode_cpu_ratio']:>8.2f})")
+        for backend in backends:
+            # the native step has no jvp (forward mode): reverse mode only
+            r = modes(side, n, save_every, forward_mode=backend == "xla", backend=backend)
+            by_size.append(r)
+            fm = lambda key: f"{r[key]:.2f}" if key in r else "-"  # noqa: E731
+            print(f"{backend:>7} {r['spheres']:>7} {r['forward_s']:>11.3f} {r['reverse_ratio']:>16.2f} "
+                  f"{r['reverse_plain_ratio']:>9.2f} {fm('forward_mode_ratio'):>12}   (           "
+                  f"{r['reverse_cpu_ratio']:>12.2f} {r['reverse_plain_cpu_ratio']:>6.2f} {fm('forward_mode_cpu_ratio'):>8})")
     print("checkpointed = jax.value_and_grad through rollout(checkpoint=True): forward, per-segment recomputation with "
           "residuals, VJP; plain = rollout(checkpoint=False): every step's residuals kept (memory linear in steps); "
           "forward mode = one jvp per parameter, vmapped.  Ratios of best-of-5 interleaved timings; the machine is "
           "shared and loaded, so ratios move by ~30% between runs (CPU-time ratios are steadier).")
     write_json(args.json, {"benchmark": "gradient_cost", "steps": n, "save_every": save_every, "forward_s": fwd,
-                           "value_and_grad_s": vg, "ratio": vg / fwd, "target_ratio": 4.0, "memory": mem,
+                           "value_and_grad_s": vg, "ratio": vg / fwd, "target_ratio": 4.0, "native": native_top, "memory": mem,
                            "by_size": by_size, "machine": machine()})
 
 
