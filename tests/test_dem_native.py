@@ -175,18 +175,20 @@ def _reverse_uses_kernel(fn, *args) -> bool:
     return "particlejax_dem_step_vjp" in jax.jit(fn).lower(*args).as_text()
 
 
-# (dim, damping, predict, friction, rotation, wall_friction, fixed): each branch of the reverse pass
+# (dim, contact, damping, predict, friction, rotation, wall_friction, fixed): each branch of the reverse pass
 _REVERSE_CASES = [
-    (3, "ratio", True, 0.5, None, True, False),
-    (3, "per_unit_mass", False, 0.5, None, False, True),
-    (2, "ratio", True, 0.3, None, True, True),
-    (2, "per_unit_mass", True, 0.0, None, True, False),  # frictionless, rotation kept
-    (3, "ratio", True, 0.0, False, True, False),  # no rotation, no friction
+    (3, "linear", "ratio", True, 0.5, None, True, False),
+    (3, "linear", "per_unit_mass", False, 0.5, None, False, True),
+    (2, "linear", "ratio", True, 0.3, None, True, True),
+    (2, "linear", "per_unit_mass", True, 0.0, None, True, False),  # frictionless, rotation kept
+    (3, "linear", "ratio", True, 0.0, False, True, False),  # no rotation, no friction
+    (3, "hertz", "ratio", True, 0.5, None, True, False),
+    (2, "hertz", "per_unit_mass", False, 0.3, None, True, True),
 ]
 
 
-@pytest.mark.parametrize("dim, damping, predict, mu, rotation, wall_friction, fixed", _REVERSE_CASES)
-def test_native_reverse_pass_equals_autodiff_of_the_xla_step_float64(dim, damping, predict, mu, rotation,
+@pytest.mark.parametrize("dim, contact, damping, predict, mu, rotation, wall_friction, fixed", _REVERSE_CASES)
+def test_native_reverse_pass_equals_autodiff_of_the_xla_step_float64(dim, contact, damping, predict, mu, rotation,
                                                                       wall_friction, fixed):
     """One step's VJP, for every dynamic input and every law parameter, against autodiff of the XLA step.
 
@@ -195,8 +197,8 @@ def test_native_reverse_pass_equals_autodiff_of_the_xla_step_float64(dim, dampin
     Tolerance 1e-9 of each cotangent's largest magnitude: the two passes are the same derivative in
     float64, differing by the order of sums over slots (~1e-14 here)."""
     with precision("float64"):
-        state, params = _scene(dim=dim, side=4 if dim == 3 else 6, damping=damping, friction=mu, predict=predict,
-                               speed=0.6, fixed=fixed, rotation=rotation, wall_friction=wall_friction)
+        state, params = _scene(dim=dim, side=4 if dim == 3 else 6, contact=contact, damping=damping, friction=mu,
+                               predict=predict, speed=0.6, fixed=fixed, rotation=rotation, wall_friction=wall_friction)
         assert (state.shear is not None) == (mu > 0)
         state = _roll(state, params, 40)
         if mu > 0:
@@ -217,7 +219,8 @@ def test_native_reverse_pass_equals_autodiff_of_the_xla_step_float64(dim, dampin
         state = dataclasses.replace(state, neighbors=nb, shear=shear)
         fields = ["position", "velocity", "acceleration", "angular_velocity", "angular_acceleration", "shear", "wall_shear"]
         fields = [f for f in fields if getattr(state, f) is not None]
-        law = ["normal_stiffness", "shear_stiffness", "normal_damping", "shear_damping", "friction", "gravity"]
+        elastic = ["normal_stiffness", "shear_stiffness"] if contact == "linear" else ["shear_modulus", "poisson_ratio"]
+        law = elastic + ["normal_damping", "shear_damping", "friction", "gravity"]
         rng = np.random.default_rng(7)
         out_weights = {f: jnp.asarray(rng.standard_normal(getattr(state, f).shape)) for f in fields}
 
@@ -243,13 +246,15 @@ def test_native_reverse_pass_equals_autodiff_of_the_xla_step_float64(dim, dampin
                 scale = max(float(np.max(np.abs(b))), 1e-300)
                 assert float(np.max(np.abs(a - b))) <= 1e-9 * scale, f"{key}: {a} vs {b}"
         assert float(jnp.max(jnp.abs(g_native[0]["position"]))) > 0
+        read = elastic if (mu > 0 or contact == "hertz") else elastic[:1]  # k_s acts only with friction
+        assert all(abs(float(g_native[1][k])) > 0 for k in read), "the loss must depend on the stiffnesses"
         if mu > 0:
             assert float(jnp.max(jnp.abs(g_native[0]["shear"]))) > 0
             assert abs(float(g_native[1]["friction"])) > 0, "some contact must slide"
 
 
 def test_native_gradient_of_a_constant_falls_back_to_autodiff_float64():
-    """A cotangent asked of a radius (or the Hertz law) is autodiff of the XLA step, not the kernel's pass."""
+    """A cotangent asked of a radius is autodiff of the XLA step, not the kernel's pass."""
     with precision("float64"):
         state, params = _grad_scene()
         native_state = _with_backend(state, "native")

@@ -28,14 +28,14 @@ ctypes and registered once per process.  No compiler: :class:`NativeBuildError`
 with the reason.  Threads: OpenMP over particles, one per 1000 particles at
 most, as many as the CPU affinity (``taskset``) allows.
 
-Differentiation: the kernel call is a ``jax.custom_vjp``.  For the linear law,
-when no cotangent is asked of the radii, masses, inertias, walls or dt (the usual
-case: gradients with respect to the contact parameters, the initial positions,
-velocities, spins or histories), the backward pass is a second C++ kernel
-(``dem_step_vjp``: the step's reverse mode written by hand, one thread,
-recomputing each slot's forward from the step's inputs).  Otherwise -- the
-Hertz-Mindlin law, or a gradient with respect to a radius, a mass, a wall or dt
--- it is ``jax.vjp`` of the XLA step at the same state.  Both give the XLA
+Differentiation: the kernel call is a ``jax.custom_vjp``.  When no cotangent is
+asked of the radii, masses, inertias, walls or dt (the usual case: gradients
+with respect to the contact parameters, the initial positions, velocities,
+spins or histories), the backward pass is a second C++ kernel
+(``dem_step_vjp``: the step's reverse mode written by hand for both laws, one
+thread, recomputing each slot's forward from the step's inputs).  Otherwise --
+a gradient with respect to a radius, a mass, a wall or dt -- it is
+``jax.vjp`` of the XLA step at the same state.  Both give the XLA
 step's gradient (tests/test_dem_native.py); forward mode (``jax.jvp``) is not
 available.  vmap runs the kernels once per batch member
 (``vmap_method="sequential"``).
@@ -340,10 +340,8 @@ def _values(tree):
 
 
 def _native_reverse_applies(state_p) -> bool:
-    """The C++ reverse pass applies: the linear law, and no cotangent asked of the radii, masses,
-    inertias, walls or dt (the kernel's reverse pass treats them as constants)."""
-    if state_p.config.contact != "linear":
-        return False
+    """The C++ reverse pass applies: no cotangent is asked of the radii, masses, inertias, walls or
+    dt (the kernel's reverse pass treats them as constants)."""
     constants = (state_p.radius, state_p.mass, state_p.inertia, state_p.walls, state_p.dt)
     return not any(p.perturbed for p in jax.tree.leaves(constants, is_leaf=_is_primal))
 
@@ -385,7 +383,7 @@ def _xla_outputs(state, params):
 
 def _bwd(structure, res, ct):
     fast, slow = res
-    if slow is not None:  # a cotangent of a constant is asked for, or the Hertz law: autodiff of the XLA step
+    if slow is not None:  # a cotangent of a constant is asked for: autodiff of the XLA step
         state, params = slow
         _, vjp = jax.vjp(_xla_outputs, state, params)
         return vjp(_instantiate(ct))
@@ -426,10 +424,10 @@ def _native_reverse(structure, ct, params, ins, new_idx, flags):
     call = jax.ffi.ffi_call(TARGETS[jnp.dtype(dtype).name + "_vjp"], out_types, vmap_method="sequential")
     g_pos, g_vel, g_acc, g_spin, g_alpha, g_shear, g_wall_shear, g_law = call(
         *ins[:10], new_idx, *ins[11:], flags, *cts,
-        dim=np.int64(dim), hertz=np.int64(0), per_unit_mass=np.int64(config.damping == "per_unit_mass"),
+        dim=np.int64(dim), hertz=np.int64(config.contact == "hertz"), per_unit_mass=np.int64(config.damping == "per_unit_mass"),
         rotation=np.int64(rotation), friction=np.int64(friction), wall_friction=np.int64(wall_friction),
         predict=np.int64(predict))
-    _, law_vjp = jax.vjp(lambda p: _law_vector(p, dtype, dim, "linear"), params)
+    _, law_vjp = jax.vjp(lambda p: _law_vector(p, dtype, dim, config.contact), params)
     (g_params,) = law_vjp(g_law)
     spin_shape = (n,) if dim == 2 else (n, 3)
     g_state = dataclasses.replace(

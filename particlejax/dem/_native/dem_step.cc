@@ -28,7 +28,7 @@
 //   9: int32 [rebuilt, overflow bits of this step's rebuild].
 // S = 3 in 3D, 1 in 2D (the spin about z). Threads: OpenMP over particles (see step_threads).
 //
-// A second handler, DemStepVjpImpl, is the step's reverse mode for the linear law (advance_adjoint,
+// A second handler, DemStepVjpImpl, is the step's reverse mode (advance_adjoint,
 // below): the cotangents of the dynamic inputs and of the law's parameters from those of the results.
 
 #include <atomic>
@@ -528,18 +528,19 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Reverse mode of one step (the VJP of `advance`), for the linear contact law.
+// Reverse mode of one step (the VJP of `advance`), for the linear and Hertz-Mindlin laws.
 //
 // Given the step's inputs and the cotangents of its outputs (position, velocity, acceleration,
 // spin, angular acceleration, shear and wall-shear histories), returns the cotangents of those
-// inputs and of the law's parameters [k_n, k_s, damping_n, damping_s, mu, g_0..g_{D-1}].  The
+// inputs and of the law's parameters [k_n | G, k_s | nu, damping_n, damping_s, mu, g_0..g_{D-1}].  The
 // radii, masses, inertias, walls and dt are constants here (particlejax.dem.native falls back to
 // autodiff of the XLA step when their cotangents are needed).  The forward quantities are
 // recomputed slot by slot from the inputs (nothing is stored between the two passes); the
 // neighbour table after this step's update (`new_idx`) and whether it was rebuilt come from the
 // forward call, so the history remap is the same permutation and is transposed here.
 // Derivatives follow the forward's branches (touching or not, sticking or sliding) as autodiff of
-// the XLA step does; at sign(f_n) = 0 and k_s = 0 (no shear dashpot derivative) the same limits.
+// the XLA step does.  Where the derivative does not exist: d|f_n|/df_n = 0 at f_n = 0 (as jnp.abs),
+// and with k_s = 0 (or k_n = 0) the damping ratio's infinite stiffness derivative is left out.
 // One thread: the reverse pass scatters each slot's cotangent to both partners.
 
 // Reverse of spin_velocity (out = omega x arm): accumulates g_w, g_arm from g_out.
@@ -577,22 +578,50 @@ inline void moment_adjoint(const T* arm, const T* f, const T* g_out, T* g_arm, T
   }
 }
 
+// Cotangents of the law's parameters in the kernel's order: a, b are (k_n, k_s) for the linear law
+// and (G, nu) for Hertz-Mindlin.
 template <typename T>
 struct LawGrad {
-  T k_n = T(0), k_s = T(0), damp_n = T(0), damp_s = T(0), mu = T(0);
+  T a = T(0), b = T(0), damp_n = T(0), damp_s = T(0), mu = T(0);
 };
 
-// Reverse of `contact` (linear law only): g_f, g_ft are the cotangents of the force and
+// Reverse of stiffness(): from the cotangents of the elastic force and of the tangent normal and
+// shear stiffnesses, accumulates the overlap's and the parameters'.
+template <typename T>
+inline void stiffness_adjoint(const Law<T>& L, T overlap, T reduced_radius, T g_elastic, T g_kn, T g_ks, T& g_overlap,
+                              LawGrad<T>& G) {
+  if (!L.hertz) {  // elastic = k_n overlap; the tangent stiffnesses are the parameters
+    G.a += g_elastic * overlap + g_kn;
+    G.b += g_ks;
+    g_overlap += g_elastic * L.a;
+    return;
+  }
+  // elastic = 4/3 E* a_c overlap, k_n = 2 E* a_c, k_s = 4 G a_c / (2 - nu); a_c = sqrt(R overlap), E* = G / (1 - nu)
+  const T g = L.a, nu = L.b;
+  const T e_star = g / (T(1) - nu);
+  const T contact_radius = std::sqrt(reduced_radius * overlap);
+  const T g_e_star = g_elastic * (T(4.0 / 3.0) * contact_radius * overlap) + g_kn * (T(2) * contact_radius);
+  const T g_contact_radius = g_elastic * (T(4.0 / 3.0) * e_star) * overlap + g_kn * (T(2) * e_star)
+                             + g_ks * (T(4) * g) / (T(2) - nu);
+  g_overlap += g_elastic * (T(4.0 / 3.0) * e_star) * contact_radius;
+  if (contact_radius > T(0)) g_overlap += g_contact_radius * reduced_radius / (T(2) * contact_radius);
+  const T one_minus = T(1) - nu, two_minus = T(2) - nu;
+  G.a += g_e_star / one_minus + g_ks * (T(4) * contact_radius) / two_minus;
+  G.b += g_e_star * g / (one_minus * one_minus) + g_ks * (T(4) * g) * contact_radius / (two_minus * two_minus);
+}
+
+// Reverse of `contact`: g_f, g_ft are the cotangents of the force and
 // tangential force, g_shear (null without friction) of the updated history. With `g_moment`
 // (the torque's cotangent; null without rotation) also the moment normal x (lever ft) that the
 // caller adds, whose lever's cotangent goes to g_lever. Accumulates into g_normal, g_overlap,
 // g_relvel and the law's cotangents; writes g_hist (the input history's).
 template <typename T, int D>
 inline void contact_adjoint(const Law<T>& L, const T* normal, T overlap, const T* relvel, T effective_mass,
-                            const T* hist, const T* g_f, const T* g_ft_in, const T* g_shear, const T* g_moment,
+                            T reduced_radius, const T* hist, const T* g_f, const T* g_ft_in, const T* g_shear, const T* g_moment,
                             T lever, T* g_normal, T& g_overlap, T* g_relvel, T* g_hist, T& g_lever, LawGrad<T>& G) {
-  const T k_n = L.a, k_s = L.b;
-  const T elastic = k_n * overlap;
+  T elastic, k_n, k_s;
+  stiffness(L, overlap, reduced_radius, elastic, k_n, k_s);
+  T g_kn = T(0), g_ks = T(0);  // cotangents of the tangent stiffnesses (the dashpots' and the spring increment's)
   T approach = relvel[0] * normal[0];
   for (int c = 1; c < D; ++c) approach = approach + relvel[c] * normal[c];
   T sq_n = T(0), c_n;
@@ -690,9 +719,9 @@ inline void contact_adjoint(const Law<T>& L, const T* normal, T overlap, const T
       G.damp_s += g_cs * effective_mass;
     } else {
       G.damp_s += g_cs * (T(2) * sq_s);
-      if (sq_s > T(0)) G.k_s += g_cs * L.damp_s * effective_mass / sq_s;
+      if (sq_s > T(0)) g_ks += g_cs * L.damp_s * effective_mass / sq_s;
     }
-    G.k_s += g_increment * L.dt;
+    g_ks += g_increment * L.dt;
     T g_old_sq = T(0);
     if (new_sq > T(0)) {  // ratio = sqrt(old_sq) / sqrt(new_sq): the rotated spring keeps its length
       const T old_len = std::sqrt(old_sq), new_len = std::sqrt(new_sq);
@@ -716,14 +745,13 @@ inline void contact_adjoint(const Law<T>& L, const T* normal, T overlap, const T
     G.damp_n += g_cn * effective_mass;
   } else {
     G.damp_n += g_cn * (T(2) * sq_n);
-    if (sq_n > T(0)) G.k_n += g_cn * L.damp_n * effective_mass / sq_n;
+    if (sq_n > T(0)) g_kn += g_cn * L.damp_n * effective_mass / sq_n;
   }
   for (int c = 0; c < D; ++c) {
     g_relvel[c] += g_approach * normal[c];
     g_normal[c] += g_approach * relvel[c];
   }
-  G.k_n += g_fn * overlap;
-  g_overlap += g_fn * k_n;
+  stiffness_adjoint(L, overlap, reduced_radius, g_fn, g_kn, g_ks, g_overlap, G);
 }
 
 template <typename T, int D>
@@ -752,7 +780,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
   L.damp_n = p[3];
   L.damp_s = p[4];
   L.mu = p[5];
-  L.hertz = false;
+  L.hertz = F.hertz != 0;
   L.per_unit_mass = F.per_unit_mass != 0;
   const T dt = L.dt, half_dt = T(0.5) * dt;
   const bool rotation = F.rotation != 0, friction = F.friction != 0, wall_friction = F.wall_friction != 0;
@@ -869,6 +897,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
       }
       const T mj = A.mass[j];
       const T effective_mass = mi * mj / (mi + mj);
+      const T reduced_radius = ri * rj / reach;
       const T* h = nullptr;
       T h_in[D], g_h[D] = {}, g_sh[D];
       if (friction) {
@@ -879,7 +908,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
         h = h_in;
       }
       T g_normal[D] = {}, g_relvel[D] = {}, g_overlap = T(0), g_lever_i = T(0), g_lever_j = T(0);
-      contact_adjoint<T, D>(L, normal, overlap, relvel, effective_mass, h, Gi, Gi, friction ? g_sh : zero,
+      contact_adjoint<T, D>(L, normal, overlap, relvel, effective_mass, reduced_radius, h, Gi, Gi, friction ? g_sh : zero,
                             friction && rotation ? Hi : nullptr, lever_i, g_normal, g_overlap, g_relvel, g_h, g_lever_i, G);
       // relvel = v_j - v_i - (lever_j w_j + lever_i w_i) x normal
       for (int c = 0; c < D; ++c) {
@@ -941,7 +970,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
         h = h_in;
       }
       T g_normal[D] = {}, g_relvel[D] = {}, g_overlap = T(0), g_lever = T(0);
-      contact_adjoint<T, D>(L, normal, overlap, relvel, mi, h, Gi, Gi, wall_friction ? g_sh : zero,
+      contact_adjoint<T, D>(L, normal, overlap, relvel, mi, ri, h, Gi, Gi, wall_friction ? g_sh : zero,
                             wall_friction && rotation ? Hi : nullptr, lever, g_normal, g_overlap, g_relvel, g_h, g_lever, G);
       // relvel = v_wall - (v_i + w_i x (lever normal))
       for (int c = 0; c < D; ++c) g_vel[i * D + c] -= g_relvel[c];
@@ -974,8 +1003,8 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
         if (f >= 0)
           for (int c = 0; c < D; ++c) A.gshear[(c * n + i) * m + f] += g_hist[(c * n + i) * m + s];
       }
-  A.gp[0] = G.k_n;
-  A.gp[1] = G.k_s;
+  A.gp[0] = G.a;
+  A.gp[1] = G.b;
   A.gp[2] = G.damp_n;
   A.gp[3] = G.damp_s;
   A.gp[4] = G.mu;
@@ -1064,7 +1093,6 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
                           int64_t predict) {
   using T = ffi::NativeType<DT>;
   if (args.size() != 25 || rets.size() != 8) return ffi::Error::InvalidArgument("dem_step_vjp: expected 25 arguments and 8 results");
-  if (hertz) return ffi::Error::InvalidArgument("dem_step_vjp: the native reverse pass is for the linear law only");
   std::vector<ffi::AnyBuffer> a;
   for (size_t k = 0; k < 25; ++k) {
     auto b = args.get<ffi::AnyBuffer>(k);
@@ -1086,7 +1114,7 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
   if (idims.size() != 2 || idims[0] != n) return ffi::Error::InvalidArgument("dem_step_vjp: idx must be (N, M)");
   const int64_t m = idims[1];
   const int64_t nw = a[12].dimensions().size() == 2 ? a[12].dimensions()[0] : 0;
-  Flags F{0, per_unit_mass, rotation, friction, wall_friction, predict, {1, 1, 1}, 0};
+  Flags F{hertz, per_unit_mass, rotation, friction, wall_friction, predict, {1, 1, 1}, 0};
   const T* p = a[16].template typed_data<T>();
   const int32_t* forward_flags = a[17].template typed_data<int32_t>();
   auto run = [&](auto dimc) {
