@@ -280,7 +280,11 @@ def test_native_reverse_pass_under_vmap_equals_the_loop():
     beta = jnp.asarray([0.1, 0.2, 0.3], jnp.float32)
     mu = jnp.asarray([0.2, 0.4, 0.6], jnp.float32)
     assert _reverse_uses_kernel(jax.vmap(grad, in_axes=(0, 0, 0, None)), kn, beta, mu, params)
-    batched = jax.jit(jax.vmap(grad, in_axes=(0, 0, 0, None)))(kn, beta, mu, params)
+    batched_fn = jax.jit(jax.vmap(grad, in_axes=(0, 0, 0, None)))
+    batched_fn.lower(kn, beta, mu, params).compile()
+    native.profile(reset=True)
+    batched = batched_fn(kn, beta, mu, params)
+    assert native.profile()["reverse_calls"] == 3 * 20, "one reverse pass per member and step"
     single = jax.jit(grad)
     for k in range(3):
         one = single(kn[k], beta[k], mu[k], params)

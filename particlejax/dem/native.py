@@ -112,14 +112,16 @@ def profile(reset: bool = False) -> dict:
     """Time spent in the kernel's phases since load (or the last reset), summed over calls (seconds).
 
     Keys: rebuild_test, rebuild (cell list + table + history remap), forces (pair + wall contacts),
-    integration, and the counts calls, rebuilds."""
+    integration, reverse (the C++ reverse pass, ``dem_step_vjp``), and the counts calls, rebuilds,
+    reverse_calls."""
     lib = load()
-    buf = (ctypes.c_int64 * 6)()
+    buf = (ctypes.c_int64 * 8)()
     lib.pjx_dem_profile.argtypes = [ctypes.POINTER(ctypes.c_int64), ctypes.c_int]
     lib.pjx_dem_profile(buf, int(bool(reset)))
     keys = ("rebuild_test", "rebuild", "forces", "integration")
     out = {k: buf[i] * 1e-9 for i, k in enumerate(keys)}
     out["calls"], out["rebuilds"] = int(buf[4]), int(buf[5])
+    out["reverse"], out["reverse_calls"] = buf[6] * 1e-9, int(buf[7])
     return out
 
 
@@ -421,7 +423,9 @@ def _native_reverse(structure, ct, params, ins, new_idx, flags):
            given(alpha_ct, ins[4]), given(shear_ct, ins[11]), given(wall_shear_ct, ins[15])]
     out_types = [jax.ShapeDtypeStruct(ins[k].shape, dtype) for k in (0, 1, 2, 3, 4, 11, 15)]
     out_types.append(jax.ShapeDtypeStruct((5 + dim,), dtype))
-    call = jax.ffi.ffi_call(TARGETS[jnp.dtype(dtype).name + "_vjp"], out_types, vmap_method="sequential")
+    # each input cotangent takes the buffer of the output cotangent it replaces (no copies in the loop)
+    call = jax.ffi.ffi_call(TARGETS[jnp.dtype(dtype).name + "_vjp"], out_types, vmap_method="sequential",
+                            input_output_aliases={18 + k: k for k in range(7)})
     g_pos, g_vel, g_acc, g_spin, g_alpha, g_shear, g_wall_shear, g_law = call(
         *ins[:10], new_idx, *ins[11:], flags, *cts,
         dim=np.int64(dim), hertz=np.int64(config.contact == "hertz"), per_unit_mass=np.int64(config.damping == "per_unit_mass"),

@@ -47,8 +47,9 @@ namespace ffi = xla::ffi;
 namespace {
 
 // Cumulative time per phase (ns) and counts, read by particlejax.dem.native.profile():
-// (CPU time of the calling thread): 0 rebuild test, 1 rebuild + history remap, 2 pair + wall forces, 3 integration, 4 calls, 5 rebuilds
-std::atomic<int64_t> g_profile[6];
+// (CPU time of the calling thread): 0 rebuild test, 1 rebuild + history remap, 2 pair + wall forces, 3 integration, 4 calls, 5 rebuilds,
+// 6 reverse pass (dem_step_vjp), 7 its calls
+std::atomic<int64_t> g_profile[8];
 
 // CPU time of the calling thread (not wall time: on a shared machine preemption would count)
 inline int64_t now_ns() {
@@ -771,6 +772,7 @@ struct AdjointArgs {
 
 template <typename T, int D>
 void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
+  const int64_t start = now_ns();
   constexpr int S = D == 3 ? 3 : 1;
   const int64_t n = A.n, m = A.m, nw = A.nw;
   Law<T> L;
@@ -1009,6 +1011,8 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
   A.gp[3] = G.damp_s;
   A.gp[4] = G.mu;
   for (int c = 0; c < D; ++c) A.gp[5 + c] = g_gravity[c];
+  g_profile[6] += now_ns() - start;
+  g_profile[7] += 1;
 }
 
 template <typename T>
@@ -1104,8 +1108,19 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
     auto b = rets.get<ffi::AnyBuffer>(k);
     if (!b.has_value()) return b.error();
     r.push_back(**b);
-    if (r.back().size_bytes()) std::memset(r.back().untyped_data(), 0, r.back().size_bytes());
   }
+  // Results 0..6 may alias arguments 18..24 (the cotangents they replace): read those into scratch
+  // first, then start the results from zero.
+  thread_local std::vector<char> given[7];
+  const void* given_data[7];
+  for (int k = 0; k < 7; ++k) {
+    const size_t bytes = a[18 + k].size_bytes();
+    given[k].resize(bytes);
+    if (bytes) std::memcpy(given[k].data(), a[18 + k].untyped_data(), bytes);
+    given_data[k] = bytes ? given[k].data() : nullptr;
+  }
+  for (auto& b : r)
+    if (b.size_bytes()) std::memset(b.untyped_data(), 0, b.size_bytes());
   if (a[0].element_type() != DT) return ffi::Error::InvalidArgument("dem_step_vjp: position dtype mismatch");
   auto dims = a[0].dimensions();
   if (dims.size() != 2 || dims[1] != dim) return ffi::Error::InvalidArgument("dem_step_vjp: position must be (N, dim)");
@@ -1137,13 +1152,8 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
     A.wvel = data_of<T>(a[14]);
     A.wshear = data_of<T>(a[15]);
     A.rebuilt = forward_flags[0] != 0;
-    A.gx_out = data_of<T>(a[18]);
-    A.gv_out = data_of<T>(a[19]);
-    A.ga_out = data_of<T>(a[20]);
-    A.gw_out = data_of<T>(a[21]);
-    A.galpha_out = data_of<T>(a[22]);
-    A.gshear_out = data_of<T>(a[23]);
-    A.gwshear_out = data_of<T>(a[24]);
+    const T** outs[7] = {&A.gx_out, &A.gv_out, &A.ga_out, &A.gw_out, &A.galpha_out, &A.gshear_out, &A.gwshear_out};
+    for (int k = 0; k < 7; ++k) *outs[k] = static_cast<const T*>(given_data[k]);
     A.gx = data_of<T>(r[0]);
     A.gv = data_of<T>(r[1]);
     A.ga = data_of<T>(r[2]);
@@ -1203,7 +1213,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepVjpF32, DemStepVjpImpl<ffi::DataType::F3
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepVjpF64, DemStepVjpImpl<ffi::DataType::F64>, PJX_DEM_VJP_BIND);
 
 extern "C" void pjx_dem_profile(int64_t* out, int reset) {
-  for (int k = 0; k < 6; ++k) out[k] = reset ? g_profile[k].exchange(0) : g_profile[k].load();
+  for (int k = 0; k < 8; ++k) out[k] = reset ? g_profile[k].exchange(0) : g_profile[k].load();
 }
 extern "C" int pjx_dem_max_threads() { return omp_get_max_threads(); }
 extern "C" int pjx_dem_threads(int64_t n) { return step_threads(n); }
