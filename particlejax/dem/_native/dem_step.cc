@@ -36,6 +36,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <string>
 #include <vector>
 
 #include <omp.h>
@@ -87,59 +88,81 @@ inline void stiffness(const Law<T>& L, T overlap, T reduced_radius, T& elastic, 
   k_s = (T(4) * g) * contact_radius / (T(2) - nu);
 }
 
+// Dashpot coefficient: gamma m (per unit mass) or 2 beta sqrt(m k) (ratio); `root` = sqrt(m k) (0 per unit mass)
 template <typename T>
-inline T damping_coefficient(const Law<T>& L, T value, T effective_mass, T k) {
-  if (L.per_unit_mass) return value * effective_mass;
-  return (T(2) * value) * std::sqrt(effective_mass * k);
+inline T damping_coefficient(const Law<T>& L, T value, T effective_mass, T k, T& root) {
+  if (L.per_unit_mass) {
+    root = T(0);
+    return value * effective_mass;
+  }
+  root = std::sqrt(effective_mass * k);
+  return (T(2) * value) * root;
 }
 
-template <int D>
-struct Vec {};
+// The quantities of one touching contact (contact_response_c), kept for the reverse pass.
+template <typename T, int D>
+struct ContactForward {
+  T elastic, k_n, k_s, approach, root_n, c_n, f_n;
+  // tangential part (with a shear history only)
+  T vt[D], projected[D], spring[D], dashpot[D], trial[D];
+  T old_sq, sn, new_sq, ratio, increment, root_s, c_s, trial_sq, limit, cap;
+  bool sliding;
+};
 
-// Forces on i from one touching contact (contact_response_c): normal (from i to the partner),
-// overlap, relative velocity (partner's contact point minus i's). `shear` (D values, in/out) is
-// the stored spring force, or null without friction. Adds the force to `force` and the tangential
-// force to `tangential` (zero without friction).
+// Forward of one touching contact: normal (from i to the partner), overlap, relative velocity
+// (partner's contact point minus i's); `shear` (D values) is the stored spring force, or null
+// without friction.
+template <typename T, int D>
+inline void contact_forward(const Law<T>& L, const T* normal, T overlap, const T* relvel, T effective_mass,
+                            T reduced_radius, const T* shear, ContactForward<T, D>& C) {
+  stiffness(L, overlap, reduced_radius, C.elastic, C.k_n, C.k_s);
+  C.approach = relvel[0] * normal[0];
+  for (int c = 1; c < D; ++c) C.approach = C.approach + relvel[c] * normal[c];
+  C.c_n = damping_coefficient(L, L.damp_n, effective_mass, C.k_n, C.root_n);
+  C.f_n = C.elastic - C.c_n * C.approach;
+  if (shear == nullptr) return;
+  for (int c = 0; c < D; ++c) C.vt[c] = relvel[c] - C.approach * normal[c];
+  C.old_sq = shear[0] * shear[0];
+  C.sn = shear[0] * normal[0];
+  for (int c = 1; c < D; ++c) {
+    C.old_sq = C.old_sq + shear[c] * shear[c];
+    C.sn = C.sn + shear[c] * normal[c];
+  }
+  for (int c = 0; c < D; ++c) C.projected[c] = shear[c] - C.sn * normal[c];
+  C.new_sq = C.projected[0] * C.projected[0];
+  for (int c = 1; c < D; ++c) C.new_sq = C.new_sq + C.projected[c] * C.projected[c];
+  // the rotated spring keeps its length
+  C.ratio = C.new_sq > T(0) ? std::sqrt(C.old_sq) / std::sqrt(C.new_sq) : T(0);
+  C.increment = C.k_s * L.dt;
+  C.c_s = damping_coefficient(L, L.damp_s, effective_mass, C.k_s, C.root_s);
+  for (int c = 0; c < D; ++c) {
+    C.spring[c] = C.projected[c] * C.ratio + C.increment * C.vt[c];
+    C.dashpot[c] = C.c_s * C.vt[c];
+    C.trial[c] = C.spring[c] + C.dashpot[c];
+  }
+  C.trial_sq = C.trial[0] * C.trial[0];
+  for (int c = 1; c < D; ++c) C.trial_sq = C.trial_sq + C.trial[c] * C.trial[c];
+  C.limit = L.mu * std::fabs(C.f_n);
+  C.sliding = C.trial_sq > C.limit * C.limit;
+  C.cap = C.sliding ? C.limit / std::sqrt(C.trial_sq) : T(1);
+}
+
+// Forces on i from one touching contact (contact_forward's arguments). `shear` (D values, in/out)
+// is the stored spring force, or null without friction. Writes the force to `force` and the
+// tangential force to `tangential` (zero without friction).
 template <typename T, int D>
 inline void contact(const Law<T>& L, const T* normal, T overlap, const T* relvel, T effective_mass, T reduced_radius,
                     T* shear, T* force, T* tangential) {
-  T elastic, k_n, k_s;
-  stiffness(L, overlap, reduced_radius, elastic, k_n, k_s);
-  T approach = relvel[0] * normal[0];
-  for (int c = 1; c < D; ++c) approach = approach + relvel[c] * normal[c];
-  const T c_n = damping_coefficient(L, L.damp_n, effective_mass, k_n);
-  const T f_n = elastic - c_n * approach;
-  for (int c = 0; c < D; ++c) force[c] = -f_n * normal[c];
+  ContactForward<T, D> C;
+  contact_forward<T, D>(L, normal, overlap, relvel, effective_mass, reduced_radius, shear, C);
+  for (int c = 0; c < D; ++c) force[c] = -C.f_n * normal[c];
   if (shear == nullptr) {
     for (int c = 0; c < D; ++c) tangential[c] = T(0);
     return;
   }
-  T vt[D], projected[D], spring[D], dashpot[D], trial[D];
-  for (int c = 0; c < D; ++c) vt[c] = relvel[c] - approach * normal[c];
-  T old_sq = shear[0] * shear[0], sn = shear[0] * normal[0];
-  for (int c = 1; c < D; ++c) {
-    old_sq = old_sq + shear[c] * shear[c];
-    sn = sn + shear[c] * normal[c];
-  }
-  for (int c = 0; c < D; ++c) projected[c] = shear[c] - sn * normal[c];
-  T new_sq = projected[0] * projected[0];
-  for (int c = 1; c < D; ++c) new_sq = new_sq + projected[c] * projected[c];
-  const T ratio = new_sq > T(0) ? std::sqrt(old_sq) / std::sqrt(new_sq) : T(0);
-  const T increment = k_s * L.dt;
-  const T c_s = damping_coefficient(L, L.damp_s, effective_mass, k_s);
   for (int c = 0; c < D; ++c) {
-    spring[c] = projected[c] * ratio + increment * vt[c];
-    dashpot[c] = c_s * vt[c];
-    trial[c] = spring[c] + dashpot[c];
-  }
-  T trial_sq = trial[0] * trial[0];
-  for (int c = 1; c < D; ++c) trial_sq = trial_sq + trial[c] * trial[c];
-  const T limit = L.mu * std::fabs(f_n);
-  const bool sliding = trial_sq > limit * limit;
-  const T cap = sliding ? limit / std::sqrt(trial_sq) : T(1);
-  for (int c = 0; c < D; ++c) {
-    tangential[c] = cap * trial[c];
-    shear[c] = sliding ? tangential[c] - dashpot[c] : spring[c];
+    tangential[c] = C.cap * C.trial[c];
+    shear[c] = C.sliding ? tangential[c] - C.dashpot[c] : C.spring[c];
   }
 }
 
@@ -166,6 +189,82 @@ inline void moment(const T* arm, const T* f, T* out) {
   } else {
     out[0] = arm[0] * f[1] - arm[1] * f[0];
   }
+}
+
+// Geometry of neighbour slot (i, j) (step.pair_contacts): normal from i to j, overlap, levers,
+// relative velocity of j's contact point minus i's. False (nothing else set) when not touching.
+// wi, wj: spins, null without rotation.
+template <typename T, int D>
+struct PairGeometry {
+  T dx[D], dist, inv, normal[D], overlap, lever_i, lever_j, lever_w[D == 3 ? 3 : 1], relvel[D];
+  T effective_mass, reduced_radius;
+};
+
+template <typename T, int D>
+inline bool pair_geometry(const T* xi, const T* xj, T ri, T rj, const T* vi, const T* vj, const T* wi, const T* wj,
+                          T mi, T mj, PairGeometry<T, D>& P) {
+  constexpr int S = D == 3 ? 3 : 1;
+  for (int c = 0; c < D; ++c) P.dx[c] = xj[c] - xi[c];
+  T dist2 = P.dx[0] * P.dx[0];
+  for (int c = 1; c < D; ++c) dist2 = dist2 + P.dx[c] * P.dx[c];
+  const T reach = ri + rj;
+  if (!(dist2 < reach * reach)) return false;
+  P.dist = std::sqrt(dist2);
+  P.inv = T(1) / P.dist;
+  for (int c = 0; c < D; ++c) P.normal[c] = P.inv * P.dx[c];
+  P.overlap = reach - P.dist;
+  P.lever_i = ri - T(0.5) * P.overlap;
+  P.lever_j = rj - T(0.5) * P.overlap;
+  for (int c = 0; c < D; ++c) P.relvel[c] = vj[c] - vi[c];
+  if (wi != nullptr) {
+    T sv[D];
+    for (int c = 0; c < S; ++c) P.lever_w[c] = P.lever_j * wj[c] + P.lever_i * wi[c];
+    spin_velocity<T, D>(P.lever_w, P.normal, sv);
+    for (int c = 0; c < D; ++c) P.relvel[c] = P.relvel[c] - sv[c];
+  }
+  P.effective_mass = mi * mj / (mi + mj);
+  P.reduced_radius = ri * rj / reach;
+  return true;
+}
+
+// Geometry of particle i against a plane wall (step.wall_contacts: a partner of infinite radius
+// and mass): normal into the wall, overlap, lever, relative velocity of the wall minus i's contact
+// point. False when not touching. wi: spin, null without rotation.
+template <typename T, int D>
+struct WallGeometry {
+  T normal[D], overlap, lever, arm[D], relvel[D];
+};
+
+template <typename T, int D>
+inline bool wall_geometry(const T* xi, T ri, const T* vi, const T* wi, const T* wall_normal, T offset,
+                          const T* wall_velocity, WallGeometry<T, D>& W) {
+  T gap = xi[0] * wall_normal[0];
+  for (int c = 1; c < D; ++c) gap = gap + xi[c] * wall_normal[c];
+  gap = gap - offset;
+  if (!(gap < ri)) return false;
+  W.overlap = ri - gap;
+  for (int c = 0; c < D; ++c) W.normal[c] = -wall_normal[c];
+  W.lever = ri - T(0.5) * W.overlap;
+  T vp[D];
+  for (int c = 0; c < D; ++c) {
+    vp[c] = vi[c];
+    W.arm[c] = W.lever * W.normal[c];
+  }
+  if (wi != nullptr) {
+    T sv[D];
+    spin_velocity<T, D>(wi, W.arm, sv);
+    for (int c = 0; c < D; ++c) vp[c] = vp[c] + sv[c];
+  }
+  for (int c = 0; c < D; ++c) W.relvel[c] = wall_velocity[c] - vp[c];
+  return true;
+}
+
+// Slot of partner j in a compact table row before the rebuild (remap_history), -1 if absent
+inline int64_t old_slot(const int32_t* old_row, int64_t m, int64_t n, int32_t j) {
+  if (j >= n) return -1;
+  for (int64_t q = 0; q < m && old_row[q] < n; ++q)  // rows are compact: stop at the first empty slot
+    if (old_row[q] == j) return q;
+  return -1;
 }
 
 // Threads for n particles: one per ~1000 particles at most (a step of 1000 spheres is ~0.1 ms,
@@ -276,19 +375,23 @@ int64_t build_row(const Grid<T, D>& g, const T* x, int64_t n, int64_t i, T cut2,
   return found;
 }
 
-template <typename T, int D>
-struct Args {
-  T *x, *v, *a, *w, *alpha, *xref, *shear, *wshear;
+// What a step reads and does not change (arguments 5-8, 12-14), and the sizes
+template <typename T>
+struct Constants {
   const T *radius, *mass, *inertia, *wpoint, *wnormal, *wvel;
   const bool* fixed;
-  int32_t* idx;
   int64_t n, m, nw;
 };
 
 template <typename T, int D>
-void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
-  constexpr int S = D == 3 ? 3 : 1;
-  const int64_t n = A.n, m = A.m, nw = A.nw;
+struct Args : Constants<T> {
+  T *x, *v, *a, *w, *alpha, *xref, *shear, *wshear;
+  int32_t* idx;
+};
+
+// The law from the parameter vector [dt, a, b, damping_n, damping_s, mu, ...] and the switches
+template <typename T>
+inline Law<T> law_of(const T* p, const Flags& F) {
   Law<T> L;
   L.dt = p[0];
   L.a = p[1];
@@ -298,6 +401,25 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
   L.mu = p[5];
   L.hertz = F.hertz != 0;
   L.per_unit_mass = F.per_unit_mass != 0;
+  return L;
+}
+
+// Each plane's offset point . normal (its position along its normal)
+template <typename T, int D>
+inline void wall_offsets(const T* point, const T* normal, int64_t nw, std::vector<T>& offset) {
+  offset.assign(nw, T(0));
+  for (int64_t w = 0; w < nw; ++w) {
+    T o = point[w * D] * normal[w * D];
+    for (int c = 1; c < D; ++c) o = o + point[w * D + c] * normal[w * D + c];
+    offset[w] = o;
+  }
+}
+
+template <typename T, int D>
+void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
+  constexpr int S = D == 3 ? 3 : 1;
+  const int64_t n = A.n, m = A.m, nw = A.nw;
+  const Law<T> L = law_of(p, F);
   T gravity[D];
   for (int c = 0; c < D; ++c) gravity[c] = p[6 + c];
   const T cut2 = p[6 + D];
@@ -347,14 +469,7 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
           for (int c = 0; c < D; ++c)
             for (int64_t s = 0; s < m; ++s) old_shear[c * m + s] = A.shear[(c * n + i) * m + s];
           for (int64_t s = 0; s < m; ++s) {
-            const int32_t j = row[s];
-            int64_t from = -1;
-            if (j < n)
-              for (int64_t q = 0; q < m && old[q] < n; ++q)  // rows are compact: stop at the first empty slot
-                if (old[q] == j) {
-                  from = q;
-                  break;
-                }
+            const int64_t from = old_slot(old, m, n, row[s]);
             for (int c = 0; c < D; ++c) A.shear[(c * n + i) * m + s] = from >= 0 ? old_shear[c * m + from] : T(0);
           }
         }
@@ -382,12 +497,8 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
     }
   }
   std::vector<T> force(n * D), torque(rotation ? n * S : 0);
-  std::vector<T> offset(nw);
-  for (int64_t w = 0; w < nw; ++w) {
-    T o = A.wpoint[w * D] * A.wnormal[w * D];
-    for (int c = 1; c < D; ++c) o = o + A.wpoint[w * D + c] * A.wnormal[w * D + c];
-    offset[w] = o;
-  }
+  std::vector<T> offset;
+  wall_offsets<T, D>(A.wpoint, A.wnormal, nw, offset);
 #pragma omp parallel for num_threads(threads) schedule(static)
   for (int64_t i = 0; i < n; ++i) {
     const T ri = A.radius[i], mi = A.mass[i];
@@ -405,48 +516,24 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
             for (int64_t q = s; q < m; ++q) A.shear[(c * n + i) * m + q] = T(0);
         break;
       }
-      const T* xj = A.x + int64_t(j) * D;
-      T dx[D];
-      for (int c = 0; c < D; ++c) dx[c] = xj[c] - xi[c];
-      T dist2 = dx[0] * dx[0];
-      for (int c = 1; c < D; ++c) dist2 = dist2 + dx[c] * dx[c];
-      const T rj = A.radius[j];
-      const T reach = ri + rj;
-      if (!(dist2 < reach * reach)) {
+      PairGeometry<T, D> P;
+      if (!pair_geometry<T, D>(xi, A.x + int64_t(j) * D, ri, A.radius[j], vi, vel + int64_t(j) * D, wi,
+                               rotation ? spin + int64_t(j) * S : nullptr, mi, A.mass[j], P)) {
         if (friction)
           for (int c = 0; c < D; ++c) sh[c * n * m] = T(0);
         continue;
       }
-      const T dist = std::sqrt(dist2);
-      const T inv = T(1) / dist;
-      T normal[D], relvel[D];
-      for (int c = 0; c < D; ++c) normal[c] = inv * dx[c];
-      const T overlap = reach - dist;
-      const T lever_i = ri - T(0.5) * overlap;
-      const T* vj = vel + int64_t(j) * D;
-      for (int c = 0; c < D; ++c) relvel[c] = vj[c] - vi[c];
-      if (rotation) {
-        const T lever_j = rj - T(0.5) * overlap;
-        const T* wj = spin + int64_t(j) * S;
-        T lever_w[S], sv[D];
-        for (int c = 0; c < S; ++c) lever_w[c] = lever_j * wj[c] + lever_i * wi[c];
-        spin_velocity<T, D>(lever_w, normal, sv);
-        for (int c = 0; c < D; ++c) relvel[c] = relvel[c] - sv[c];
-      }
-      const T mj = A.mass[j];
-      const T effective_mass = mi * mj / (mi + mj);
-      const T reduced_radius = ri * rj / reach;
       T hist[D], f[D], ft[D];
       if (friction)
         for (int c = 0; c < D; ++c) hist[c] = sh[c * n * m];
-      contact<T, D>(L, normal, overlap, relvel, effective_mass, reduced_radius, friction ? hist : nullptr, f, ft);
+      contact<T, D>(L, P.normal, P.overlap, P.relvel, P.effective_mass, P.reduced_radius, friction ? hist : nullptr, f, ft);
       if (friction) {
         for (int c = 0; c < D; ++c) sh[c * n * m] = hist[c];
         for (int c = 0; c < D; ++c) fsum[c] += f[c] + ft[c];
         if (rotation) {
           T arm_f[D], mo[S];
-          for (int c = 0; c < D; ++c) arm_f[c] = lever_i * ft[c];
-          moment<T, D>(normal, arm_f, mo);
+          for (int c = 0; c < D; ++c) arm_f[c] = P.lever_i * ft[c];
+          moment<T, D>(P.normal, arm_f, mo);
           for (int c = 0; c < S; ++c) msum[c] += mo[c];
         }
       } else {
@@ -456,39 +543,24 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
     // plane walls: a partner of infinite radius and mass (step.wall_contacts)
     T wf[D] = {}, wm[S] = {};
     for (int64_t w = 0; w < nw; ++w) {
-      const T* wn = A.wnormal + w * D;
-      T gap = xi[0] * wn[0];
-      for (int c = 1; c < D; ++c) gap = gap + xi[c] * wn[c];
-      gap = gap - offset[w];
       T* sh = wall_friction ? A.wshear + i * nw + w : nullptr;  // component c at sh[c * n * nw]
-      if (!(gap < ri)) {
+      WallGeometry<T, D> W;
+      if (!wall_geometry<T, D>(xi, ri, vi, wi, A.wnormal + w * D, offset[w], A.wvel + w * D, W)) {
         if (wall_friction)
           for (int c = 0; c < D; ++c) sh[c * n * nw] = T(0);
         continue;
       }
-      const T overlap = ri - gap;
-      T normal[D], relvel[D], vp[D];
-      for (int c = 0; c < D; ++c) normal[c] = -wn[c];
-      const T lever = ri - T(0.5) * overlap;
-      for (int c = 0; c < D; ++c) vp[c] = vi[c];
-      if (rotation) {
-        T arm[D], sv[D];
-        for (int c = 0; c < D; ++c) arm[c] = lever * normal[c];
-        spin_velocity<T, D>(wi, arm, sv);
-        for (int c = 0; c < D; ++c) vp[c] = vp[c] + sv[c];
-      }
-      for (int c = 0; c < D; ++c) relvel[c] = A.wvel[w * D + c] - vp[c];
       T hist[D], f[D], ft[D];
       if (wall_friction)
         for (int c = 0; c < D; ++c) hist[c] = sh[c * n * nw];
-      contact<T, D>(L, normal, overlap, relvel, mi, ri, wall_friction ? hist : nullptr, f, ft);
+      contact<T, D>(L, W.normal, W.overlap, W.relvel, mi, ri, wall_friction ? hist : nullptr, f, ft);
       if (wall_friction) {
         for (int c = 0; c < D; ++c) sh[c * n * nw] = hist[c];
         for (int c = 0; c < D; ++c) wf[c] += f[c] + ft[c];
         if (rotation) {
           T arm_f[D], mo[S];
-          for (int c = 0; c < D; ++c) arm_f[c] = lever * ft[c];
-          moment<T, D>(normal, arm_f, mo);
+          for (int c = 0; c < D; ++c) arm_f[c] = W.lever * ft[c];
+          moment<T, D>(W.normal, arm_f, mo);
           for (int c = 0; c < S; ++c) wm[c] += mo[c];
         }
       } else {
@@ -544,16 +616,20 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
 // and with k_s = 0 (or k_n = 0) the damping ratio's infinite stiffness derivative is left out.
 // One thread: the reverse pass scatters each slot's cotangent to both partners.
 
+// out += a x b (3 components)
+template <typename T>
+inline void add_cross(const T* a, const T* b, T* out) {
+  out[0] += a[1] * b[2] - a[2] * b[1];
+  out[1] += a[2] * b[0] - a[0] * b[2];
+  out[2] += a[0] * b[1] - a[1] * b[0];
+}
+
 // Reverse of spin_velocity (out = omega x arm): accumulates g_w, g_arm from g_out.
 template <typename T, int D>
 inline void spin_velocity_adjoint(const T* w, const T* arm, const T* g_out, T* g_w, T* g_arm) {
   if constexpr (D == 3) {
-    g_w[0] += arm[1] * g_out[2] - arm[2] * g_out[1];
-    g_w[1] += arm[2] * g_out[0] - arm[0] * g_out[2];
-    g_w[2] += arm[0] * g_out[1] - arm[1] * g_out[0];
-    g_arm[0] += g_out[1] * w[2] - g_out[2] * w[1];
-    g_arm[1] += g_out[2] * w[0] - g_out[0] * w[2];
-    g_arm[2] += g_out[0] * w[1] - g_out[1] * w[0];
+    add_cross(arm, g_out, g_w);
+    add_cross(g_out, w, g_arm);
   } else {
     g_w[0] += arm[0] * g_out[1] - arm[1] * g_out[0];
     g_arm[0] += w[0] * g_out[1];
@@ -565,12 +641,8 @@ inline void spin_velocity_adjoint(const T* w, const T* arm, const T* g_out, T* g
 template <typename T, int D>
 inline void moment_adjoint(const T* arm, const T* f, const T* g_out, T* g_arm, T* g_f) {
   if constexpr (D == 3) {
-    g_arm[0] += f[1] * g_out[2] - f[2] * g_out[1];
-    g_arm[1] += f[2] * g_out[0] - f[0] * g_out[2];
-    g_arm[2] += f[0] * g_out[1] - f[1] * g_out[0];
-    g_f[0] += g_out[1] * arm[2] - g_out[2] * arm[1];
-    g_f[1] += g_out[2] * arm[0] - g_out[0] * arm[2];
-    g_f[2] += g_out[0] * arm[1] - g_out[1] * arm[0];
+    add_cross(f, g_out, g_arm);
+    add_cross(g_out, arm, g_f);
   } else {
     g_arm[0] += f[1] * g_out[0];
     g_arm[1] -= f[0] * g_out[0];
@@ -620,19 +692,10 @@ template <typename T, int D>
 inline void contact_adjoint(const Law<T>& L, const T* normal, T overlap, const T* relvel, T effective_mass,
                             T reduced_radius, const T* hist, const T* g_f, const T* g_ft_in, const T* g_shear, const T* g_moment,
                             T lever, T* g_normal, T& g_overlap, T* g_relvel, T* g_hist, T& g_lever, LawGrad<T>& G) {
-  T elastic, k_n, k_s;
-  stiffness(L, overlap, reduced_radius, elastic, k_n, k_s);
+  ContactForward<T, D> C;  // the forward, recomputed from the step's inputs
+  contact_forward<T, D>(L, normal, overlap, relvel, effective_mass, reduced_radius, hist, C);
+  const T f_n = C.f_n, approach = C.approach, c_n = C.c_n, sq_n = C.root_n;
   T g_kn = T(0), g_ks = T(0);  // cotangents of the tangent stiffnesses (the dashpots' and the spring increment's)
-  T approach = relvel[0] * normal[0];
-  for (int c = 1; c < D; ++c) approach = approach + relvel[c] * normal[c];
-  T sq_n = T(0), c_n;
-  if (L.per_unit_mass) {
-    c_n = L.damp_n * effective_mass;
-  } else {
-    sq_n = std::sqrt(effective_mass * k_n);
-    c_n = (T(2) * L.damp_n) * sq_n;
-  }
-  const T f_n = elastic - c_n * approach;
   // force = -f_n normal
   T g_fn = T(0);
   for (int c = 0; c < D; ++c) {
@@ -641,36 +704,10 @@ inline void contact_adjoint(const Law<T>& L, const T* normal, T overlap, const T
   }
   T g_approach = T(0);
   if (hist != nullptr) {
-    // forward of the tangential part
-    T vt[D], projected[D], spring[D], dashpot[D], trial[D];
-    for (int c = 0; c < D; ++c) vt[c] = relvel[c] - approach * normal[c];
-    T old_sq = hist[0] * hist[0], sn = hist[0] * normal[0];
-    for (int c = 1; c < D; ++c) {
-      old_sq = old_sq + hist[c] * hist[c];
-      sn = sn + hist[c] * normal[c];
-    }
-    for (int c = 0; c < D; ++c) projected[c] = hist[c] - sn * normal[c];
-    T new_sq = projected[0] * projected[0];
-    for (int c = 1; c < D; ++c) new_sq = new_sq + projected[c] * projected[c];
-    const T ratio = new_sq > T(0) ? std::sqrt(old_sq) / std::sqrt(new_sq) : T(0);
-    const T increment = k_s * L.dt;
-    T sq_s = T(0), c_s;
-    if (L.per_unit_mass) {
-      c_s = L.damp_s * effective_mass;
-    } else {
-      sq_s = std::sqrt(effective_mass * k_s);
-      c_s = (T(2) * L.damp_s) * sq_s;
-    }
-    for (int c = 0; c < D; ++c) {
-      spring[c] = projected[c] * ratio + increment * vt[c];
-      dashpot[c] = c_s * vt[c];
-      trial[c] = spring[c] + dashpot[c];
-    }
-    T trial_sq = trial[0] * trial[0];
-    for (int c = 1; c < D; ++c) trial_sq = trial_sq + trial[c] * trial[c];
-    const T limit = L.mu * std::fabs(f_n);
-    const bool sliding = trial_sq > limit * limit;
-    const T cap = sliding ? limit / std::sqrt(trial_sq) : T(1);
+    const T *vt = C.vt, *projected = C.projected, *trial = C.trial;
+    const T old_sq = C.old_sq, sn = C.sn, new_sq = C.new_sq, ratio = C.ratio, increment = C.increment;
+    const T sq_s = C.root_s, c_s = C.c_s, trial_sq = C.trial_sq, limit = C.limit, cap = C.cap;
+    const bool sliding = C.sliding;
     T g_ft[D];
     for (int c = 0; c < D; ++c) g_ft[c] = g_ft_in[c];
     if (g_moment != nullptr) {  // moment normal x (lever ft), ft = cap trial
@@ -756,18 +793,15 @@ inline void contact_adjoint(const Law<T>& L, const T* normal, T overlap, const T
 }
 
 template <typename T, int D>
-struct AdjointArgs {
+struct AdjointArgs : Constants<T> {
   // step inputs (the forward's arguments before the call) and the table after its update
   const T *x, *v, *a, *w, *alpha, *shear, *wshear;
-  const T *radius, *mass, *inertia, *wpoint, *wnormal, *wvel;
-  const bool* fixed;
   const int32_t *old_idx, *new_idx;
   bool rebuilt;
   // cotangents of the outputs
   const T *gx_out, *gv_out, *ga_out, *gw_out, *galpha_out, *gshear_out, *gwshear_out;
   // cotangents of the inputs (written)
   T *gx, *gv, *ga, *gw, *galpha, *gshear, *gwshear, *gp;
-  int64_t n, m, nw;
 };
 
 template <typename T, int D>
@@ -775,15 +809,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
   const int64_t start = now_ns();
   constexpr int S = D == 3 ? 3 : 1;
   const int64_t n = A.n, m = A.m, nw = A.nw;
-  Law<T> L;
-  L.dt = p[0];
-  L.a = p[1];
-  L.b = p[2];
-  L.damp_n = p[3];
-  L.damp_s = p[4];
-  L.mu = p[5];
-  L.hertz = F.hertz != 0;
-  L.per_unit_mass = F.per_unit_mass != 0;
+  const Law<T> L = law_of(p, F);
   const T dt = L.dt, half_dt = T(0.5) * dt;
   const bool rotation = F.rotation != 0, friction = F.friction != 0, wall_friction = F.wall_friction != 0;
   const bool predict = F.predict != 0;
@@ -801,17 +827,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
     for (int64_t i = 0; i < n; ++i) {
       const int32_t* old = A.old_idx + i * m;
       for (int64_t s = 0; s < m; ++s) {
-        int64_t f = s;
-        if (A.rebuilt) {
-          f = -1;
-          const int32_t j = A.new_idx[i * m + s];
-          if (j < n)
-            for (int64_t q = 0; q < m && old[q] < n; ++q)
-              if (old[q] == j) {
-                f = q;
-                break;
-              }
-        }
+        const int64_t f = A.rebuilt ? old_slot(old, m, n, A.new_idx[i * m + s]) : s;
         from[i * m + s] = f;
         for (int c = 0; c < D; ++c) hist[(c * n + i) * m + s] = f >= 0 ? A.shear[(c * n + i) * m + f] : T(0);
       }
@@ -855,12 +871,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
   // 2. reverse of the pair and wall contacts
   g_vel.assign(n * D, T(0));
   g_spin.assign(rotation ? n * S : 0, T(0));
-  offset.assign(nw, T(0));
-  for (int64_t w = 0; w < nw; ++w) {
-    T o = A.wpoint[w * D] * A.wnormal[w * D];
-    for (int c = 1; c < D; ++c) o = o + A.wpoint[w * D + c] * A.wnormal[w * D + c];
-    offset[w] = o;
-  }
+  wall_offsets<T, D>(A.wpoint, A.wnormal, nw, offset);
   const T zero[D] = {};
   for (int64_t i = 0; i < n; ++i) {
     const T ri = A.radius[i], mi = A.mass[i];
@@ -873,33 +884,13 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
     for (int64_t s = 0; s < m; ++s) {
       const int32_t j = row[s];
       if (j >= n) break;
-      const T* xj = A.x + int64_t(j) * D;
-      T dx[D];
-      for (int c = 0; c < D; ++c) dx[c] = xj[c] - xi[c];
-      T dist2 = dx[0] * dx[0];
-      for (int c = 1; c < D; ++c) dist2 = dist2 + dx[c] * dx[c];
-      const T rj = A.radius[j];
-      const T reach = ri + rj;
-      if (!(dist2 < reach * reach)) continue;  // the history is reset: no cotangent flows back
-      const T dist = std::sqrt(dist2);
-      const T inv = T(1) / dist;
-      T normal[D], relvel[D];
-      for (int c = 0; c < D; ++c) normal[c] = inv * dx[c];
-      const T overlap = reach - dist;
-      const T lever_i = ri - T(0.5) * overlap, lever_j = rj - T(0.5) * overlap;
-      const T* vj = vcur.data() + int64_t(j) * D;
       const T* wj = rotation ? wcur.data() + int64_t(j) * S : nullptr;
-      T lever_w[S] = {};
-      for (int c = 0; c < D; ++c) relvel[c] = vj[c] - vi[c];
-      if (rotation) {
-        T sv[D];
-        for (int c = 0; c < S; ++c) lever_w[c] = lever_j * wj[c] + lever_i * wi[c];
-        spin_velocity<T, D>(lever_w, normal, sv);
-        for (int c = 0; c < D; ++c) relvel[c] = relvel[c] - sv[c];
-      }
-      const T mj = A.mass[j];
-      const T effective_mass = mi * mj / (mi + mj);
-      const T reduced_radius = ri * rj / reach;
+      PairGeometry<T, D> P;
+      if (!pair_geometry<T, D>(xi, A.x + int64_t(j) * D, ri, A.radius[j], vi, vcur.data() + int64_t(j) * D, wi, wj, mi,
+                               A.mass[j], P))
+        continue;  // the history is reset: no cotangent flows back
+      const T *normal = P.normal, *lever_w = P.lever_w;
+      const T lever_i = P.lever_i, lever_j = P.lever_j;
       const T* h = nullptr;
       T h_in[D], g_h[D] = {}, g_sh[D];
       if (friction) {
@@ -910,7 +901,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
         h = h_in;
       }
       T g_normal[D] = {}, g_relvel[D] = {}, g_overlap = T(0), g_lever_i = T(0), g_lever_j = T(0);
-      contact_adjoint<T, D>(L, normal, overlap, relvel, effective_mass, reduced_radius, h, Gi, Gi, friction ? g_sh : zero,
+      contact_adjoint<T, D>(L, normal, P.overlap, P.relvel, P.effective_mass, P.reduced_radius, h, Gi, Gi, friction ? g_sh : zero,
                             friction && rotation ? Hi : nullptr, lever_i, g_normal, g_overlap, g_relvel, g_h, g_lever_i, G);
       // relvel = v_j - v_i - (lever_j w_j + lever_i w_i) x normal
       for (int c = 0; c < D; ++c) {
@@ -930,6 +921,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
       }
       g_overlap -= T(0.5) * (g_lever_i + g_lever_j);
       // normal = dx / dist, overlap = reach - dist
+      const T *dx = P.dx, inv = P.inv;
       T g_dist = -g_overlap, g_inv = T(0);
       for (int c = 0; c < D; ++c) g_inv += g_normal[c] * dx[c];
       g_dist -= g_inv * inv * inv;
@@ -944,24 +936,10 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
     // plane walls
     for (int64_t w = 0; w < nw; ++w) {
       const T* wn = A.wnormal + w * D;
-      T gap = xi[0] * wn[0];
-      for (int c = 1; c < D; ++c) gap = gap + xi[c] * wn[c];
-      gap = gap - offset[w];
-      if (!(gap < ri)) continue;
-      const T overlap = ri - gap;
-      T normal[D], relvel[D], vp[D], arm[D];
-      for (int c = 0; c < D; ++c) normal[c] = -wn[c];
-      const T lever = ri - T(0.5) * overlap;
-      for (int c = 0; c < D; ++c) {
-        vp[c] = vi[c];
-        arm[c] = lever * normal[c];
-      }
-      if (rotation) {
-        T sv[D];
-        spin_velocity<T, D>(wi, arm, sv);
-        for (int c = 0; c < D; ++c) vp[c] = vp[c] + sv[c];
-      }
-      for (int c = 0; c < D; ++c) relvel[c] = A.wvel[w * D + c] - vp[c];
+      WallGeometry<T, D> W;
+      if (!wall_geometry<T, D>(xi, ri, vi, wi, wn, offset[w], A.wvel + w * D, W)) continue;
+      const T *normal = W.normal, *arm = W.arm;
+      const T lever = W.lever;
       const T* h = nullptr;
       T h_in[D], g_h[D] = {}, g_sh[D];
       if (wall_friction) {
@@ -972,7 +950,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
         h = h_in;
       }
       T g_normal[D] = {}, g_relvel[D] = {}, g_overlap = T(0), g_lever = T(0);
-      contact_adjoint<T, D>(L, normal, overlap, relvel, mi, ri, h, Gi, Gi, wall_friction ? g_sh : zero,
+      contact_adjoint<T, D>(L, normal, W.overlap, W.relvel, mi, ri, h, Gi, Gi, wall_friction ? g_sh : zero,
                             wall_friction && rotation ? Hi : nullptr, lever, g_normal, g_overlap, g_relvel, g_h, g_lever, G);
       // relvel = v_wall - (v_i + w_i x (lever normal))
       for (int c = 0; c < D; ++c) g_vel[i * D + c] -= g_relvel[c];
@@ -1020,32 +998,76 @@ T* data_of(ffi::AnyBuffer& b) {
   return b.element_count() ? b.template typed_data<T>() : nullptr;
 }
 
+template <typename T>
+void fill_constants(Constants<T>& K, std::vector<ffi::AnyBuffer>& a, int64_t n, int64_t m, int64_t nw) {
+  K.radius = data_of<T>(a[5]);
+  K.mass = data_of<T>(a[6]);
+  K.inertia = data_of<T>(a[7]);
+  K.fixed = reinterpret_cast<const bool*>(a[8].untyped_data());
+  K.wpoint = data_of<T>(a[12]);
+  K.wnormal = data_of<T>(a[13]);
+  K.wvel = data_of<T>(a[14]);
+  K.n = n;
+  K.m = m;
+  K.nw = nw;
+}
+
+// run(std::integral_constant<int, D>) for D = dim (2 or 3)
+template <typename Run>
+ffi::Error for_dim(int64_t dim, const char* name, Run&& run) {
+  if (dim == 3)
+    run(std::integral_constant<int, 3>());
+  else if (dim == 2)
+    run(std::integral_constant<int, 2>());
+  else
+    return ffi::Error::InvalidArgument(std::string(name) + ": dim must be 2 or 3");
+  return ffi::Error::Success();
+}
+
+// The handler's buffers: `n_args` arguments into a, `n_rets` results into r.
+inline ffi::Error collect_buffers(ffi::RemainingArgs& args, ffi::RemainingRets& rets, size_t n_args, size_t n_rets,
+                                  const char* name, std::vector<ffi::AnyBuffer>& a, std::vector<ffi::AnyBuffer>& r) {
+  if (args.size() != n_args || rets.size() != n_rets)
+    return ffi::Error::InvalidArgument(std::string(name) + ": expected " + std::to_string(n_args) + " arguments and " +
+                                       std::to_string(n_rets) + " results");
+  for (size_t k = 0; k < n_args; ++k) {
+    auto b = args.get<ffi::AnyBuffer>(k);
+    if (!b.has_value()) return b.error();
+    a.push_back(*b);
+  }
+  for (size_t k = 0; k < n_rets; ++k) {
+    auto b = rets.get<ffi::AnyBuffer>(k);
+    if (!b.has_value()) return b.error();
+    r.push_back(**b);
+  }
+  return ffi::Error::Success();
+}
+
+// Sizes from the arguments: n particles (position, argument 0), m slots (the table, argument
+// `idx_arg`), nw walls (wall points, argument 12); checks dtype and shapes.
+inline ffi::Error sizes_of(std::vector<ffi::AnyBuffer>& a, ffi::DataType dtype, int64_t dim, size_t idx_arg,
+                           const char* name, int64_t& n, int64_t& m, int64_t& nw) {
+  const std::string who(name);
+  if (a[0].element_type() != dtype) return ffi::Error::InvalidArgument(who + ": position dtype mismatch");
+  auto dims = a[0].dimensions();
+  if (dims.size() != 2 || dims[1] != dim) return ffi::Error::InvalidArgument(who + ": position must be (N, dim)");
+  n = dims[0];
+  auto idims = a[idx_arg].dimensions();
+  if (idims.size() != 2 || idims[0] != n) return ffi::Error::InvalidArgument(who + ": idx must be (N, M)");
+  m = idims[1];
+  nw = a[12].dimensions().size() == 2 ? a[12].dimensions()[0] : 0;
+  return ffi::Error::Success();
+}
+
 template <ffi::DataType DT>
 ffi::Error DemStepImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t dim, int64_t hertz, int64_t per_unit_mass,
                        int64_t rotation, int64_t friction, int64_t wall_friction, int64_t predict, int64_t cells_x,
                        int64_t cells_y, int64_t cells_z, int64_t cell_capacity) {
   using T = ffi::NativeType<DT>;
-  if (args.size() != 17 || rets.size() != 10) return ffi::Error::InvalidArgument("dem_step: expected 17 arguments and 10 results");
-  std::vector<ffi::AnyBuffer> a;
-  for (size_t k = 0; k < 17; ++k) {
-    auto b = args.get<ffi::AnyBuffer>(k);
-    if (!b.has_value()) return b.error();
-    a.push_back(*b);
-  }
-  std::vector<ffi::AnyBuffer> r;
-  for (size_t k = 0; k < 10; ++k) {
-    auto b = rets.get<ffi::AnyBuffer>(k);
-    if (!b.has_value()) return b.error();
-    r.push_back(**b);
-  }
-  if (a[0].element_type() != DT) return ffi::Error::InvalidArgument("dem_step: position dtype mismatch");
-  auto dims = a[0].dimensions();
-  if (dims.size() != 2 || dims[1] != dim) return ffi::Error::InvalidArgument("dem_step: position must be (N, dim)");
-  const int64_t n = dims[0];
-  auto idims = a[9].dimensions();
-  if (idims.size() != 2 || idims[0] != n) return ffi::Error::InvalidArgument("dem_step: idx must be (N, M)");
-  const int64_t m = idims[1];
-  const int64_t nw = a[12].dimensions().size() == 2 ? a[12].dimensions()[0] : 0;
+  std::vector<ffi::AnyBuffer> a, r;
+  if (auto e = collect_buffers(args, rets, 17, 10, "dem_step", a, r); e.failure()) return e;
+  int64_t n, m, nw;
+  if (auto e = sizes_of(a, DT, dim, 9, "dem_step", n, m, nw); e.failure()) return e;
   // results alias the arguments; copy if XLA ever hands separate buffers
   const int in_of[9] = {0, 1, 2, 3, 4, 9, 10, 11, 15};
   for (int k = 0; k < 9; ++k)
@@ -1066,25 +1088,10 @@ ffi::Error DemStepImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t
     A.xref = data_of<T>(r[6]);
     A.shear = data_of<T>(r[7]);
     A.wshear = data_of<T>(r[8]);
-    A.radius = data_of<T>(a[5]);
-    A.mass = data_of<T>(a[6]);
-    A.inertia = data_of<T>(a[7]);
-    A.fixed = reinterpret_cast<const bool*>(a[8].untyped_data());
-    A.wpoint = data_of<T>(a[12]);
-    A.wnormal = data_of<T>(a[13]);
-    A.wvel = data_of<T>(a[14]);
-    A.n = n;
-    A.m = m;
-    A.nw = nw;
+    fill_constants<T>(A, a, n, m, nw);
     advance<T, D>(A, p, F, flags);
   };
-  if (dim == 3)
-    run(std::integral_constant<int, 3>());
-  else if (dim == 2)
-    run(std::integral_constant<int, 2>());
-  else
-    return ffi::Error::InvalidArgument("dem_step: dim must be 2 or 3");
-  return ffi::Error::Success();
+  return for_dim(dim, "dem_step", run);
 }
 
 // Arguments: 0..16 as DemStepImpl's (the step's inputs), except 10: idx after the step's update;
@@ -1096,19 +1103,8 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
                           int64_t per_unit_mass, int64_t rotation, int64_t friction, int64_t wall_friction,
                           int64_t predict) {
   using T = ffi::NativeType<DT>;
-  if (args.size() != 25 || rets.size() != 8) return ffi::Error::InvalidArgument("dem_step_vjp: expected 25 arguments and 8 results");
-  std::vector<ffi::AnyBuffer> a;
-  for (size_t k = 0; k < 25; ++k) {
-    auto b = args.get<ffi::AnyBuffer>(k);
-    if (!b.has_value()) return b.error();
-    a.push_back(*b);
-  }
-  std::vector<ffi::AnyBuffer> r;
-  for (size_t k = 0; k < 8; ++k) {
-    auto b = rets.get<ffi::AnyBuffer>(k);
-    if (!b.has_value()) return b.error();
-    r.push_back(**b);
-  }
+  std::vector<ffi::AnyBuffer> a, r;
+  if (auto e = collect_buffers(args, rets, 25, 8, "dem_step_vjp", a, r); e.failure()) return e;
   // Results 0..6 may alias arguments 18..24 (the cotangents they replace): read those into scratch
   // first, then start the results from zero.
   thread_local std::vector<char> given[7];
@@ -1121,14 +1117,8 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
   }
   for (auto& b : r)
     if (b.size_bytes()) std::memset(b.untyped_data(), 0, b.size_bytes());
-  if (a[0].element_type() != DT) return ffi::Error::InvalidArgument("dem_step_vjp: position dtype mismatch");
-  auto dims = a[0].dimensions();
-  if (dims.size() != 2 || dims[1] != dim) return ffi::Error::InvalidArgument("dem_step_vjp: position must be (N, dim)");
-  const int64_t n = dims[0];
-  auto idims = a[10].dimensions();
-  if (idims.size() != 2 || idims[0] != n) return ffi::Error::InvalidArgument("dem_step_vjp: idx must be (N, M)");
-  const int64_t m = idims[1];
-  const int64_t nw = a[12].dimensions().size() == 2 ? a[12].dimensions()[0] : 0;
+  int64_t n, m, nw;
+  if (auto e = sizes_of(a, DT, dim, 10, "dem_step_vjp", n, m, nw); e.failure()) return e;
   Flags F{hertz, per_unit_mass, rotation, friction, wall_friction, predict, {1, 1, 1}, 0};
   const T* p = a[16].template typed_data<T>();
   const int32_t* forward_flags = a[17].template typed_data<int32_t>();
@@ -1140,16 +1130,10 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
     A.a = data_of<T>(a[2]);
     A.w = data_of<T>(a[3]);
     A.alpha = data_of<T>(a[4]);
-    A.radius = data_of<T>(a[5]);
-    A.mass = data_of<T>(a[6]);
-    A.inertia = data_of<T>(a[7]);
-    A.fixed = reinterpret_cast<const bool*>(a[8].untyped_data());
+    fill_constants<T>(A, a, n, m, nw);
     A.old_idx = a[9].element_count() ? a[9].template typed_data<int32_t>() : nullptr;
     A.new_idx = a[10].element_count() ? a[10].template typed_data<int32_t>() : nullptr;
     A.shear = data_of<T>(a[11]);
-    A.wpoint = data_of<T>(a[12]);
-    A.wnormal = data_of<T>(a[13]);
-    A.wvel = data_of<T>(a[14]);
     A.wshear = data_of<T>(a[15]);
     A.rebuilt = forward_flags[0] != 0;
     const T** outs[7] = {&A.gx_out, &A.gv_out, &A.ga_out, &A.gw_out, &A.galpha_out, &A.gshear_out, &A.gwshear_out};
@@ -1162,42 +1146,15 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
     A.gshear = data_of<T>(r[5]);
     A.gwshear = data_of<T>(r[6]);
     A.gp = data_of<T>(r[7]);
-    A.n = n;
-    A.m = m;
-    A.nw = nw;
     advance_adjoint<T, D>(A, p, F);
   };
-  if (dim == 3)
-    run(std::integral_constant<int, 3>());
-  else if (dim == 2)
-    run(std::integral_constant<int, 2>());
-  else
-    return ffi::Error::InvalidArgument("dem_step_vjp: dim must be 2 or 3");
-  return ffi::Error::Success();
+  return for_dim(dim, "dem_step_vjp", run);
 }
 
 }  // namespace
 
-#define PJX_DEM_BIND                                                                                                 \
-  ffi::Ffi::Bind()                                                                                                   \
-      .RemainingArgs()                                                                                               \
-      .RemainingRets()                                                                                               \
-      .Attr<int64_t>("dim")                                                                                          \
-      .Attr<int64_t>("hertz")                                                                                        \
-      .Attr<int64_t>("per_unit_mass")                                                                                \
-      .Attr<int64_t>("rotation")                                                                                     \
-      .Attr<int64_t>("friction")                                                                                     \
-      .Attr<int64_t>("wall_friction")                                                                                \
-      .Attr<int64_t>("predict")                                                                                      \
-      .Attr<int64_t>("cells_x")                                                                                      \
-      .Attr<int64_t>("cells_y")                                                                                      \
-      .Attr<int64_t>("cells_z")                                                                                      \
-      .Attr<int64_t>("cell_capacity")
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepF32, DemStepImpl<ffi::DataType::F32>, PJX_DEM_BIND);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepF64, DemStepImpl<ffi::DataType::F64>, PJX_DEM_BIND);
-
-#define PJX_DEM_VJP_BIND                                                                                             \
+// the attributes of both handlers (the step's physics switches)
+#define PJX_DEM_LAW_BIND                                                                                             \
   ffi::Ffi::Bind()                                                                                                   \
       .RemainingArgs()                                                                                               \
       .RemainingRets()                                                                                               \
@@ -1209,8 +1166,18 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepF64, DemStepImpl<ffi::DataType::F64>, PJ
       .Attr<int64_t>("wall_friction")                                                                                \
       .Attr<int64_t>("predict")
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepVjpF32, DemStepVjpImpl<ffi::DataType::F32>, PJX_DEM_VJP_BIND);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepVjpF64, DemStepVjpImpl<ffi::DataType::F64>, PJX_DEM_VJP_BIND);
+#define PJX_DEM_BIND                                                                                                 \
+  PJX_DEM_LAW_BIND                                                                                                   \
+      .Attr<int64_t>("cells_x")                                                                                      \
+      .Attr<int64_t>("cells_y")                                                                                      \
+      .Attr<int64_t>("cells_z")                                                                                      \
+      .Attr<int64_t>("cell_capacity")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepF32, DemStepImpl<ffi::DataType::F32>, PJX_DEM_BIND);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepF64, DemStepImpl<ffi::DataType::F64>, PJX_DEM_BIND);
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepVjpF32, DemStepVjpImpl<ffi::DataType::F32>, PJX_DEM_LAW_BIND);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepVjpF64, DemStepVjpImpl<ffi::DataType::F64>, PJX_DEM_LAW_BIND);
 
 extern "C" void pjx_dem_profile(int64_t* out, int reset) {
   for (int k = 0; k < 8; ++k) out[k] = reset ? g_profile[k].exchange(0) : g_profile[k].load();
