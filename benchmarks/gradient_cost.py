@@ -117,6 +117,20 @@ def memory_bytes(fn, arg):
         return None
 
 
+def memory_row(state, native_state, params, length):
+    """Compiled memory of value_and_grad at ``length`` steps, checkpointed and plain (and on the native backend)."""
+    se = int(round(math.sqrt(length)))
+    while length % se:
+        se -= 1
+    row = {"steps": length, "save_every": se,
+           "checkpointed_bytes": memory_bytes(jax.value_and_grad(objective(state, length, se, True)), params),
+           "plain_bytes": memory_bytes(jax.value_and_grad(objective(state, length, se, False)), params)}
+    if native_state is not None:
+        row["native_checkpointed_bytes"] = memory_bytes(jax.value_and_grad(objective(native_state, length, se, True)), params)
+        row["native_plain_bytes"] = memory_bytes(jax.value_and_grad(objective(native_state, length, se, False)), params)
+    return row
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--json", default=str(RESULTS / "gradient_cost.json"))
@@ -150,16 +164,14 @@ def main():
         print(f"  native backend (C++ step and C++ reverse pass): forward {fwd_n * 1e3:.1f} ms, value_and_grad "
               f"{vg_n * 1e3:.1f} ms, ratio {vg_n / fwd_n:.2f}")
     mem = []
-    print(f"{'steps':>6} {'checkpointed [MB]':>18} {'plain [MB]':>11}")
+    print(f"{'steps':>6} {'checkpointed [MB]':>18} {'plain [MB]':>11}   (native: {'checkpointed':>12} {'plain':>6})")
+    native_state = scene(3, "native")[0] if "native" in backends else None
     for length in [int(v) for v in args.lengths.split(",")]:
-        se = int(round(math.sqrt(length)))
-        while length % se:
-            se -= 1
-        with_cp = memory_bytes(jax.value_and_grad(objective(state, length, se, True)), params)
-        without = memory_bytes(jax.value_and_grad(objective(state, length, se, False)), params)
-        mem.append({"steps": length, "save_every": se, "checkpointed_bytes": with_cp, "plain_bytes": without})
-        show = lambda b: f"{b / 1e6:.2f}" if b is not None else "n/a"  # noqa: E731
-        print(f"{length:>6} {show(with_cp):>18} {show(without):>11}")
+        mem.append(memory_row(state, native_state, params, length))
+        r = mem[-1]
+        show = lambda key: f"{r[key] / 1e6:.2f}" if r.get(key) is not None else "n/a"  # noqa: E731
+        print(f"{length:>6} {show('checkpointed_bytes'):>18} {show('plain_bytes'):>11}   (        "
+              f"{show('native_checkpointed_bytes'):>12} {show('native_plain_bytes'):>6})")
     by_size = []
     print(f"{'backend':>7} {'spheres':>7} {'forward [s]':>11} {'checkpointed/fwd':>16} {'plain/fwd':>9} {'fwd-mode/fwd':>12}   "
           f"(CPU time: {'checkpointed':>12} {'plain':>6} {'fwd-mode':>8})")
