@@ -214,11 +214,12 @@ def _law_vector(params, dtype, dim: int, contact_law: str):
                                        cast(contact.friction)]), cast(contact.gravity).reshape(dim)])
 
 
-def _kernel_outputs(state, params, residuals: bool = False):
-    """The kernel's results for ``state``: position, velocity, acceleration, spin (N, S), angular
-    acceleration, table, reference positions, shear, wall shear, int32 [rebuilt, overflow bits]
-    (zero-size for what the scene does not hold).  ``residuals``: also (inputs, flags) for the
-    reverse pass."""
+# the kernel's arguments that its results 0..8 update in place
+ALIASED = (0, 1, 2, 3, 4, 9, 10, 11, 15)
+
+
+def _kernel_inputs(state, params):
+    """The kernel's 17 arguments for ``state`` (zero-size for what the scene does not hold)."""
     config = state.config
     dtype = state.position.dtype
     n, dim = state.position.shape
@@ -259,20 +260,27 @@ def _kernel_outputs(state, params, residuals: bool = False):
         state.wall_shear if wall_friction else _dummy(dtype),
         pvec,
     ]
-    ins = [x if x.dtype in (jnp.int32, jnp.bool_) else x.astype(dtype) for x in ins]
-    aliased = (0, 1, 2, 3, 4, 9, 10, 11, 15)
-    out_types = [jax.ShapeDtypeStruct(ins[k].shape, ins[k].dtype) for k in aliased]
+    return [x if x.dtype in (jnp.int32, jnp.bool_) else x.astype(dtype) for x in ins]
+
+
+def _call_kernel(state, ins):
+    """The kernel's results for ``state`` and its arguments ``ins``: position, velocity, acceleration,
+    spin (N, S), angular acceleration, table, reference positions, shear, wall shear (the arguments
+    ``ALIASED``), int32 [rebuilt, overflow bits]."""
+    config = state.config
+    dim = state.position.shape[1]
+    grid = state.neighbors.update_fn.grid
+    out_types = [jax.ShapeDtypeStruct(ins[k].shape, ins[k].dtype) for k in ALIASED]
     out_types.append(jax.ShapeDtypeStruct((2,), jnp.int32))
     cells = tuple(grid.cells_per_side) + (1,) * (3 - dim)
-    call = jax.ffi.ffi_call(TARGETS[jnp.dtype(dtype).name], out_types, vmap_method="sequential",
-                            input_output_aliases={k: r for r, k in enumerate(aliased)})
+    call = jax.ffi.ffi_call(TARGETS[jnp.dtype(ins[0].dtype).name], out_types, vmap_method="sequential",
+                            input_output_aliases={k: r for r, k in enumerate(ALIASED)})
     outs = call(*ins, dim=np.int64(dim), hertz=np.int64(config.contact == "hertz"),
-                per_unit_mass=np.int64(config.damping == "per_unit_mass"), rotation=np.int64(rotation),
-                friction=np.int64(friction), wall_friction=np.int64(wall_friction), predict=np.int64(predict),
+                per_unit_mass=np.int64(config.damping == "per_unit_mass"), rotation=np.int64(bool(config.rotation)),
+                friction=np.int64(state.shear is not None), wall_friction=np.int64(state.wall_shear is not None),
+                predict=np.int64(state.acceleration is not None),
                 cells_x=np.int64(cells[0]), cells_y=np.int64(cells[1]), cells_z=np.int64(cells[2]),
                 cell_capacity=np.int64(grid.cell_capacity))
-    if residuals:  # what the native reverse pass reads: the inputs and whether the table was rebuilt
-        return tuple(outs), (ins, outs[9])
     return tuple(outs)
 
 
@@ -330,7 +338,7 @@ def xla_step(state, params):
 # and the C++ reverse pass applies (a custom_vjp marks all its outputs perturbed).
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _kernel(structure, state, params):
-    return _kernel_outputs(state, params)
+    return _call_kernel(state, _kernel_inputs(state, params))
 
 
 def _is_primal(x) -> bool:
@@ -351,10 +359,11 @@ def _native_reverse_applies(state_p) -> bool:
 def _fwd(structure, state_p, params_p):
     # symbolic_zeros=True: the leaves arrive as CustomVJPPrimal(value, perturbed)
     state, params = _values(state_p), _values(params_p)
-    if _native_reverse_applies(state_p):
-        outs, (ins, flags) = _kernel_outputs(state, params, residuals=True)
-        return outs, ((params, ins, outs[5], flags), None)
-    return _kernel_outputs(state, params), (None, (state, params))
+    ins = _kernel_inputs(state, params)
+    outs = _call_kernel(state, ins)
+    if _native_reverse_applies(state_p):  # the reverse pass reads the inputs, the new table and the flags
+        return outs, ((params, ins, outs[5], outs[9]), None)
+    return outs, (None, (state, params))
 
 
 def _zeros(c):
@@ -370,17 +379,8 @@ def _instantiate(ct):
 
 def _xla_outputs(state, params):
     """The XLA step's state as the kernel's results (the reference of the reverse pass)."""
-    new = xla_step(state, params)
-    dtype = state.position.dtype
-    n, dim = state.position.shape
-    rotation = bool(state.config.rotation)
-    spin = new.angular_velocity.reshape(n, -1) if rotation else _dummy(dtype)
-    alpha = new.angular_acceleration
-    alpha = alpha.reshape(n, -1) if rotation and alpha is not None else _dummy(dtype)
-    return (new.position, new.velocity, new.acceleration if new.acceleration is not None else _dummy(dtype), spin,
-            alpha, new.neighbors.idx, new.neighbors.reference_position,
-            new.shear if new.shear is not None else _dummy(dtype),
-            new.wall_shear if new.wall_shear is not None else _dummy(dtype), jnp.zeros((2,), jnp.int32))
+    ins = _kernel_inputs(xla_step(state, params), params)
+    return tuple(ins[k] for k in ALIASED) + (jnp.zeros((2,), jnp.int32),)
 
 
 def _bwd(structure, res, ct):

@@ -816,23 +816,28 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
   LawGrad<T> G;
   T g_gravity[D] = {};
 
-  // history after this step's neighbour update (remap_history) and where each slot's came from
   // per-thread scratch kept between calls (no allocation per step once sized)
   thread_local std::vector<T> hist, g_hist, vcur, wcur, g_force, g_torque, g_vel, g_spin, offset;
   thread_local std::vector<int64_t> from;
-  hist.assign(friction ? D * n * m : 0, T(0));
-  g_hist.assign(friction ? D * n * m : 0, T(0));
-  from.assign(friction ? n * m : 0, 0);
-  if (friction) {
+  // The history the contacts read: the input's, or its remap where this step rebuilt the table
+  // (remap_history; `from`: each new slot's old slot, -1 for a new partner), whose cotangent is
+  // transposed back at the end.
+  const bool remap = friction && A.rebuilt;
+  hist.assign(remap ? D * n * m : 0, T(0));
+  g_hist.assign(remap ? D * n * m : 0, T(0));
+  from.assign(remap ? n * m : 0, 0);
+  if (remap) {
     for (int64_t i = 0; i < n; ++i) {
       const int32_t* old = A.old_idx + i * m;
       for (int64_t s = 0; s < m; ++s) {
-        const int64_t f = A.rebuilt ? old_slot(old, m, n, A.new_idx[i * m + s]) : s;
+        const int64_t f = old_slot(old, m, n, A.new_idx[i * m + s]);
         from[i * m + s] = f;
         for (int c = 0; c < D; ++c) hist[(c * n + i) * m + s] = f >= 0 ? A.shear[(c * n + i) * m + f] : T(0);
       }
     }
   }
+  const T* slot_hist = remap ? hist.data() : A.shear;
+  T* slot_g_hist = remap ? g_hist.data() : A.gshear;  // the cotangent of slot_hist (zero where not touching)
   // velocities the forces saw (predict_velocity)
   vcur.assign(n * D, T(0));
   wcur.assign(rotation ? n * S : 0, T(0));
@@ -895,7 +900,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
       T h_in[D], g_h[D] = {}, g_sh[D];
       if (friction) {
         for (int c = 0; c < D; ++c) {
-          h_in[c] = hist[(c * n + i) * m + s];
+          h_in[c] = slot_hist[(c * n + i) * m + s];
           g_sh[c] = A.gshear_out[(c * n + i) * m + s];
         }
         h = h_in;
@@ -931,7 +936,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
         A.gx[i * D + c] -= g_dx;
       }
       if (friction)
-        for (int c = 0; c < D; ++c) g_hist[(c * n + i) * m + s] = g_h[c];
+        for (int c = 0; c < D; ++c) slot_g_hist[(c * n + i) * m + s] = g_h[c];
     }
     // plane walls
     for (int64_t w = 0; w < nw; ++w) {
@@ -976,7 +981,7 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
     A.gw[q] += g_spin[q];
     if (predict) A.galpha[q] += half_dt * g_spin[q];
   }
-  if (friction)
+  if (remap)
     for (int64_t i = 0; i < n; ++i)
       for (int64_t s = 0; s < m; ++s) {
         const int64_t f = from[i * m + s];
