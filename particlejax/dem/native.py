@@ -263,15 +263,28 @@ def _kernel_inputs(state, params):
     return [x if x.dtype in (jnp.int32, jnp.bool_) else x.astype(dtype) for x in ins]
 
 
-def _call_kernel(state, ins):
+# the arguments that the step changes and its reverse pass reads, packed in this order into the
+# forward's first saved result (kSavedArgs in dem_step.cc)
+SAVED = (0, 1, 2, 3, 4, 11, 15, 12)
+# the step's constants, the reverse pass's first arguments
+CONSTANTS = (5, 6, 7, 8, 13, 14, 16)
+
+
+def _call_kernel(state, ins, save: bool = False):
     """The kernel's results for ``state`` and its arguments ``ins``: position, velocity, acceleration,
     spin (N, S), angular acceleration, table, reference positions, shear, wall shear (the arguments
-    ``ALIASED``), int32 [rebuilt, overflow bits]."""
+    ``ALIASED``), int32 [rebuilt, overflow bits]; with ``save``, two more for the reverse pass: the
+    arguments ``SAVED`` before the step, flattened into one array, and int32 [table before, table
+    after, rebuilt, overflow bits].  Packed, a scan stacks two arrays per step rather than eleven,
+    and the kernel writes them, so XLA need not copy the arguments it updates in place."""
     config = state.config
     dim = state.position.shape[1]
     grid = state.neighbors.update_fn.grid
     out_types = [jax.ShapeDtypeStruct(ins[k].shape, ins[k].dtype) for k in ALIASED]
     out_types.append(jax.ShapeDtypeStruct((2,), jnp.int32))
+    if save:
+        out_types.append(jax.ShapeDtypeStruct((sum(ins[k].size for k in SAVED),), ins[0].dtype))
+        out_types.append(jax.ShapeDtypeStruct((2 * ins[9].size + 2,), jnp.int32))
     cells = tuple(grid.cells_per_side) + (1,) * (3 - dim)
     call = jax.ffi.ffi_call(TARGETS[jnp.dtype(ins[0].dtype).name], out_types, vmap_method="sequential",
                             input_output_aliases={k: r for r, k in enumerate(ALIASED)})
@@ -280,7 +293,7 @@ def _call_kernel(state, ins):
                 friction=np.int64(state.shear is not None), wall_friction=np.int64(state.wall_shear is not None),
                 predict=np.int64(state.acceleration is not None),
                 cells_x=np.int64(cells[0]), cells_y=np.int64(cells[1]), cells_z=np.int64(cells[2]),
-                cell_capacity=np.int64(grid.cell_capacity))
+                cell_capacity=np.int64(grid.cell_capacity), save=np.int64(save))
     return tuple(outs)
 
 
@@ -360,10 +373,10 @@ def _fwd(structure, state_p, params_p):
     # symbolic_zeros=True: the leaves arrive as CustomVJPPrimal(value, perturbed)
     state, params = _values(state_p), _values(params_p)
     ins = _kernel_inputs(state, params)
-    outs = _call_kernel(state, ins)
-    if _native_reverse_applies(state_p):  # the reverse pass reads the inputs, the new table and the flags
-        return outs, ((params, ins, outs[5], outs[9]), None)
-    return outs, (None, (state, params))
+    if _native_reverse_applies(state_p):  # the reverse pass reads the constants and what the kernel saved
+        *outs, saved, tables = _call_kernel(state, ins, save=True)
+        return tuple(outs), ((params, tuple(ins[k] for k in CONSTANTS), saved, tables), None)
+    return _call_kernel(state, ins), (None, (state, params))
 
 
 def _zeros(c):
@@ -395,39 +408,36 @@ def _bwd(structure, res, ct):
 _kernel.defvjp(_fwd, _bwd, symbolic_zeros=True)
 
 
-def _native_reverse(structure, ct, params, ins, new_idx, flags):
+def _native_reverse(structure, ct, params, constants, saved, tables):
     """Cotangents of (state, params) from the C++ reverse pass (``dem_step_vjp``) of one step.
 
-    ``ct``: cotangents of the kernel's results (SymbolicZero where none flows)."""
+    ``ct``: cotangents of the kernel's results (SymbolicZero where none flows); ``constants``: the
+    kernel's arguments ``CONSTANTS``; ``saved``, ``tables``: the forward's saved results."""
     position_ct, velocity_ct, acceleration_ct, spin_ct, alpha_ct, _, reference_ct, shear_ct, wall_shear_ct, _ = ct
-    dtype = ins[0].dtype
-    n, dim = ins[0].shape
+    dtype = saved.dtype
+    n, dim = position_ct.shape
     blank = jax.tree.unflatten(structure, [None] * structure.num_leaves)  # None: a zero cotangent
     config = blank.config
     rotation = bool(config.rotation)
-    friction = ins[11].size > 0
-    wall_friction = ins[15].size > 0
-    predict = ins[2].size > 0
-    predict_spin = ins[4].size > 0
+    friction = shear_ct.size > 0
+    wall_friction = wall_shear_ct.size > 0
+    predict = acceleration_ct.size > 0
+    predict_spin = alpha_ct.size > 0
 
-    def given(c, like):
-        return jnp.zeros(like.shape, dtype) if isinstance(c, SymbolicZero) else c.astype(dtype)
+    def given(c):
+        return jnp.zeros(c.shape, dtype) if isinstance(c, SymbolicZero) else c.astype(dtype)
 
-    g_x = given(position_ct, ins[0])
-    g_reference_in = None
-    if not isinstance(reference_ct, SymbolicZero):  # reference_position = position where the table was rebuilt
-        rebuilt = flags[0] != 0
-        g_x = g_x + jnp.where(rebuilt, reference_ct, 0).astype(dtype)
-        g_reference_in = jnp.where(rebuilt, 0, reference_ct).astype(reference_ct.dtype)
-    cts = [g_x, given(velocity_ct, ins[1]), given(acceleration_ct, ins[2]), given(spin_ct, ins[3]),
-           given(alpha_ct, ins[4]), given(shear_ct, ins[11]), given(wall_shear_ct, ins[15])]
-    out_types = [jax.ShapeDtypeStruct(ins[k].shape, dtype) for k in (0, 1, 2, 3, 4, 11, 15)]
+    # the reverse pass adds the reference positions' cotangent to the positions' where the step
+    # rebuilt the table (reference = position there)
+    cts = [given(c) for c in (position_ct, velocity_ct, acceleration_ct, spin_ct, alpha_ct, shear_ct, wall_shear_ct,
+                              reference_ct)]
+    out_types = [jax.ShapeDtypeStruct(c.shape, dtype) for c in cts]
     out_types.append(jax.ShapeDtypeStruct((5 + dim,), dtype))
     # each input cotangent takes the buffer of the output cotangent it replaces (no copies in the loop)
     call = jax.ffi.ffi_call(TARGETS[jnp.dtype(dtype).name + "_vjp"], out_types, vmap_method="sequential",
-                            input_output_aliases={18 + k: k for k in range(7)})
-    g_pos, g_vel, g_acc, g_spin, g_alpha, g_shear, g_wall_shear, g_law = call(
-        *ins[:10], new_idx, *ins[11:], flags, *cts,
+                            input_output_aliases={9 + k: k for k in range(len(cts))})
+    g_pos, g_vel, g_acc, g_spin, g_alpha, g_shear, g_wall_shear, g_reference, g_law = call(
+        *constants, saved, tables, *cts,
         dim=np.int64(dim), hertz=np.int64(config.contact == "hertz"), per_unit_mass=np.int64(config.damping == "per_unit_mass"),
         rotation=np.int64(rotation), friction=np.int64(friction), wall_friction=np.int64(wall_friction),
         predict=np.int64(predict))
@@ -441,7 +451,7 @@ def _native_reverse(structure, ct, params, ins, new_idx, flags):
         acceleration=g_acc if predict else None,
         angular_velocity=g_spin.reshape(spin_shape) if rotation else None,
         angular_acceleration=g_alpha.reshape(spin_shape) if predict_spin else None,
-        neighbors=dataclasses.replace(blank.neighbors, reference_position=g_reference_in),
+        neighbors=dataclasses.replace(blank.neighbors, reference_position=g_reference),
         shear=g_shear if friction else None,
         wall_shear=g_wall_shear if wall_friction else None,
     )

@@ -798,10 +798,11 @@ struct AdjointArgs : Constants<T> {
   const T *x, *v, *a, *w, *alpha, *shear, *wshear;
   const int32_t *old_idx, *new_idx;
   bool rebuilt;
-  // cotangents of the outputs
-  const T *gx_out, *gv_out, *ga_out, *gw_out, *galpha_out, *gshear_out, *gwshear_out;
+  // cotangents of the outputs (gxref_out: of the reference positions, which are the input
+  // positions at a rebuild and the input reference positions otherwise)
+  const T *gx_out, *gv_out, *ga_out, *gw_out, *galpha_out, *gshear_out, *gwshear_out, *gxref_out;
   // cotangents of the inputs (written)
-  T *gx, *gv, *ga, *gw, *galpha, *gshear, *gwshear, *gp;
+  T *gx, *gv, *ga, *gw, *galpha, *gshear, *gwshear, *gxref, *gp;
 };
 
 template <typename T, int D>
@@ -853,7 +854,8 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
     for (int c = 0; c < D; ++c) {
       const int64_t q = i * D + c;
       const T g_v_new = A.gv_out[q] + dt * A.gx_out[q];
-      A.gx[q] = A.gx_out[q];
+      A.gx[q] = A.rebuilt ? A.gx_out[q] + A.gxref_out[q] : A.gx_out[q];
+      A.gxref[q] = A.rebuilt ? T(0) : A.gxref_out[q];
       A.gv[q] = g_v_new;
       const T g_acc = dt * g_v_new + (predict ? A.ga_out[q] : T(0));
       const T g_f = moving ? g_acc / mi : T(0);
@@ -998,6 +1000,9 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
   g_profile[7] += 1;
 }
 
+// a buffer's element count, signed like the sizes it is compared with
+inline int64_t count(const ffi::AnyBuffer& b) { return static_cast<int64_t>(b.element_count()); }
+
 template <typename T>
 T* data_of(ffi::AnyBuffer& b) {
   return b.element_count() ? b.template typed_data<T>() : nullptr;
@@ -1064,21 +1069,59 @@ inline ffi::Error sizes_of(std::vector<ffi::AnyBuffer>& a, ffi::DataType dtype, 
   return ffi::Error::Success();
 }
 
+// The arguments a reverse pass reads that the step changes, in the order they are packed into the
+// forward's `saved` result: position, velocity, acceleration, spin, angular acceleration, shear,
+// wall shear, wall points.
+constexpr int kSavedArgs[8] = {0, 1, 2, 3, 4, 11, 15, 12};
+
+// Elements of each packed argument, from the sizes and the switches (the layout both handlers share)
+inline void saved_sizes(int64_t n, int64_t m, int64_t nw, int64_t dim, const Flags& F, int64_t sizes[8]) {
+  const int64_t spin = F.rotation ? n * (dim == 3 ? 3 : 1) : 0;
+  const int64_t values[8] = {n * dim, n * dim, F.predict ? n * dim : 0, spin, F.predict ? spin : 0,
+                             F.friction ? dim * n * m : 0, F.wall_friction ? dim * n * nw : 0, nw * dim};
+  for (int k = 0; k < 8; ++k) sizes[k] = values[k];
+}
+
 template <ffi::DataType DT>
 ffi::Error DemStepImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t dim, int64_t hertz, int64_t per_unit_mass,
                        int64_t rotation, int64_t friction, int64_t wall_friction, int64_t predict, int64_t cells_x,
-                       int64_t cells_y, int64_t cells_z, int64_t cell_capacity) {
+                       int64_t cells_y, int64_t cells_z, int64_t cell_capacity, int64_t save) {
   using T = ffi::NativeType<DT>;
   std::vector<ffi::AnyBuffer> a, r;
-  if (auto e = collect_buffers(args, rets, 17, 10, "dem_step", a, r); e.failure()) return e;
+  if (auto e = collect_buffers(args, rets, 17, save ? 12 : 10, "dem_step", a, r); e.failure()) return e;
   int64_t n, m, nw;
   if (auto e = sizes_of(a, DT, dim, 9, "dem_step", n, m, nw); e.failure()) return e;
+  Flags F{hertz, per_unit_mass, rotation, friction, wall_friction, predict, {cells_x, cells_y, cells_z}, cell_capacity};
+  // save: results 10 and 11 keep what the reverse pass reads (dem_step_vjp), packed so that a
+  // scan stacks two arrays per step: the changed arguments before the step (kSavedArgs) and
+  // int32 [table before, table after, rebuilt, overflow].  They are written here, from the
+  // arguments, before the step overwrites them (results 0..8 alias those arguments).
+  char* saved_i = nullptr;
+  if (save) {
+    int64_t sizes[8], total = 0;
+    saved_sizes(n, m, nw, dim, F, sizes);
+    for (int k = 0; k < 8; ++k) {
+      if (count(a[kSavedArgs[k]]) != sizes[k])
+        return ffi::Error::InvalidArgument("dem_step: argument " + std::to_string(kSavedArgs[k]) +
+                                           " does not match the switches");
+      total += sizes[k];
+    }
+    if (count(r[10]) != total || count(r[11]) != 2 * n * m + 2)
+      return ffi::Error::InvalidArgument("dem_step: saved results have the wrong size");
+    char* out = static_cast<char*>(r[10].untyped_data());
+    for (int k = 0; k < 8; ++k) {
+      const size_t bytes = a[kSavedArgs[k]].size_bytes();
+      if (bytes) std::memcpy(out, a[kSavedArgs[k]].untyped_data(), bytes);
+      out += bytes;
+    }
+    saved_i = static_cast<char*>(r[11].untyped_data());
+    if (a[9].size_bytes()) std::memcpy(saved_i, a[9].untyped_data(), a[9].size_bytes());
+  }
   // results alias the arguments; copy if XLA ever hands separate buffers
   const int in_of[9] = {0, 1, 2, 3, 4, 9, 10, 11, 15};
   for (int k = 0; k < 9; ++k)
     if (r[k].untyped_data() != a[in_of[k]].untyped_data() && a[in_of[k]].size_bytes())
       std::memcpy(r[k].untyped_data(), a[in_of[k]].untyped_data(), a[in_of[k]].size_bytes());
-  Flags F{hertz, per_unit_mass, rotation, friction, wall_friction, predict, {cells_x, cells_y, cells_z}, cell_capacity};
   const T* p = a[16].template typed_data<T>();
   int32_t* flags = r[9].template typed_data<int32_t>();
   auto run = [&](auto dimc) {
@@ -1096,53 +1139,86 @@ ffi::Error DemStepImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t
     fill_constants<T>(A, a, n, m, nw);
     advance<T, D>(A, p, F, flags);
   };
-  return for_dim(dim, "dem_step", run);
+  auto error = for_dim(dim, "dem_step", run);
+  if (saved_i) {
+    const size_t table = r[5].size_bytes();
+    if (table) std::memcpy(saved_i + table, r[5].untyped_data(), table);
+    std::memcpy(saved_i + 2 * table, flags, 2 * sizeof(int32_t));
+  }
+  return error;
 }
 
-// Arguments: 0..16 as DemStepImpl's (the step's inputs), except 10: idx after the step's update;
-// 17 the forward call's int32 [rebuilt, overflow] result; 18..24 cotangents of position, velocity,
-// acceleration, spin, angular acceleration, shear and wall shear after the step.  Results: the
-// cotangents of those seven inputs and of the law [k_n, k_s, damping_n, damping_s, mu, g (D)].
+// Arguments: 0..6 the step's constants (radius, mass, inertia, fixed, wall normals, wall velocities,
+// parameter vector: DemStepImpl's arguments 5-8, 13, 14, 16); 7 and 8 the forward's `saved`
+// results (what the step changed, before it, and the tables and flags); 9..16 cotangents of
+// position, velocity, acceleration, spin, angular acceleration, shear, wall shear and reference
+// positions after the step.  Results: the cotangents of those eight inputs and of the law
+// [k_n, k_s, damping_n, damping_s, mu, g (D)].
 template <ffi::DataType DT>
 ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t dim, int64_t hertz,
                           int64_t per_unit_mass, int64_t rotation, int64_t friction, int64_t wall_friction,
                           int64_t predict) {
   using T = ffi::NativeType<DT>;
+  constexpr int kCts = 8;
   std::vector<ffi::AnyBuffer> a, r;
-  if (auto e = collect_buffers(args, rets, 25, 8, "dem_step_vjp", a, r); e.failure()) return e;
-  // Results 0..6 may alias arguments 18..24 (the cotangents they replace): read those into scratch
+  if (auto e = collect_buffers(args, rets, 9 + kCts, kCts + 1, "dem_step_vjp", a, r); e.failure()) return e;
+  // Results 0..7 may alias arguments 9..16 (the cotangents they replace): read those into scratch
   // first, then start the results from zero.
-  thread_local std::vector<char> given[7];
-  const void* given_data[7];
-  for (int k = 0; k < 7; ++k) {
-    const size_t bytes = a[18 + k].size_bytes();
+  thread_local std::vector<char> given[kCts];
+  const T* given_data[kCts];
+  for (int k = 0; k < kCts; ++k) {
+    const size_t bytes = a[9 + k].size_bytes();
     given[k].resize(bytes);
-    if (bytes) std::memcpy(given[k].data(), a[18 + k].untyped_data(), bytes);
-    given_data[k] = bytes ? given[k].data() : nullptr;
+    if (bytes) std::memcpy(given[k].data(), a[9 + k].untyped_data(), bytes);
+    given_data[k] = bytes ? reinterpret_cast<const T*>(given[k].data()) : nullptr;
   }
   for (auto& b : r)
     if (b.size_bytes()) std::memset(b.untyped_data(), 0, b.size_bytes());
-  int64_t n, m, nw;
-  if (auto e = sizes_of(a, DT, dim, 10, "dem_step_vjp", n, m, nw); e.failure()) return e;
+  if (a[7].element_type() != DT) return ffi::Error::InvalidArgument("dem_step_vjp: saved values dtype mismatch");
+  const int64_t n = count(a[0]);
+  const int64_t table = n ? (count(a[8]) - 2) / 2 : 0;
+  const int64_t m = n ? table / n : 0;
+  const int64_t nw = a[4].dimensions().size() == 2 ? a[4].dimensions()[0] : 0;
   Flags F{hertz, per_unit_mass, rotation, friction, wall_friction, predict, {1, 1, 1}, 0};
-  const T* p = a[16].template typed_data<T>();
-  const int32_t* forward_flags = a[17].template typed_data<int32_t>();
+  int64_t sizes[8], total = 0;
+  saved_sizes(n, m, nw, dim, F, sizes);
+  for (int k = 0; k < 8; ++k) total += sizes[k];
+  if (count(a[7]) != total || count(a[8]) != 2 * n * m + 2 || count(a[9]) != n * dim)
+    return ffi::Error::InvalidArgument("dem_step_vjp: saved values do not match the switches");
+  const T* saved[8];
+  const T* next = a[7].template typed_data<T>();
+  for (int k = 0; k < 8; ++k) {
+    saved[k] = sizes[k] ? next : nullptr;
+    next += sizes[k];
+  }
+  const int32_t* tables = a[8].template typed_data<int32_t>();
+  const T* p = a[6].template typed_data<T>();
   auto run = [&](auto dimc) {
     constexpr int D = decltype(dimc)::value;
     AdjointArgs<T, D> A;
-    A.x = data_of<T>(a[0]);
-    A.v = data_of<T>(a[1]);
-    A.a = data_of<T>(a[2]);
-    A.w = data_of<T>(a[3]);
-    A.alpha = data_of<T>(a[4]);
-    fill_constants<T>(A, a, n, m, nw);
-    A.old_idx = a[9].element_count() ? a[9].template typed_data<int32_t>() : nullptr;
-    A.new_idx = a[10].element_count() ? a[10].template typed_data<int32_t>() : nullptr;
-    A.shear = data_of<T>(a[11]);
-    A.wshear = data_of<T>(a[15]);
-    A.rebuilt = forward_flags[0] != 0;
-    const T** outs[7] = {&A.gx_out, &A.gv_out, &A.ga_out, &A.gw_out, &A.galpha_out, &A.gshear_out, &A.gwshear_out};
-    for (int k = 0; k < 7; ++k) *outs[k] = static_cast<const T*>(given_data[k]);
+    A.radius = data_of<T>(a[0]);
+    A.mass = data_of<T>(a[1]);
+    A.inertia = data_of<T>(a[2]);
+    A.fixed = reinterpret_cast<const bool*>(a[3].untyped_data());
+    A.wnormal = data_of<T>(a[4]);
+    A.wvel = data_of<T>(a[5]);
+    A.n = n;
+    A.m = m;
+    A.nw = nw;
+    A.x = saved[0];
+    A.v = saved[1];
+    A.a = saved[2];
+    A.w = saved[3];
+    A.alpha = saved[4];
+    A.shear = saved[5];
+    A.wshear = saved[6];
+    A.wpoint = saved[7];
+    A.old_idx = m ? tables : nullptr;
+    A.new_idx = m ? tables + table : nullptr;
+    A.rebuilt = tables[2 * table] != 0;
+    const T** outs[kCts] = {&A.gx_out, &A.gv_out, &A.ga_out, &A.gw_out, &A.galpha_out, &A.gshear_out, &A.gwshear_out,
+                            &A.gxref_out};
+    for (int k = 0; k < kCts; ++k) *outs[k] = given_data[k];
     A.gx = data_of<T>(r[0]);
     A.gv = data_of<T>(r[1]);
     A.ga = data_of<T>(r[2]);
@@ -1150,7 +1226,8 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
     A.galpha = data_of<T>(r[4]);
     A.gshear = data_of<T>(r[5]);
     A.gwshear = data_of<T>(r[6]);
-    A.gp = data_of<T>(r[7]);
+    A.gxref = data_of<T>(r[7]);
+    A.gp = data_of<T>(r[8]);
     advance_adjoint<T, D>(A, p, F);
   };
   return for_dim(dim, "dem_step_vjp", run);
@@ -1176,7 +1253,8 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
       .Attr<int64_t>("cells_x")                                                                                      \
       .Attr<int64_t>("cells_y")                                                                                      \
       .Attr<int64_t>("cells_z")                                                                                      \
-      .Attr<int64_t>("cell_capacity")
+      .Attr<int64_t>("cell_capacity")                                                                                \
+      .Attr<int64_t>("save")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepF32, DemStepImpl<ffi::DataType::F32>, PJX_DEM_BIND);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepF64, DemStepImpl<ffi::DataType::F64>, PJX_DEM_BIND);
