@@ -35,6 +35,19 @@ def test_designs_cover_the_space_as_specified():
         sweep.design_points(SPACE, "random", 4)
 
 
+@pytest.mark.parametrize("kind, n, match", [
+    ("grid", 2.5, r"grid n must be an integer >= 1; got 2.5"),  # was truncated to 2 points per axis
+    ("grid", [3, 0], r"grid n\[1\] must be an integer >= 1; got 0"),
+    ("grid", [3, 4, 5], r"one per axis for 2 parameters"),
+    ("lhs", 16.7, r"n \(points of the lhs design\) must be an integer >= 1; got 16.7"),
+    ("sobol", 0, r"n \(points of the sobol design\) must be an integer >= 1; got 0"),
+    ("sobol", [4, 4], r"n must be an integer >= 1 for a sobol design"),
+])
+def test_bad_design_sizes_are_refused(kind, n, match):
+    with pytest.raises(ParameterError, match=match):
+        sweep.design_points(SPACE, kind, n)
+
+
 def _model():
     return scenes.bouncing_sphere(duration=0.1, save_every=20)
 

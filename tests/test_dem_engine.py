@@ -8,7 +8,7 @@ import pytest
 
 from particlejax import dem
 from particlejax.core import ParameterError, SimulationError
-from particlejax.core.runner import run
+from particlejax.core.runner import rollout, run
 
 
 def _sliding_trio(skin):
@@ -151,6 +151,21 @@ def test_wall_overlap_and_gravity_shape_are_checked():
     walls = dem.make_walls([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])
     with pytest.raises(ParameterError, match="overlaps wall 0"):
         dem.init([[0, 0, 0.1]], 0.5, params, dt=1e-4, walls=walls)
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda st, p: run(dem.step, st, p, 100, save_every=10, frames_per_chunk=2.5), r"frames_per_chunk must be an integer >= 1; got 2.5"),
+    (lambda st, p: run(dem.step, st, p, 100, save_every=10, frames_per_chunk=0), r"frames_per_chunk must be an integer >= 1; got 0"),
+    (lambda st, p: run(dem.step, st, p, 100, save_every=10, max_reallocations=-1), r"max_reallocations must be an integer >= 0"),
+    (lambda st, p: rollout(dem.step, st, p, 100.0, save_every=10), r"n_steps must be an integer >= 0; got 100.0"),
+    (lambda st, p: rollout(dem.step, st, p, 100, save_every=0), r"save_every must be an integer >= 1; got 0"),
+    (lambda st, p: rollout(dem.step, st, p, 100, save_every=30), r"n_steps \(100\) must be a multiple of save_every \(30\)"),
+])
+def test_bad_run_arguments_are_refused_before_anything_runs(call, match):
+    params = dem.LinearContact.create(normal_stiffness=1e4)
+    state = dem.init([[0.0, 0.0, 0.0]], 0.5, params, dt=1e-3)
+    with pytest.raises(ParameterError, match=match):
+        call(state, params)
 
 
 def test_single_particle_and_all_fixed_scenes_run():

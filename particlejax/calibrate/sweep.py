@@ -51,14 +51,17 @@ def design_points(space: ParameterSpace, kind: str = "sobol", n: int | Sequence[
     if kind not in DESIGNS:
         raise ParameterError(f"design must be one of {DESIGNS}; got {kind!r}")
     if kind == "grid":
-        per_axis = [int(n)] * space.size if np.isscalar(n) else [int(v) for v in n]
-        if len(per_axis) != space.size or any(v < 1 for v in per_axis):
-            raise ParameterError(f"grid n must be >= 1 per axis for {space.size} parameters; got {n!r}")
-        axes = [np.linspace(0.0, 1.0, v) if v > 1 else np.array([0.5]) for v in per_axis]
+        per_axis = [n] * space.size if np.isscalar(n) else list(n)
+        if len(per_axis) != space.size:
+            raise ParameterError(f"grid n must be one integer, or one per axis for {space.size} parameters; got {n!r}")
+        for axis, v in enumerate(per_axis):  # 2.5 points per axis is a typo, not a request for 2
+            check_integer("grid n" if np.isscalar(n) else f"grid n[{axis}]", v, 1)
+        axes = [np.linspace(0.0, 1.0, int(v)) if v > 1 else np.array([0.5]) for v in per_axis]
         unit = np.array(list(itertools.product(*axes)), dtype=float)
     else:
-        if not np.isscalar(n) or int(n) < 1:
+        if not np.isscalar(n):
             raise ParameterError(f"n must be an integer >= 1 for a {kind} design; got {n!r}")
+        check_integer(f"n (points of the {kind} design)", n, 1)
         from scipy.stats import qmc
 
         sampler = qmc.LatinHypercube(d=space.size, seed=seed) if kind == "lhs" else qmc.Sobol(d=space.size, scramble=True, seed=seed)

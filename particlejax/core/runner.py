@@ -180,8 +180,8 @@ def run(
     check_integer("save_every", save_every, 1)
     if n_steps % save_every:
         raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
-    if frames_per_chunk < 1:
-        raise ParameterError(f"frames_per_chunk must be >= 1; got {frames_per_chunk}")
+    check_integer("frames_per_chunk", frames_per_chunk, 1)
+    check_integer("max_reallocations", max_reallocations, 0)
 
     if resume is not None:
         from particlejax.core.io import read_checkpoint_into
@@ -337,6 +337,8 @@ def rollout(step: Step, state, params, n_steps: int, save_every: int = 1, *, che
     (``n_steps / save_every``) rather than the number of steps; choose
     ``save_every ~ sqrt(n_steps)`` for the classic sqrt-N trade.
     """
+    check_integer("n_steps", n_steps, 0)
+    check_integer("save_every", save_every, 1)
     if n_steps % save_every:
         raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
     segment = lambda s, p: _segment(step, s, p, save_every)  # noqa: E731
