@@ -113,6 +113,47 @@ def test_native_equals_xla_float32_3d_linear_friction_walls_rebuilds():
     _assert_close(ref, out, F32)
 
 
+_THREADED = """
+import sys
+import numpy as np
+sys.path.insert(0, {tests!r})
+import test_dem_native as T
+from particlejax.dem import native
+state, params = T._scene(side=13, speed=0.6)  # 2197 spheres
+out = T._roll(T._with_backend(state, "native"), params, 100)
+print("threads", native.threads(state.n_particles), "rebuilds", native.profile()["rebuilds"])
+np.savez({path!r}, **{{k: np.asarray(getattr(out, k)) for k in ("position", "velocity", "angular_velocity", "shear", "wall_shear")}},
+         idx=np.asarray(out.neighbors.idx))
+"""
+
+
+def test_two_threads_give_the_one_thread_trajectory_bit_for_bit(tmp_path):
+    """The particle loops split over threads (one per 1000 particles at most) write each particle's
+    sums from one thread, in the same order as one thread would: the results must be identical."""
+    import os
+    import subprocess
+    import sys
+
+    if native.threads(2197) < 2:
+        pytest.skip("one OpenMP thread on this machine: the threaded path cannot run")
+    state, params = _scene(side=13, speed=0.6)
+    native.profile(reset=True)
+    threaded = _roll(_with_backend(state, "native"), params, 100)  # this process: two threads or more
+    assert native.profile()["rebuilds"] >= 1  # the threaded rebuild ran too
+    path = str(tmp_path / "one_thread.npz")
+    tests = os.path.dirname(os.path.abspath(__file__))
+    done = subprocess.run([sys.executable, "-c", _THREADED.format(tests=tests, path=path)],
+                          env=dict(os.environ, OMP_NUM_THREADS="1"), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    line = [w for w in done.stdout.splitlines() if w.startswith("threads")][-1].split()
+    assert int(line[1]) == 1 and int(line[3]) >= 1, line
+    one = np.load(path)
+    for key in one.files:
+        mine = threaded.neighbors.idx if key == "idx" else getattr(threaded, key)
+        np.testing.assert_array_equal(np.asarray(mine), one[key], err_msg=key)
+    assert float(np.max(np.abs(one["shear"]))) > 0.1  # contacts with friction took place
+
+
 @pytest.mark.parametrize("dim, contact, damping, predict", [(3, "hertz", "ratio", True), (2, "linear", "ratio", False)])
 def test_native_equals_xla_float64(dim, contact, damping, predict):
     with precision("float64"):

@@ -109,7 +109,7 @@ def threads(n_particles: int | None = None) -> int:
 
 
 def profile(reset: bool = False) -> dict:
-    """Time spent in the kernel's phases since load (or the last reset), summed over calls (seconds).
+    """Wall time spent in the kernel's phases since load (or the last reset), summed over calls (seconds).
 
     Keys: rebuild_test, rebuild (cell list + table + history remap), forces (pair + wall contacts),
     integration, reverse (the C++ reverse pass, ``dem_step_vjp``), and the counts calls, rebuilds,

@@ -48,15 +48,29 @@ namespace ffi = xla::ffi;
 namespace {
 
 // Cumulative time per phase (ns) and counts, read by particlejax.dem.native.profile():
-// (CPU time of the calling thread): 0 rebuild test, 1 rebuild + history remap, 2 pair + wall forces, 3 integration, 4 calls, 5 rebuilds,
+// (wall time): 0 rebuild test, 1 rebuild + history remap, 2 pair + wall forces, 3 integration, 4 calls, 5 rebuilds,
 // 6 reverse pass (dem_step_vjp), 7 its calls
 std::atomic<int64_t> g_profile[8];
 
-// CPU time of the calling thread (not wall time: on a shared machine preemption would count)
+// Wall time.  Not the thread's CPU time: CLOCK_THREAD_CPUTIME_ID is a system call (0.7 us per
+// read measured on the 2-core test machine, against 24 ns here), and five reads per step cost half
+// of an 18-sphere step.  On a loaded machine the phases include preemption.
 inline int64_t now_ns() {
   timespec ts;
-  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+  clock_gettime(CLOCK_MONOTONIC, &ts);
   return int64_t(ts.tv_sec) * 1000000000LL + ts.tv_nsec;
+}
+
+// body(i) for i in [0, n): on the calling thread when one thread is used (an OpenMP region costs
+// ~0.4 us even with one thread), else split statically over `threads` (the same order per particle).
+template <typename Body>
+inline void for_particles(int threads, int64_t n, Body&& body) {
+  if (threads <= 1) {
+    for (int64_t i = 0; i < n; ++i) body(i);
+    return;
+  }
+#pragma omp parallel for num_threads(threads) schedule(static)
+  for (int64_t i = 0; i < n; ++i) body(i);
 }
 
 struct Flags {
@@ -456,24 +470,35 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
     bool cell_overflow = false;
     g.build(A.x, n, cell_overflow);
     int64_t max_found = 0;
-#pragma omp parallel num_threads(threads) reduction(max : max_found)
-    {
-      std::vector<int32_t> row(m);
-      std::vector<T> old_shear(friction ? D * m : 0);
-#pragma omp for schedule(static)
-      for (int64_t i = 0; i < n; ++i) {
-        const int64_t found = build_row<T, D>(g, A.x, n, i, cut2, row.data(), m);
-        if (found > max_found) max_found = found;
-        int32_t* old = A.idx + i * m;
-        if (friction) {  // remap_history: new slot of partner j takes j's old slot's history
-          for (int c = 0; c < D; ++c)
-            for (int64_t s = 0; s < m; ++s) old_shear[c * m + s] = A.shear[(c * n + i) * m + s];
-          for (int64_t s = 0; s < m; ++s) {
-            const int64_t from = old_slot(old, m, n, row[s]);
-            for (int c = 0; c < D; ++c) A.shear[(c * n + i) * m + s] = from >= 0 ? old_shear[c * m + from] : T(0);
-          }
+    // particle i's new row, and its history remapped (remap_history: the new slot of partner j
+    // takes j's old slot's history); row and old_shear are the thread's scratch
+    auto rebuild_row = [&](int64_t i, int32_t* row, T* old_shear, int64_t& most) {
+      const int64_t found = build_row<T, D>(g, A.x, n, i, cut2, row, m);
+      if (found > most) most = found;
+      int32_t* old = A.idx + i * m;
+      if (friction) {
+        for (int c = 0; c < D; ++c)
+          for (int64_t s = 0; s < m; ++s) old_shear[c * m + s] = A.shear[(c * n + i) * m + s];
+        for (int64_t s = 0; s < m; ++s) {
+          const int64_t from = old_slot(old, m, n, row[s]);
+          for (int c = 0; c < D; ++c) A.shear[(c * n + i) * m + s] = from >= 0 ? old_shear[c * m + from] : T(0);
         }
-        std::memcpy(old, row.data(), sizeof(int32_t) * m);
+      }
+      std::memcpy(old, row, sizeof(int32_t) * m);
+    };
+    if (threads <= 1) {
+      thread_local std::vector<int32_t> row;
+      thread_local std::vector<T> old_shear;
+      row.resize(m);
+      old_shear.resize(friction ? D * m : 0);
+      for (int64_t i = 0; i < n; ++i) rebuild_row(i, row.data(), old_shear.data(), max_found);
+    } else {
+#pragma omp parallel num_threads(threads) reduction(max : max_found)
+      {
+        std::vector<int32_t> row(m);
+        std::vector<T> old_shear(friction ? D * m : 0);
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < n; ++i) rebuild_row(i, row.data(), old_shear.data(), max_found);
       }
     }
     std::memcpy(A.xref, A.x, sizeof(T) * n * D);
@@ -484,7 +509,13 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
   g_profile[1] += t0 - t1;
 
   // 2. forces (read the state at t; new positions are written only in pass 3)
-  std::vector<T> vcur(predict ? n * D : 0), wcur(predict && rotation ? n * S : 0);
+  // scratch kept between calls (no allocation per step once sized).  The references are what the
+  // particle loops use: an OpenMP worker naming a thread_local would get its own, empty, copy.
+  thread_local std::vector<T> vcur_scratch, wcur_scratch, force_scratch, torque_scratch, offset_scratch;
+  std::vector<T>&vcur = vcur_scratch, &wcur = wcur_scratch, &force = force_scratch, &torque = torque_scratch,
+  &offset = offset_scratch;
+  vcur.resize(predict ? n * D : 0);
+  wcur.resize(predict && rotation ? n * S : 0);
   const T half_dt = T(0.5) * dt;
   const T* vel = A.v;
   const T* spin = A.w;
@@ -496,11 +527,10 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
       spin = wcur.data();
     }
   }
-  std::vector<T> force(n * D), torque(rotation ? n * S : 0);
-  std::vector<T> offset;
+  force.resize(n * D);  // every entry is written below
+  torque.resize(rotation ? n * S : 0);
   wall_offsets<T, D>(A.wpoint, A.wnormal, nw, offset);
-#pragma omp parallel for num_threads(threads) schedule(static)
-  for (int64_t i = 0; i < n; ++i) {
+  for_particles(threads, n, [&](int64_t i) {
     const T ri = A.radius[i], mi = A.mass[i];
     const T* xi = A.x + i * D;
     const T* vi = vel + i * D;
@@ -570,13 +600,12 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
     for (int c = 0; c < D; ++c) force[i * D + c] = fsum[c] + wf[c];
     if (rotation)
       for (int c = 0; c < S; ++c) torque[i * S + c] = msum[c] + wm[c];
-  }
+  });
 
   t1 = now_ns();
   g_profile[2] += t1 - t0;
   // 3. leapfrog (seed eq. 22-24), gravity a = F/m + g
-#pragma omp parallel for num_threads(threads) schedule(static)
-  for (int64_t i = 0; i < n; ++i) {
+  for_particles(threads, n, [&](int64_t i) {
     const bool moving = !A.fixed[i];
     const T mi = A.mass[i];
     for (int c = 0; c < D; ++c) {
@@ -595,7 +624,7 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
         if (predict) A.alpha[i * S + c] = acc;
       }
     }
-  }
+  });
   g_profile[3] += now_ns() - t1;
   g_profile[4] += 1;
 }
