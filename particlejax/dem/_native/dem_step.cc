@@ -1037,15 +1037,23 @@ T* data_of(ffi::AnyBuffer& b) {
   return b.element_count() ? b.template typed_data<T>() : nullptr;
 }
 
+// Where a handler finds the constants among its arguments
+struct ConstantArgs {
+  int radius, mass, inertia, fixed, wall_normal, wall_velocity;
+};
+constexpr ConstantArgs kStepConstants{5, 6, 7, 8, 13, 14};  // dem_step
+constexpr ConstantArgs kVjpConstants{0, 1, 2, 3, 4, 5};     // dem_step_vjp
+
 template <typename T>
-void fill_constants(Constants<T>& K, std::vector<ffi::AnyBuffer>& a, int64_t n, int64_t m, int64_t nw) {
-  K.radius = data_of<T>(a[5]);
-  K.mass = data_of<T>(a[6]);
-  K.inertia = data_of<T>(a[7]);
-  K.fixed = reinterpret_cast<const bool*>(a[8].untyped_data());
-  K.wpoint = data_of<T>(a[12]);
-  K.wnormal = data_of<T>(a[13]);
-  K.wvel = data_of<T>(a[14]);
+void fill_constants(Constants<T>& K, std::vector<ffi::AnyBuffer>& a, const ConstantArgs& at, const T* wall_point,
+                    int64_t n, int64_t m, int64_t nw) {
+  K.radius = data_of<T>(a[at.radius]);
+  K.mass = data_of<T>(a[at.mass]);
+  K.inertia = data_of<T>(a[at.inertia]);
+  K.fixed = reinterpret_cast<const bool*>(a[at.fixed].untyped_data());
+  K.wpoint = wall_point;
+  K.wnormal = data_of<T>(a[at.wall_normal]);
+  K.wvel = data_of<T>(a[at.wall_velocity]);
   K.n = n;
   K.m = m;
   K.nw = nw;
@@ -1165,7 +1173,7 @@ ffi::Error DemStepImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t
     A.xref = data_of<T>(r[6]);
     A.shear = data_of<T>(r[7]);
     A.wshear = data_of<T>(r[8]);
-    fill_constants<T>(A, a, n, m, nw);
+    fill_constants<T>(A, a, kStepConstants, data_of<T>(a[12]), n, m, nw);
     advance<T, D>(A, p, F, flags);
   };
   auto error = for_dim(dim, "dem_step", run);
@@ -1225,15 +1233,7 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
   auto run = [&](auto dimc) {
     constexpr int D = decltype(dimc)::value;
     AdjointArgs<T, D> A;
-    A.radius = data_of<T>(a[0]);
-    A.mass = data_of<T>(a[1]);
-    A.inertia = data_of<T>(a[2]);
-    A.fixed = reinterpret_cast<const bool*>(a[3].untyped_data());
-    A.wnormal = data_of<T>(a[4]);
-    A.wvel = data_of<T>(a[5]);
-    A.n = n;
-    A.m = m;
-    A.nw = nw;
+    fill_constants<T>(A, a, kVjpConstants, saved[7], n, m, nw);
     A.x = saved[0];
     A.v = saved[1];
     A.a = saved[2];
@@ -1241,7 +1241,6 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
     A.alpha = saved[4];
     A.shear = saved[5];
     A.wshear = saved[6];
-    A.wpoint = saved[7];
     A.old_idx = m ? tables : nullptr;
     A.new_idx = m ? tables + table : nullptr;
     A.rebuilt = tables[2 * table] != 0;
