@@ -235,6 +235,8 @@ def test_native_reverse_pass_equals_autodiff_of_the_xla_step_float64(dim, contac
 
     The state is taken mid-run (contacts touching, sticking and sliding, histories loaded), and the
     reference positions are moved so that this step rebuilds the table and remaps the histories.
+    The loss also reads the reference positions after the step (the input positions at a rebuild),
+    so their cotangent's path through the reverse pass is checked, with and without a rebuild.
     Tolerance 1e-9 of each cotangent's largest magnitude: the two passes are the same derivative in
     float64, differing by the order of sums over slots (~1e-14 here)."""
     with precision("float64"):
@@ -264,28 +266,44 @@ def test_native_reverse_pass_equals_autodiff_of_the_xla_step_float64(dim, contac
         law = elastic + ["normal_damping", "shear_damping", "friction", "gravity"]
         rng = np.random.default_rng(7)
         out_weights = {f: jnp.asarray(rng.standard_normal(getattr(state, f).shape)) for f in fields}
+        out_weights["reference"] = jnp.asarray(rng.standard_normal(state.position.shape))
 
-        def make(backend):
-            base = _with_backend(state, backend)
+        def make(backend, start):
+            base = _with_backend(start, backend)
 
             def f(dynamic, values):
-                s = dataclasses.replace(base, **dynamic)
+                dynamic = dict(dynamic)
+                nb = dataclasses.replace(base.neighbors, reference_position=dynamic.pop("reference"))
+                s = dataclasses.replace(base, neighbors=nb, **dynamic)
                 p = dataclasses.replace(params, **values)
                 new = dem.step(s, p)
-                return sum(jnp.sum(out_weights[k] * getattr(new, k)) for k in fields)
+                # the reference positions after the step are the input positions where it rebuilds
+                return (sum(jnp.sum(out_weights[k] * getattr(new, k)) for k in fields)
+                        + jnp.sum(out_weights["reference"] * new.neighbors.reference_position))
             return f
 
-        dynamic = {f: getattr(state, f) for f in fields}
         values = {k: getattr(params, k) for k in law}
-        native_fn = jax.grad(make("native"), argnums=(0, 1))
-        assert _reverse_uses_kernel(native_fn, dynamic, values)
-        g_native = jax.jit(native_fn)(dynamic, values)
-        g_xla = jax.jit(jax.grad(make("xla"), argnums=(0, 1)))(dynamic, values)
-        for part_n, part_x in zip(g_native, g_xla):
-            for key in part_x:
-                a, b = np.asarray(part_n[key]), np.asarray(part_x[key])
-                scale = max(float(np.max(np.abs(b))), 1e-300)
-                assert float(np.max(np.abs(a - b))) <= 1e-9 * scale, f"{key}: {a} vs {b}"
+        # this step rebuilds; the first case also takes a step that does not (the reference cotangent's
+        # other branch: it passes to the old reference positions)
+        starts = [state]
+        if (dim, contact, damping, predict, mu) == _REVERSE_CASES[0][:5]:
+            kept = dataclasses.replace(nb, reference_position=nb.reference_position - 1.0)
+            starts.append(dataclasses.replace(state, neighbors=kept))
+        for start in starts:
+            dynamic = {f: getattr(start, f) for f in fields}
+            dynamic["reference"] = start.neighbors.reference_position
+            native_fn = jax.grad(make("native", start), argnums=(0, 1))
+            assert _reverse_uses_kernel(native_fn, dynamic, values)
+            g_native = jax.jit(native_fn)(dynamic, values)
+            g_xla = jax.jit(jax.grad(make("xla", start), argnums=(0, 1)))(dynamic, values)
+            for part_n, part_x in zip(g_native, g_xla):
+                for key in part_x:
+                    a, b = np.asarray(part_n[key]), np.asarray(part_x[key])
+                    scale = max(float(np.max(np.abs(b))), 1e-300)
+                    assert float(np.max(np.abs(a - b))) <= 1e-9 * scale, f"{key}: {a} vs {b}"
+            rebuilt = start is state
+            # at a rebuild the reference cotangent flows into the positions' and none to the old references
+            assert (float(np.max(np.abs(np.asarray(g_native[0]["reference"])))) == 0) == rebuilt
         assert float(jnp.max(jnp.abs(g_native[0]["position"]))) > 0
         read = elastic if (mu > 0 or contact == "hertz") else elastic[:1]  # k_s acts only with friction
         assert all(abs(float(g_native[1][k])) > 0 for k in read), "the loss must depend on the stiffnesses"
