@@ -1077,6 +1077,8 @@ inline ffi::Error collect_buffers(ffi::RemainingArgs& args, ffi::RemainingRets& 
   if (args.size() != n_args || rets.size() != n_rets)
     return ffi::Error::InvalidArgument(std::string(name) + ": expected " + std::to_string(n_args) + " arguments and " +
                                        std::to_string(n_rets) + " results");
+  a.clear();  // the callers' vectors are thread_local: no allocation per call once sized
+  r.clear();
   for (size_t k = 0; k < n_args; ++k) {
     auto b = args.get<ffi::AnyBuffer>(k);
     if (!b.has_value()) return b.error();
@@ -1124,7 +1126,7 @@ ffi::Error DemStepImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t
                        int64_t rotation, int64_t friction, int64_t wall_friction, int64_t predict, int64_t cells_x,
                        int64_t cells_y, int64_t cells_z, int64_t cell_capacity, int64_t save) {
   using T = ffi::NativeType<DT>;
-  std::vector<ffi::AnyBuffer> a, r;
+  thread_local std::vector<ffi::AnyBuffer> a, r;
   if (auto e = collect_buffers(args, rets, 17, save ? 12 : 10, "dem_step", a, r); e.failure()) return e;
   int64_t n, m, nw;
   if (auto e = sizes_of(a, DT, dim, 9, "dem_step", n, m, nw); e.failure()) return e;
@@ -1197,7 +1199,7 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
                           int64_t predict) {
   using T = ffi::NativeType<DT>;
   constexpr int kCts = 8;
-  std::vector<ffi::AnyBuffer> a, r;
+  thread_local std::vector<ffi::AnyBuffer> a, r;
   if (auto e = collect_buffers(args, rets, 9 + kCts, kCts + 1, "dem_step_vjp", a, r); e.failure()) return e;
   // Results 0..7 may alias arguments 9..16 (the cotangents they replace): read those into scratch
   // first, then start the results from zero.
