@@ -429,6 +429,16 @@ inline void wall_offsets(const T* point, const T* normal, int64_t nw, std::vecto
   }
 }
 
+// The velocities (or spins) the forces see: v + dt/2 a with predict_velocity (written into
+// `scratch`), else v itself.  `count` values.
+template <typename T>
+inline const T* predicted(const T* v, const T* a, int64_t count, T half_dt, bool predict, std::vector<T>& scratch) {
+  if (!predict) return v;
+  scratch.resize(count);
+  for (int64_t q = 0; q < count; ++q) scratch[q] = v[q] + half_dt * a[q];
+  return scratch.data();
+}
+
 template <typename T, int D>
 void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
   constexpr int S = D == 3 ? 3 : 1;
@@ -514,19 +524,9 @@ void advance(Args<T, D>& A, const T* p, const Flags& F, int32_t* out_flags) {
   thread_local std::vector<T> vcur_scratch, wcur_scratch, force_scratch, torque_scratch, offset_scratch;
   std::vector<T>&vcur = vcur_scratch, &wcur = wcur_scratch, &force = force_scratch, &torque = torque_scratch,
   &offset = offset_scratch;
-  vcur.resize(predict ? n * D : 0);
-  wcur.resize(predict && rotation ? n * S : 0);
   const T half_dt = T(0.5) * dt;
-  const T* vel = A.v;
-  const T* spin = A.w;
-  if (predict) {
-    for (int64_t q = 0; q < n * D; ++q) vcur[q] = A.v[q] + half_dt * A.a[q];
-    vel = vcur.data();
-    if (rotation) {
-      for (int64_t q = 0; q < n * S; ++q) wcur[q] = A.w[q] + half_dt * A.alpha[q];
-      spin = wcur.data();
-    }
-  }
+  const T* vel = predicted(A.v, A.a, n * D, half_dt, predict, vcur);
+  const T* spin = rotation ? predicted(A.w, A.alpha, n * S, half_dt, predict, wcur) : A.w;
   force.resize(n * D);  // every entry is written below
   torque.resize(rotation ? n * S : 0);
   wall_offsets<T, D>(A.wpoint, A.wnormal, nw, offset);
@@ -653,12 +653,18 @@ inline void add_cross(const T* a, const T* b, T* out) {
   out[2] += a[0] * b[1] - a[1] * b[0];
 }
 
+// Reverse of out = a x b (3 components): g_a += b x g_out, g_b += g_out x a
+template <typename T>
+inline void cross_adjoint(const T* a, const T* b, const T* g_out, T* g_a, T* g_b) {
+  add_cross(b, g_out, g_a);
+  add_cross(g_out, a, g_b);
+}
+
 // Reverse of spin_velocity (out = omega x arm): accumulates g_w, g_arm from g_out.
 template <typename T, int D>
 inline void spin_velocity_adjoint(const T* w, const T* arm, const T* g_out, T* g_w, T* g_arm) {
   if constexpr (D == 3) {
-    add_cross(arm, g_out, g_w);
-    add_cross(g_out, w, g_arm);
+    cross_adjoint(w, arm, g_out, g_w, g_arm);
   } else {
     g_w[0] += arm[0] * g_out[1] - arm[1] * g_out[0];
     g_arm[0] += w[0] * g_out[1];
@@ -670,8 +676,7 @@ inline void spin_velocity_adjoint(const T* w, const T* arm, const T* g_out, T* g
 template <typename T, int D>
 inline void moment_adjoint(const T* arm, const T* f, const T* g_out, T* g_arm, T* g_f) {
   if constexpr (D == 3) {
-    add_cross(f, g_out, g_arm);
-    add_cross(g_out, arm, g_f);
+    cross_adjoint(arm, f, g_out, g_arm, g_f);
   } else {
     g_arm[0] += f[1] * g_out[0];
     g_arm[1] -= f[0] * g_out[0];
@@ -869,10 +874,8 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
   const T* slot_hist = remap ? hist.data() : A.shear;
   T* slot_g_hist = remap ? g_hist.data() : A.gshear;  // the cotangent of slot_hist (zero where not touching)
   // velocities the forces saw (predict_velocity)
-  vcur.assign(n * D, T(0));
-  wcur.assign(rotation ? n * S : 0, T(0));
-  for (int64_t q = 0; q < n * D; ++q) vcur[q] = predict ? A.v[q] + half_dt * A.a[q] : A.v[q];
-  for (int64_t q = 0; q < (rotation ? n * S : 0); ++q) wcur[q] = predict ? A.w[q] + half_dt * A.alpha[q] : A.w[q];
+  const T* vel = predicted(A.v, A.a, n * D, half_dt, predict, vcur);
+  const T* spin = rotation ? predicted(A.w, A.alpha, n * S, half_dt, predict, wcur) : nullptr;
 
   // 3. reverse of the leapfrog: x' = x + v' dt, v' = v + acc dt, acc = (F + m g) / m (0 if fixed)
   g_force.assign(n * D, T(0));
@@ -912,17 +915,17 @@ void advance_adjoint(AdjointArgs<T, D>& A, const T* p, const Flags& F) {
   for (int64_t i = 0; i < n; ++i) {
     const T ri = A.radius[i], mi = A.mass[i];
     const T* xi = A.x + i * D;
-    const T* vi = vcur.data() + i * D;
-    const T* wi = rotation ? wcur.data() + i * S : nullptr;
+    const T* vi = vel + i * D;
+    const T* wi = rotation ? spin + i * S : nullptr;
     const T* Gi = g_force.data() + i * D;
     const T* Hi = rotation ? g_torque.data() + i * S : nullptr;
     const int32_t* row = A.new_idx + i * m;
     for (int64_t s = 0; s < m; ++s) {
       const int32_t j = row[s];
       if (j >= n) break;
-      const T* wj = rotation ? wcur.data() + int64_t(j) * S : nullptr;
+      const T* wj = rotation ? spin + int64_t(j) * S : nullptr;
       PairGeometry<T, D> P;
-      if (!pair_geometry<T, D>(xi, A.x + int64_t(j) * D, ri, A.radius[j], vi, vcur.data() + int64_t(j) * D, wi, wj, mi,
+      if (!pair_geometry<T, D>(xi, A.x + int64_t(j) * D, ri, A.radius[j], vi, vel + int64_t(j) * D, wi, wj, mi,
                                A.mass[j], P))
         continue;  // the history is reset: no cotangent flows back
       const T *normal = P.normal, *lever_w = P.lever_w;
@@ -1092,16 +1095,16 @@ inline ffi::Error collect_buffers(ffi::RemainingArgs& args, ffi::RemainingRets& 
   return ffi::Error::Success();
 }
 
-// Sizes from the arguments: n particles (position, argument 0), m slots (the table, argument
-// `idx_arg`), nw walls (wall points, argument 12); checks dtype and shapes.
-inline ffi::Error sizes_of(std::vector<ffi::AnyBuffer>& a, ffi::DataType dtype, int64_t dim, size_t idx_arg,
-                           const char* name, int64_t& n, int64_t& m, int64_t& nw) {
+// Sizes from the step's arguments: n particles (position, argument 0), m slots (the table,
+// argument 9), nw walls (wall points, argument 12); checks dtype and shapes.
+inline ffi::Error sizes_of(std::vector<ffi::AnyBuffer>& a, ffi::DataType dtype, int64_t dim, const char* name,
+                           int64_t& n, int64_t& m, int64_t& nw) {
   const std::string who(name);
   if (a[0].element_type() != dtype) return ffi::Error::InvalidArgument(who + ": position dtype mismatch");
   auto dims = a[0].dimensions();
   if (dims.size() != 2 || dims[1] != dim) return ffi::Error::InvalidArgument(who + ": position must be (N, dim)");
   n = dims[0];
-  auto idims = a[idx_arg].dimensions();
+  auto idims = a[9].dimensions();
   if (idims.size() != 2 || idims[0] != n) return ffi::Error::InvalidArgument(who + ": idx must be (N, M)");
   m = idims[1];
   nw = a[12].dimensions().size() == 2 ? a[12].dimensions()[0] : 0;
@@ -1129,7 +1132,7 @@ ffi::Error DemStepImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t
   thread_local std::vector<ffi::AnyBuffer> a, r;
   if (auto e = collect_buffers(args, rets, 17, save ? 12 : 10, "dem_step", a, r); e.failure()) return e;
   int64_t n, m, nw;
-  if (auto e = sizes_of(a, DT, dim, 9, "dem_step", n, m, nw); e.failure()) return e;
+  if (auto e = sizes_of(a, DT, dim, "dem_step", n, m, nw); e.failure()) return e;
   Flags F{hertz, per_unit_mass, rotation, friction, wall_friction, predict, {cells_x, cells_y, cells_z}, cell_capacity};
   // save: results 10 and 11 keep what the reverse pass reads (dem_step_vjp), packed so that a
   // scan stacks two arrays per step: the changed arguments before the step (kSavedArgs) and
