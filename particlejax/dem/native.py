@@ -270,6 +270,13 @@ SAVED = (0, 1, 2, 3, 4, 11, 15, 12)
 CONSTANTS = (5, 6, 7, 8, 13, 14, 16)
 
 
+def _switches(config, dim: int, *, friction: bool, wall_friction: bool, predict: bool) -> dict:
+    """The physics attributes both FFI handlers take (PJX_DEM_LAW_BIND in dem_step.cc)."""
+    return dict(dim=np.int64(dim), hertz=np.int64(config.contact == "hertz"),
+                per_unit_mass=np.int64(config.damping == "per_unit_mass"), rotation=np.int64(bool(config.rotation)),
+                friction=np.int64(friction), wall_friction=np.int64(wall_friction), predict=np.int64(predict))
+
+
 def _call_kernel(state, ins, save: bool = False):
     """The kernel's results for ``state`` and its arguments ``ins``: position, velocity, acceleration,
     spin (N, S), angular acceleration, table, reference positions, shear, wall shear (the arguments
@@ -288,10 +295,8 @@ def _call_kernel(state, ins, save: bool = False):
     cells = tuple(grid.cells_per_side) + (1,) * (3 - dim)
     call = jax.ffi.ffi_call(TARGETS[jnp.dtype(ins[0].dtype).name], out_types, vmap_method="sequential",
                             input_output_aliases={k: r for r, k in enumerate(ALIASED)})
-    outs = call(*ins, dim=np.int64(dim), hertz=np.int64(config.contact == "hertz"),
-                per_unit_mass=np.int64(config.damping == "per_unit_mass"), rotation=np.int64(bool(config.rotation)),
-                friction=np.int64(state.shear is not None), wall_friction=np.int64(state.wall_shear is not None),
-                predict=np.int64(state.acceleration is not None),
+    outs = call(*ins, **_switches(config, dim, friction=state.shear is not None,
+                                  wall_friction=state.wall_shear is not None, predict=state.acceleration is not None),
                 cells_x=np.int64(cells[0]), cells_y=np.int64(cells[1]), cells_z=np.int64(cells[2]),
                 cell_capacity=np.int64(grid.cell_capacity), save=np.int64(save))
     return tuple(outs)
@@ -299,7 +304,7 @@ def _call_kernel(state, ins, save: bool = False):
 
 def _assemble(state, outs):
     """The state after the step, from the kernel's results (the constants carried over)."""
-    n, dim = state.position.shape
+    dim = state.position.shape[1]
     nb = state.neighbors
     rotation = bool(state.config.rotation)
     friction = state.shear is not None
@@ -317,7 +322,7 @@ def _assemble(state, outs):
     new_walls = walls
     if walls is not None:
         new_walls = dataclasses.replace(walls, point=walls.point + walls.velocity * state.dt)
-    new_state = dataclasses.replace(
+    return dataclasses.replace(
         state,
         position=position,
         velocity=velocity,
@@ -332,7 +337,6 @@ def _assemble(state, outs):
         step_count=state.step_count + 1,
         overflow=state.overflow | (neighbors.did_buffer_overflow != 0),
     )
-    return new_state
 
 
 def _with_backend(tree, backend: str):
@@ -438,9 +442,7 @@ def _native_reverse(structure, ct, params, constants, saved, tables):
                             input_output_aliases={9 + k: k for k in range(len(cts))})
     g_pos, g_vel, g_acc, g_spin, g_alpha, g_shear, g_wall_shear, g_reference, g_law = call(
         *constants, saved, tables, *cts,
-        dim=np.int64(dim), hertz=np.int64(config.contact == "hertz"), per_unit_mass=np.int64(config.damping == "per_unit_mass"),
-        rotation=np.int64(rotation), friction=np.int64(friction), wall_friction=np.int64(wall_friction),
-        predict=np.int64(predict))
+        **_switches(config, dim, friction=friction, wall_friction=wall_friction, predict=predict))
     _, law_vjp = jax.vjp(lambda p: _law_vector(p, dtype, dim, config.contact), params)
     (g_params,) = law_vjp(g_law)
     spin_shape = (n,) if dim == 2 else (n, 3)
