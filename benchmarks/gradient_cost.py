@@ -117,11 +117,17 @@ def memory_bytes(fn, arg):
         return None
 
 
+def segment_length(n: int) -> int:
+    """Steps per checkpointed segment: the largest divisor of ``n`` not above round(sqrt(n))."""
+    se = int(round(math.sqrt(n)))
+    while n % se:
+        se -= 1
+    return se
+
+
 def memory_row(state, native_state, params, length):
     """Compiled memory of value_and_grad at ``length`` steps, checkpointed and plain (and on the native backend)."""
-    se = int(round(math.sqrt(length)))
-    while length % se:
-        se -= 1
+    se = segment_length(length)
     row = {"steps": length, "save_every": se,
            "checkpointed_bytes": memory_bytes(jax.value_and_grad(objective(state, length, se, True)), params),
            "plain_bytes": memory_bytes(jax.value_and_grad(objective(state, length, se, False)), params)}
@@ -149,23 +155,21 @@ def main():
             backends.remove("native")
     state, params = scene()
     n = args.steps
-    save_every = int(round(math.sqrt(n)))
-    while n % save_every:
-        save_every -= 1
+    save_every = segment_length(n)
     f = objective(state, n, save_every, True)
     fwd = best_time(jax.jit(f), params)
     vg = best_time(jax.jit(jax.value_and_grad(f)), params)
     print(f"{n}-step rollout, 18 spheres: forward {fwd * 1e3:.1f} ms, value_and_grad {vg * 1e3:.1f} ms, ratio {vg / fwd:.2f} (target <= 4)")
     native_top = None
-    if "native" in backends:
-        fn = objective(scene(3, "native")[0], n, save_every, True)
+    native_state = scene(3, "native")[0] if "native" in backends else None
+    if native_state is not None:
+        fn = objective(native_state, n, save_every, True)
         fwd_n, vg_n = interleaved([jax.jit(fn), jax.jit(jax.value_and_grad(fn))], params)
         native_top = {"forward_s": fwd_n, "value_and_grad_s": vg_n, "ratio": vg_n / fwd_n}
         print(f"  native backend (C++ step and C++ reverse pass): forward {fwd_n * 1e3:.1f} ms, value_and_grad "
               f"{vg_n * 1e3:.1f} ms, ratio {vg_n / fwd_n:.2f}")
     mem = []
     print(f"{'steps':>6} {'checkpointed [MB]':>18} {'plain [MB]':>11}   (native: {'checkpointed':>12} {'plain':>6})")
-    native_state = scene(3, "native")[0] if "native" in backends else None
     for length in [int(v) for v in args.lengths.split(",")]:
         mem.append(memory_row(state, native_state, params, length))
         r = mem[-1]
