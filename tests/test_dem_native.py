@@ -19,7 +19,10 @@ velocities 5e-4, histories 1e-3 (10-25x the measured).  float64 differs by ~1e-1
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -130,10 +133,6 @@ np.savez({path!r}, **{{k: np.asarray(getattr(out, k)) for k in ("position", "vel
 def test_two_threads_give_the_one_thread_trajectory_bit_for_bit(tmp_path):
     """The particle loops split over threads (one per 1000 particles at most) write each particle's
     sums from one thread, in the same order as one thread would: the results must be identical."""
-    import os
-    import subprocess
-    import sys
-
     if native.threads(2197) < 2:
         pytest.skip("one OpenMP thread on this machine: the threaded path cannot run")
     state, params = _scene(side=13, speed=0.6)
