@@ -157,3 +157,38 @@ def test_batched_rollout_gradient_matches_finite_differences_float64():
             fd = (f(k.at[b].add(h)) - f(k.at[b].add(-h))) / (2 * h)
             assert abs(float(g[b])) > 1e-8  # the spheres collided: the stiffness moves the trajectories
             np.testing.assert_allclose(g[b], fd, rtol=1e-5)
+
+
+def test_a_driven_scan_equals_its_stages_run_one_after_the_other():
+    """``drive``: one scan whose segments each start by setting the floor's speed equals a rollout per stage
+    (the compression test's loading and unloading in one compiled step), single and batched, bit for bit."""
+    template = dem.LinearContact.create(normal_stiffness=2e4, normal_damping=0.2, gravity=(0.0, 0.0, -9.81))
+    floor = dem.make_walls([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])
+    state = dem.init([[0.0, 0.0, 0.099], [0.3, 0.0, 0.099]], 0.1, template, dt=1e-3, density=1000.0, walls=floor,
+                     box=[1.0, 1.0, 1.0], origin=[-0.4, -0.5, -0.2])
+
+    def with_floor_speed(s, v):
+        return dataclasses.replace(s, walls=dataclasses.replace(s.walls, velocity=jnp.zeros_like(s.walls.velocity).at[..., 0, 2].set(v)))
+
+    def height(s, p):
+        return s.position[..., 2]
+
+    speeds = np.array([0.2, 0.2, -0.1, -0.1, -0.1])  # up for 2 segments, then down for 3
+    driven = jax.jit(lambda s, p: scenes.observed_rollout(dem.step, s, p, 50, 10, height, drive=with_floor_speed,
+                                                          drive_values=speeds))(state, template)
+    up = scenes.observed_rollout(dem.step, with_floor_speed(state, 0.2), template, 20, 10, height)
+    down = scenes.observed_rollout(dem.step, with_floor_speed(up[0], -0.1), template, 30, 10, height)
+    np.testing.assert_array_equal(driven[1], np.concatenate([up[1], down[1]]))
+    np.testing.assert_array_equal(driven[0].position, down[0].position)
+    assert float(driven[1][1, 0]) > float(driven[1][0, 0]) > 0.099  # the rising floor lifted the spheres
+    # batched: member 0 has the single run's parameters (two spheres far apart: no pair, so no rebuild order to differ)
+    params = jax.vmap(lambda k: dataclasses.replace(template, normal_stiffness=k))(jnp.asarray([2e4, 3e4]))
+    states = batching.stack(state, 2)
+    batched = jax.jit(lambda s, p: batching.batched_rollout(dem.step, s, p, 50, 10, height, drive=with_floor_speed,
+                                                            drive_values=speeds))(states, params)
+    np.testing.assert_array_equal(batched[1][0], driven[1])
+    assert not np.array_equal(batched[1][1], driven[1])  # the stiffer member's own run
+    with pytest.raises(ParameterError, match="drive and drive_values go together"):
+        scenes.observed_rollout(dem.step, state, template, 50, 10, height, drive=with_floor_speed)
+    with pytest.raises(ParameterError, match=r"one row per segment \(n_steps // save_every = 5\); got shape \(4,\)"):
+        batching.batched_rollout(dem.step, states, params, 50, 10, height, drive=with_floor_speed, drive_values=speeds[:4])

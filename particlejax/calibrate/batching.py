@@ -113,13 +113,16 @@ def stack(state, n: int):
 
 
 def batched_rollout(step: Callable, states, params, n_steps: int, save_every: int, observe: Callable, *,
-                    policy: str = "any", checkpoint: bool = True):
+                    policy: str = "any", checkpoint: bool = True, drive: Callable | None = None, drive_values=None):
     """Scan :func:`batched_step`; records ``observe(state, params)`` of every member every ``save_every`` steps.
 
     Returns ``(final_states, observed)`` with ``observed`` of shape (B, frames, ...).
+    ``drive(states, value)`` with ``drive_values`` (one row per segment) sets up each segment
+    before it runs, as in :func:`particlejax.calibrate.scenes.observed_rollout`.
     """
     if n_steps % save_every:
         raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
+    values = _drive_values(drive, drive_values, n_steps // save_every)
 
     def segment(s, p):
         s = jax.lax.scan(lambda c, _: (batched_step(step, c, p, policy=policy), None), s, None, length=save_every)[0]
@@ -127,8 +130,25 @@ def batched_rollout(step: Callable, states, params, n_steps: int, save_every: in
 
     if checkpoint:
         segment = jax.checkpoint(segment)
-    final, observed = jax.lax.scan(lambda s, _: segment(s, params), states, None, length=n_steps // save_every)
+
+    def run(s, value):
+        return segment(s if drive is None else drive(s, value), params)
+
+    final, observed = jax.lax.scan(run, states, values, length=n_steps // save_every)
     return final, jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), observed)
+
+
+def _drive_values(drive, drive_values, n_segments: int):
+    """The scan's per-segment inputs for ``batched_rollout``'s and ``scenes.observed_rollout``'s ``drive``; checks them."""
+    if (drive is None) != (drive_values is None):
+        raise ParameterError("drive and drive_values go together: give both or neither")
+    if drive is None:
+        return None
+    for leaf in jax.tree_util.tree_leaves(drive_values):
+        if jnp.ndim(leaf) == 0 or jnp.shape(leaf)[0] != n_segments:
+            raise ParameterError(f"drive_values must have one row per segment (n_steps // save_every = {n_segments}); "
+                                 f"got shape {jnp.shape(leaf)}")
+    return drive_values
 
 
 def batch_aware(single: Callable, batched: Callable) -> Callable:

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax import dem
-from particlejax.calibrate.batching import batched_rollout, stack
+from particlejax.calibrate.batching import _drive_values, batched_rollout, stack
 from particlejax.calibrate.spaces import Parameter, ParameterSpace
 from particlejax.core import ParameterError
 from particlejax.core.validation import check_integer, check_positive, check_range
@@ -127,20 +127,28 @@ def bouncing_sphere(*, duration: float = 1.0, dt: float = 5e-4, save_every: int 
 
 
 # ---------------------------------------------------------------------------- compression test
-def observed_rollout(step, state, params, n_steps: int, save_every: int, observe):
+def observed_rollout(step, state, params, n_steps: int, save_every: int, observe, *, drive=None, drive_values=None):
     """Like :func:`particlejax.core.runner.rollout` but records ``observe(state, params)`` every ``save_every`` steps.
 
     Each segment is wrapped in ``jax.checkpoint`` (memory ~ number of frames in reverse mode).
+    ``drive(state, value)`` with ``drive_values`` (one row per segment, ``n_steps // save_every``
+    rows) sets up each segment before it runs, e.g. a wall speed that changes between the
+    stages of a test: one scan then holds every stage, so the compiled program holds one copy of
+    the step (a scan per stage compiles one per stage, and the gradient's three per stage).
     """
     if n_steps % save_every:
         raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
+    values = _drive_values(drive, drive_values, n_steps // save_every)
 
     @jax.checkpoint
     def segment(s, p):
         s = jax.lax.scan(lambda c, _: (step(c, p), None), s, None, length=save_every)[0]
         return s, observe(s, p)
 
-    final, observed = jax.lax.scan(lambda s, _: segment(s, params), state, None, length=n_steps // save_every)
+    def run(s, value):
+        return segment(s if drive is None else drive(s, value), params)
+
+    final, observed = jax.lax.scan(run, state, values, length=n_steps // save_every)
     return final, observed
 
 
@@ -309,20 +317,23 @@ def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: 
     travel = np.where(x <= n_load * dt, speed * x, speed * (2 * n_load * dt - x))
     ensemble = _stack_states(states) if n_packings > 1 else states[0]
 
+    # the top wall's speed in each segment: down while loading, up while unloading
+    wall_speeds = np.concatenate([np.full(n_load // save_every, -speed), np.full(n_unload // save_every, speed)])
+
     def with_wall_speed(state, v):
         vel = jnp.zeros_like(state.walls.velocity).at[..., 3, 1].set(v)
         return dataclasses.replace(state, walls=dataclasses.replace(state.walls, velocity=vel))
 
     def one(state, params):
-        state, s1 = observed_rollout(dem.step, with_wall_speed(state, -speed), params, n_load, save_every, wall_stress)
-        state, s2 = observed_rollout(dem.step, with_wall_speed(state, speed), params, n_unload, save_every, wall_stress)
+        # loading and unloading in one scan (the wall speed set per segment): one copy of the step to compile
+        state, stress = observed_rollout(dem.step, state, params, n_load + n_unload, save_every, wall_stress,
+                                         drive=with_wall_speed, drive_values=wall_speeds)
         # the flag is sticky (any step of either stage); a table that overflowed dropped contacts: no curve
-        return jnp.where(state.overflowed(), jnp.nan, jnp.concatenate([s1, s2]))  # (frames, 2): sigma_xx, sigma_yy
+        return jnp.where(state.overflowed(), jnp.nan, stress)  # (frames, 2): sigma_xx, sigma_yy
 
     def many(states, params):  # stacked states and params (K,): one neighbour decision for all K runs
-        states, s1 = batched_rollout(dem.step, with_wall_speed(states, -speed), params, n_load, save_every, wall_stress)
-        states, s2 = batched_rollout(dem.step, with_wall_speed(states, speed), params, n_unload, save_every, wall_stress)
-        stress = jnp.concatenate([s1, s2], axis=1)  # (K, frames, 2)
+        states, stress = batched_rollout(dem.step, states, params, n_load + n_unload, save_every, wall_stress,
+                                         drive=with_wall_speed, drive_values=wall_speeds)  # (K, frames, 2)
         return jnp.where(states.overflowed()[:, None, None], jnp.nan, stress)
 
     def contact(values):
