@@ -3,7 +3,7 @@
 ``pytest --compile-report`` prints where each test's time goes: XLA backend compilation, tracing
 (jaxpr) and lowering (StableHLO) seconds and the number of compiled programs, from JAX's own
 ``jax.monitoring`` duration events.  On a 2-core CPU most of the suite's time is compilation, not
-simulation; this is how to see which tests to make cheaper.  Works with ``-n 2`` (the numbers
+simulation; this is how to see which tests to make cheaper.  Works with ``-n 3`` (the numbers
 travel in each report's ``user_properties``).  Off by default: nothing is registered.
 """
 
