@@ -120,35 +120,34 @@ def batched_rollout(step: Callable, states, params, n_steps: int, save_every: in
     ``drive(states, value)`` with ``drive_values`` (one row per segment) sets up each segment
     before it runs, as in :func:`particlejax.calibrate.scenes.observed_rollout`.
     """
-    if n_steps % save_every:
-        raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
-    values = _drive_values(drive, drive_values, n_steps // save_every)
-
     def segment(s, p):
         s = jax.lax.scan(lambda c, _: (batched_step(step, c, p, policy=policy), None), s, None, length=save_every)[0]
         return s, jax.vmap(observe)(s, p)
 
     if checkpoint:
         segment = jax.checkpoint(segment)
-
-    def run(s, value):
-        return segment(s if drive is None else drive(s, value), params)
-
-    final, observed = jax.lax.scan(run, states, values, length=n_steps // save_every)
+    final, observed = _scan_segments(segment, states, params, n_steps, save_every, drive, drive_values)
     return final, jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), observed)
 
 
-def _drive_values(drive, drive_values, n_segments: int):
-    """The scan's per-segment inputs for ``batched_rollout``'s and ``scenes.observed_rollout``'s ``drive``; checks them."""
+def _scan_segments(segment, state, params, n_steps: int, save_every: int, drive, drive_values):
+    """``lax.scan`` of ``segment(state, params) -> (state, observed)`` over the ``n_steps // save_every``
+    segments of ``batched_rollout`` and ``scenes.observed_rollout``, each set up first by
+    ``drive(state, value)`` with its row of ``drive_values`` (when given); checks the arguments."""
+    if n_steps % save_every:
+        raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
+    n_segments = n_steps // save_every
     if (drive is None) != (drive_values is None):
         raise ParameterError("drive and drive_values go together: give both or neither")
-    if drive is None:
-        return None
     for leaf in jax.tree_util.tree_leaves(drive_values):
         if jnp.ndim(leaf) == 0 or jnp.shape(leaf)[0] != n_segments:
             raise ParameterError(f"drive_values must have one row per segment (n_steps // save_every = {n_segments}); "
                                  f"got shape {jnp.shape(leaf)}")
-    return drive_values
+
+    def run(s, value):
+        return segment(s if drive is None else drive(s, value), params)
+
+    return jax.lax.scan(run, state, drive_values, length=n_segments)
 
 
 def batch_aware(single: Callable, batched: Callable) -> Callable:

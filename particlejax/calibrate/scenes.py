@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax import dem
-from particlejax.calibrate.batching import _drive_values, batched_rollout, stack
+from particlejax.calibrate.batching import _scan_segments, batched_rollout, stack
 from particlejax.calibrate.spaces import Parameter, ParameterSpace
 from particlejax.core import ParameterError
 from particlejax.core.validation import check_integer, check_positive, check_range
@@ -136,20 +136,12 @@ def observed_rollout(step, state, params, n_steps: int, save_every: int, observe
     stages of a test: one scan then holds every stage, so the compiled program holds one copy of
     the step (a scan per stage compiles one per stage, and the gradient's three per stage).
     """
-    if n_steps % save_every:
-        raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
-    values = _drive_values(drive, drive_values, n_steps // save_every)
-
     @jax.checkpoint
     def segment(s, p):
         s = jax.lax.scan(lambda c, _: (step(c, p), None), s, None, length=save_every)[0]
         return s, observe(s, p)
 
-    def run(s, value):
-        return segment(s if drive is None else drive(s, value), params)
-
-    final, observed = jax.lax.scan(run, state, values, length=n_steps // save_every)
-    return final, observed
+    return _scan_segments(segment, state, params, n_steps, save_every, drive, drive_values)
 
 
 def wall_pushes(state, params) -> jax.Array:
