@@ -32,6 +32,7 @@ import numpy as np
 
 from particlejax import dem
 from particlejax.calibrate.batching import _scan_segments, batched_rollout, stack
+from particlejax.core.runner import advance
 from particlejax.calibrate.spaces import Parameter, ParameterSpace
 from particlejax.core import ParameterError
 from particlejax.core.validation import check_integer, check_positive, check_range
@@ -138,7 +139,7 @@ def observed_rollout(step, state, params, n_steps: int, save_every: int, observe
     """
     @jax.checkpoint
     def segment(s, p):
-        s = jax.lax.scan(lambda c, _: (step(c, p), None), s, None, length=save_every)[0]
+        s = advance(step, s, p, save_every)  # the step's fused path where it has one (dem.step, native)
         return s, observe(s, p)
 
     return _scan_segments(segment, state, params, n_steps, save_every, drive, drive_values)

@@ -1,7 +1,9 @@
 """One runner for every method.
 
 A method provides a pure ``step(state, params) -> state`` and a state pytree that
-implements the small :class:`RunnableState` protocol below.  The runner
+implements the small :class:`RunnableState` protocol below (and, optionally,
+``step.advance(state, params, n)``, a fused path for ``n`` steps that the runner
+and :func:`rollout` use for each segment: :func:`advance`).  The runner
 
 * advances in chunks of ``lax.scan`` (one compiled program per chunk length),
 * saves a frame every ``save_every`` steps (``state.frame()``),
@@ -67,7 +69,16 @@ class RunnableState(Protocol):
     # says "check failed" instead of "became NaN/Inf".
 
 
-def _advance(step: Step, state, params, n: int):
+def advance(step: Step, state, params, n: int):
+    """``n`` steps of ``step``: its fused path ``step.advance(state, params, n)`` where it has one
+    (``dem.step`` on the native backend runs them in one kernel call), else a ``lax.scan``.
+
+    A method may give its step function an ``advance`` attribute; it must return the state that
+    ``n`` calls of the step return."""
+    fused = getattr(step, "advance", None)
+    if fused is not None:
+        return fused(state, params, n)
+
     def body(s, _):
         return step(s, params), None
 
@@ -76,7 +87,7 @@ def _advance(step: Step, state, params, n: int):
 
 
 def _segment(step: Step, state, params, save_every: int):
-    state = _advance(step, state, params, save_every)
+    state = advance(step, state, params, save_every)
     return state, (state.step_count, state.time, state.frame())
 
 

@@ -39,6 +39,14 @@ a gradient with respect to a radius, a mass, a wall or dt -- it is
 step's gradient (tests/test_dem_native.py); forward mode (``jax.jvp``) is not
 available.  vmap runs the kernels once per batch member
 (``vmap_method="sequential"``).
+
+Several steps per call: :func:`native_steps` (``dem.step.advance``, which the
+runner and ``rollout`` use for each segment of ``save_every`` steps) runs them
+in one kernel call and, in reverse mode, one reverse call that walks the
+steps' saved records backwards.  The state is bit for bit that of single steps
+(the kernel moves the walls between steps as the state update does); this
+removes XLA's loop, state update and FFI call per step, which cost about as
+much as an 18-sphere step (docs/dem_native.md).
 """
 
 from __future__ import annotations
@@ -58,6 +66,7 @@ from jax_md import partition
 
 from particlejax.core import native_build
 from particlejax.core.native_build import NativeBuildError  # noqa: F401  (re-exported: tests and callers catch it here)
+from particlejax.core.validation import check_integer
 
 SOURCE = Path(__file__).with_name("_native") / "dem_step.cc"
 COMPILER = os.environ.get("CXX", "g++")  # module attribute: tests monkeypatch it to simulate a missing compiler
@@ -113,7 +122,7 @@ def profile(reset: bool = False) -> dict:
 
     Keys: rebuild_test, rebuild (cell list + table + history remap), forces (pair + wall contacts),
     integration, reverse (the C++ reverse pass, ``dem_step_vjp``), and the counts calls, rebuilds,
-    reverse_calls."""
+    reverse_calls (``calls`` and ``reverse_calls`` count steps: a call of several steps counts each)."""
     lib = load()
     buf = (ctypes.c_int64 * 8)()
     lib.pjx_dem_profile.argtypes = [ctypes.POINTER(ctypes.c_int64), ctypes.c_int]
@@ -277,33 +286,43 @@ def _switches(config, dim: int, *, friction: bool, wall_friction: bool, predict:
                 friction=np.int64(friction), wall_friction=np.int64(wall_friction), predict=np.int64(predict))
 
 
-def _call_kernel(state, ins, save: bool = False):
-    """The kernel's results for ``state`` and its arguments ``ins``: position, velocity, acceleration,
-    spin (N, S), angular acceleration, table, reference positions, shear, wall shear (the arguments
-    ``ALIASED``), int32 [rebuilt, overflow bits]; with ``save``, two more for the reverse pass: the
+def _call_kernel(state, ins, steps: int, save: bool = False):
+    """The kernel's results after ``steps`` steps from ``state`` and its arguments ``ins``:
+    position, velocity, acceleration, spin (N, S), angular acceleration, table, reference
+    positions, shear, wall shear (the arguments ``ALIASED``), int32 [rebuilt, overflow bits] (each
+    OR-ed over the steps); with ``save``, two more for the reverse pass, one record per step: the
     arguments ``SAVED`` before the step, flattened into one array, and int32 [table before, table
-    after, rebuilt, overflow bits].  Packed, a scan stacks two arrays per step rather than eleven,
-    and the kernel writes them, so XLA need not copy the arguments it updates in place."""
+    after, rebuilt, overflow bits].  Packed, a scan stacks two arrays per call rather than eleven
+    per step, and the kernel writes them, so XLA need not copy the arguments it updates in place."""
     config = state.config
     dim = state.position.shape[1]
     grid = state.neighbors.update_fn.grid
     out_types = [jax.ShapeDtypeStruct(ins[k].shape, ins[k].dtype) for k in ALIASED]
     out_types.append(jax.ShapeDtypeStruct((2,), jnp.int32))
     if save:
-        out_types.append(jax.ShapeDtypeStruct((sum(ins[k].size for k in SAVED),), ins[0].dtype))
-        out_types.append(jax.ShapeDtypeStruct((2 * ins[9].size + 2,), jnp.int32))
+        out_types.append(jax.ShapeDtypeStruct((steps * sum(ins[k].size for k in SAVED),), ins[0].dtype))
+        out_types.append(jax.ShapeDtypeStruct((steps * (2 * ins[9].size + 2),), jnp.int32))
     cells = tuple(grid.cells_per_side) + (1,) * (3 - dim)
     call = jax.ffi.ffi_call(TARGETS[jnp.dtype(ins[0].dtype).name], out_types, vmap_method="sequential",
                             input_output_aliases={k: r for r, k in enumerate(ALIASED)})
     outs = call(*ins, **_switches(config, dim, friction=state.shear is not None,
                                   wall_friction=state.wall_shear is not None, predict=state.acceleration is not None),
                 cells_x=np.int64(cells[0]), cells_y=np.int64(cells[1]), cells_z=np.int64(cells[2]),
-                cell_capacity=np.int64(grid.cell_capacity), save=np.int64(save))
+                cell_capacity=np.int64(grid.cell_capacity), save=np.int64(save), steps=np.int64(steps))
     return tuple(outs)
 
 
-def _assemble(state, outs):
-    """The state after the step, from the kernel's results (the constants carried over)."""
+def _repeat_add(x, increment, times: int):
+    """``x + increment`` applied ``times`` times, rounding after each add as ``times`` single steps do."""
+    if times <= 32:  # unrolled: XLA fuses the chain into one loop (it does not reassociate float adds)
+        for _ in range(times):
+            x = x + increment
+        return x
+    return jax.lax.fori_loop(0, times, lambda _, y: y + increment, x)
+
+
+def _assemble(state, outs, steps: int):
+    """The state after ``steps`` steps, from the kernel's results (the constants carried over)."""
     dim = state.position.shape[1]
     nb = state.neighbors
     rotation = bool(state.config.rotation)
@@ -321,7 +340,7 @@ def _assemble(state, outs):
     neighbors = dataclasses.replace(nb, idx=idx, reference_position=reference, error=error)
     new_walls = walls
     if walls is not None:
-        new_walls = dataclasses.replace(walls, point=walls.point + walls.velocity * state.dt)
+        new_walls = dataclasses.replace(walls, point=_repeat_add(walls.point, walls.velocity * state.dt, steps))
     return dataclasses.replace(
         state,
         position=position,
@@ -333,8 +352,8 @@ def _assemble(state, outs):
         shear=shear if friction else None,
         walls=new_walls,
         wall_shear=wall_shear if wall_friction else None,
-        time=state.time + state.dt,
-        step_count=state.step_count + 1,
+        time=_repeat_add(state.time, state.dt, steps),
+        step_count=state.step_count + steps,
         overflow=state.overflow | (neighbors.did_buffer_overflow != 0),
     )
 
@@ -353,9 +372,9 @@ def xla_step(state, params):
 # The custom VJP wraps the kernel's results only, not the assembled state: the radii, masses,
 # walls and dt pass around it unchanged, so under a scan (the runner) they stay unperturbed
 # and the C++ reverse pass applies (a custom_vjp marks all its outputs perturbed).
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _kernel(structure, state, params):
-    return _call_kernel(state, _kernel_inputs(state, params))
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _kernel(structure, steps, state, params):
+    return _call_kernel(state, _kernel_inputs(state, params), steps)
 
 
 def _is_primal(x) -> bool:
@@ -373,14 +392,14 @@ def _native_reverse_applies(state_p) -> bool:
     return not any(p.perturbed for p in jax.tree.leaves(constants, is_leaf=_is_primal))
 
 
-def _fwd(structure, state_p, params_p):
+def _fwd(structure, steps, state_p, params_p):
     # symbolic_zeros=True: the leaves arrive as CustomVJPPrimal(value, perturbed)
     state, params = _values(state_p), _values(params_p)
     ins = _kernel_inputs(state, params)
     if _native_reverse_applies(state_p):  # the reverse pass reads the constants and what the kernel saved
-        *outs, saved, tables = _call_kernel(state, ins, save=True)
+        *outs, saved, tables = _call_kernel(state, ins, steps, save=True)
         return tuple(outs), ((params, tuple(ins[k] for k in CONSTANTS), saved, tables), None)
-    return _call_kernel(state, ins), (None, (state, params))
+    return _call_kernel(state, ins, steps), (None, (state, params))
 
 
 def _zeros(c):
@@ -394,26 +413,27 @@ def _instantiate(ct):
                         is_leaf=lambda x: isinstance(x, SymbolicZero))
 
 
-def _xla_outputs(state, params):
-    """The XLA step's state as the kernel's results (the reference of the reverse pass)."""
-    ins = _kernel_inputs(xla_step(state, params), params)
+def _xla_outputs(state, params, steps: int = 1):
+    """The state after ``steps`` XLA steps as the kernel's results (the reference of the reverse pass)."""
+    after = jax.lax.scan(lambda s, _: (xla_step(s, params), None), state, None, length=steps)[0]
+    ins = _kernel_inputs(after, params)
     return tuple(ins[k] for k in ALIASED) + (jnp.zeros((2,), jnp.int32),)
 
 
-def _bwd(structure, res, ct):
+def _bwd(structure, steps, res, ct):
     fast, slow = res
-    if slow is not None:  # a cotangent of a constant is asked for: autodiff of the XLA step
+    if slow is not None:  # a cotangent of a constant is asked for: autodiff of the XLA steps
         state, params = slow
-        _, vjp = jax.vjp(_xla_outputs, state, params)
+        _, vjp = jax.vjp(lambda s, p: _xla_outputs(s, p, steps), state, params)
         return vjp(_instantiate(ct))
-    return _native_reverse(structure, ct, *fast)
+    return _native_reverse(structure, steps, ct, *fast)
 
 
 _kernel.defvjp(_fwd, _bwd, symbolic_zeros=True)
 
 
-def _native_reverse(structure, ct, params, constants, saved, tables):
-    """Cotangents of (state, params) from the C++ reverse pass (``dem_step_vjp``) of one step.
+def _native_reverse(structure, steps, ct, params, constants, saved, tables):
+    """Cotangents of (state, params) from the C++ reverse pass (``dem_step_vjp``) of ``steps`` steps.
 
     ``ct``: cotangents of the kernel's results (SymbolicZero where none flows); ``constants``: the
     kernel's arguments ``CONSTANTS``; ``saved``, ``tables``: the forward's saved results."""
@@ -442,7 +462,7 @@ def _native_reverse(structure, ct, params, constants, saved, tables):
                             input_output_aliases={9 + k: k for k in range(len(cts))})
     g_pos, g_vel, g_acc, g_spin, g_alpha, g_shear, g_wall_shear, g_reference, g_law = call(
         *constants, saved, tables, *cts,
-        **_switches(config, dim, friction=friction, wall_friction=wall_friction, predict=predict))
+        **_switches(config, dim, friction=friction, wall_friction=wall_friction, predict=predict), steps=np.int64(steps))
     _, law_vjp = jax.vjp(lambda p: _law_vector(p, dtype, dim, config.contact), params)
     (g_params,) = law_vjp(g_law)
     spin_shape = (n,) if dim == 2 else (n, 3)
@@ -462,6 +482,16 @@ def _native_reverse(structure, ct, params, constants, saved, tables):
 
 def native_step(state, params):
     """One DEM step with the C++ kernel: the same result as the XLA step (to roundoff), differentiable."""
+    return native_steps(state, params, 1)
+
+
+def native_steps(state, params, n_steps: int):
+    """``n_steps`` DEM steps in one kernel call (and, under reverse mode, one reverse call): the same
+    state as ``n_steps`` calls of :func:`native_step`, bit for bit, without XLA's per-step loop,
+    state update and FFI call, which cost as much as an 18-sphere step itself."""
+    check_integer("n_steps", n_steps, 0)
     check_supported(state, params)
+    if n_steps == 0:
+        return state
     load()
-    return _assemble(state, _kernel(jax.tree.structure(state), state, params))
+    return _assemble(state, _kernel(jax.tree.structure(state), int(n_steps), state, params), int(n_steps))

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from typing import NamedTuple
 
 from particlejax.core.precision import require_scope
+from particlejax.core.validation import check_integer
 from particlejax.dem.contact import cadd, cdot, contact_response_c, cmoment, cscale, csub, cspin_velocity, dot, stiffness
 from particlejax.dem.params import ContactParams, HertzMindlin, LinearContact, RollingResistance, split
 from particlejax.dem.state import DEMConfig, DEMState, remap_history
@@ -380,6 +381,25 @@ def step(state: DEMState, params) -> DEMState:
         step_count=state.step_count + 1,
         overflow=state.overflow | (neighbors.did_buffer_overflow != 0),
     )
+
+
+def advance(state: DEMState, params, n_steps: int) -> DEMState:
+    """``n_steps`` calls of :func:`step`.  On ``backend="native"`` they run in one kernel call (and
+    one reverse call under ``jax.grad``), bit for bit the same state as ``n_steps`` single native
+    steps; on ``"xla"``, a ``lax.scan`` of :func:`step`.  The runner and the calibration scenes
+    call this through ``step.advance`` (:func:`particlejax.core.runner.advance`)."""
+    check_integer("n_steps", n_steps, 0)
+    if state.config.backend == "native":
+        from particlejax.dem.native import native_steps
+
+        require_scope(state.position.dtype, "a float64 DEM state",
+                      "create the state and run it inside `with particlejax.core.precision('float64'):`")
+        return native_steps(state, params, n_steps)
+    return jax.lax.scan(lambda s, _: (step(s, params), None), state, None, length=n_steps)[0]
+
+
+# the runner's hook for a method's fused multi-step path (particlejax.core.runner.advance)
+step.advance = advance
 
 
 def energy(state: DEMState, params) -> dict[str, jax.Array]:

@@ -1127,45 +1127,49 @@ inline void saved_sizes(int64_t n, int64_t m, int64_t nw, int64_t dim, const Fla
 template <ffi::DataType DT>
 ffi::Error DemStepImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t dim, int64_t hertz, int64_t per_unit_mass,
                        int64_t rotation, int64_t friction, int64_t wall_friction, int64_t predict, int64_t cells_x,
-                       int64_t cells_y, int64_t cells_z, int64_t cell_capacity, int64_t save) {
+                       int64_t cells_y, int64_t cells_z, int64_t cell_capacity, int64_t save, int64_t steps) {
   using T = ffi::NativeType<DT>;
   thread_local std::vector<ffi::AnyBuffer> a, r;
   if (auto e = collect_buffers(args, rets, 17, save ? 12 : 10, "dem_step", a, r); e.failure()) return e;
+  if (steps < 1) return ffi::Error::InvalidArgument("dem_step: steps must be >= 1");
   int64_t n, m, nw;
   if (auto e = sizes_of(a, DT, dim, "dem_step", n, m, nw); e.failure()) return e;
   Flags F{hertz, per_unit_mass, rotation, friction, wall_friction, predict, {cells_x, cells_y, cells_z}, cell_capacity};
-  // save: results 10 and 11 keep what the reverse pass reads (dem_step_vjp), packed so that a
-  // scan stacks two arrays per step: the changed arguments before the step (kSavedArgs) and
-  // int32 [table before, table after, rebuilt, overflow].  They are written here, from the
-  // arguments, before the step overwrites them (results 0..8 alias those arguments).
-  char* saved_i = nullptr;
-  if (save) {
-    int64_t sizes[8], total = 0;
-    saved_sizes(n, m, nw, dim, F, sizes);
-    for (int k = 0; k < 8; ++k) {
-      if (count(a[kSavedArgs[k]]) != sizes[k])
-        return ffi::Error::InvalidArgument("dem_step: argument " + std::to_string(kSavedArgs[k]) +
-                                           " does not match the switches");
-      total += sizes[k];
-    }
-    if (count(r[10]) != total || count(r[11]) != 2 * n * m + 2)
-      return ffi::Error::InvalidArgument("dem_step: saved results have the wrong size");
-    char* out = static_cast<char*>(r[10].untyped_data());
-    for (int k = 0; k < 8; ++k) {
-      const size_t bytes = a[kSavedArgs[k]].size_bytes();
-      if (bytes) std::memcpy(out, a[kSavedArgs[k]].untyped_data(), bytes);
-      out += bytes;
-    }
-    saved_i = static_cast<char*>(r[11].untyped_data());
-    if (a[9].size_bytes()) std::memcpy(saved_i, a[9].untyped_data(), a[9].size_bytes());
-  }
   // results alias the arguments; copy if XLA ever hands separate buffers
   const int in_of[9] = {0, 1, 2, 3, 4, 9, 10, 11, 15};
   for (int k = 0; k < 9; ++k)
     if (r[k].untyped_data() != a[in_of[k]].untyped_data() && a[in_of[k]].size_bytes())
       std::memcpy(r[k].untyped_data(), a[in_of[k]].untyped_data(), a[in_of[k]].size_bytes());
+  // The call runs `steps` steps.  Between them the plane walls move as the XLA state update moves
+  // them (point + velocity dt, in the same order and rounding); the caller moves the state's.
+  thread_local std::vector<T> wall_point;
   const T* p = a[16].template typed_data<T>();
+  const T dt = p[0];
+  const T* wall_velocity = data_of<T>(a[14]);
+  wall_point.assign(nw * dim, T(0));
+  if (nw) std::memcpy(wall_point.data(), a[12].untyped_data(), sizeof(T) * nw * dim);
+  // save: results 10 and 11 keep what the reverse pass reads (dem_step_vjp), one record per step,
+  // packed so that a scan stacks two arrays per call: the changed state before the step (in the
+  // order of kSavedArgs) and int32 [table before, table after, rebuilt, overflow].
+  int64_t sizes[8], record = 0;
+  const int64_t table_record = 2 * n * m + 2;
+  if (save) {
+    saved_sizes(n, m, nw, dim, F, sizes);
+    for (int k = 0; k < 8; ++k) {
+      if (count(a[kSavedArgs[k]]) != sizes[k])
+        return ffi::Error::InvalidArgument("dem_step: argument " + std::to_string(kSavedArgs[k]) +
+                                           " does not match the switches");
+      record += sizes[k];
+    }
+    if (count(r[10]) != steps * record || count(r[11]) != steps * table_record)
+      return ffi::Error::InvalidArgument("dem_step: saved results have the wrong size");
+  }
+  // where each packed argument lives once the results hold the state (kSavedArgs -> results;
+  // the wall points are the local copy)
+  const int result_of[7] = {0, 1, 2, 3, 4, 7, 8};
   int32_t* flags = r[9].template typed_data<int32_t>();
+  flags[0] = 0;
+  flags[1] = 0;
   auto run = [&](auto dimc) {
     constexpr int D = decltype(dimc)::value;
     Args<T, D> A;
@@ -1178,91 +1182,125 @@ ffi::Error DemStepImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t
     A.xref = data_of<T>(r[6]);
     A.shear = data_of<T>(r[7]);
     A.wshear = data_of<T>(r[8]);
-    fill_constants<T>(A, a, kStepConstants, data_of<T>(a[12]), n, m, nw);
-    advance<T, D>(A, p, F, flags);
-  };
-  auto error = for_dim(dim, "dem_step", run);
-  if (saved_i) {
+    fill_constants<T>(A, a, kStepConstants, wall_point.data(), n, m, nw);
     const size_t table = r[5].size_bytes();
-    if (table) std::memcpy(saved_i + table, r[5].untyped_data(), table);
-    std::memcpy(saved_i + 2 * table, flags, 2 * sizeof(int32_t));
-  }
-  return error;
+    for (int64_t k = 0; k < steps; ++k) {
+      char* saved_i = nullptr;
+      if (save) {
+        T* out = r[10].template typed_data<T>() + k * record;
+        for (int q = 0; q < 8; ++q) {
+          const T* from = q < 7 ? data_of<T>(r[result_of[q]]) : wall_point.data();
+          if (sizes[q]) std::memcpy(out, from, sizeof(T) * sizes[q]);
+          out += sizes[q];
+        }
+        saved_i = reinterpret_cast<char*>(r[11].template typed_data<int32_t>() + k * table_record);
+        if (table) std::memcpy(saved_i, r[5].untyped_data(), table);
+      }
+      int32_t step_flags[2];
+      advance<T, D>(A, p, F, step_flags);
+      flags[0] |= step_flags[0];
+      flags[1] |= step_flags[1];
+      if (saved_i) {
+        if (table) std::memcpy(saved_i + table, r[5].untyped_data(), table);
+        std::memcpy(saved_i + 2 * table, step_flags, 2 * sizeof(int32_t));
+      }
+      if (k + 1 < steps)
+        for (int64_t q = 0; q < nw * D; ++q) wall_point[q] = wall_point[q] + wall_velocity[q] * dt;
+    }
+  };
+  return for_dim(dim, "dem_step", run);
 }
 
 // Arguments: 0..6 the step's constants (radius, mass, inertia, fixed, wall normals, wall velocities,
 // parameter vector: DemStepImpl's arguments 5-8, 13, 14, 16); 7 and 8 the forward's `saved`
-// results (what the step changed, before it, and the tables and flags); 9..16 cotangents of
-// position, velocity, acceleration, spin, angular acceleration, shear, wall shear and reference
-// positions after the step.  Results: the cotangents of those eight inputs and of the law
-// [k_n, k_s, damping_n, damping_s, mu, g (D)].
+// results (one record per step: what the step changed, before it, and the tables and flags); 9..16
+// cotangents of position, velocity, acceleration, spin, angular acceleration, shear, wall shear and
+// reference positions after the last step.  Results: the cotangents of those eight inputs before
+// the first step and of the law [k_n, k_s, damping_n, damping_s, mu, g (D)], summed over the steps.
 template <ffi::DataType DT>
 ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int64_t dim, int64_t hertz,
                           int64_t per_unit_mass, int64_t rotation, int64_t friction, int64_t wall_friction,
-                          int64_t predict) {
+                          int64_t predict, int64_t steps) {
   using T = ffi::NativeType<DT>;
   constexpr int kCts = 8;
   thread_local std::vector<ffi::AnyBuffer> a, r;
   if (auto e = collect_buffers(args, rets, 9 + kCts, kCts + 1, "dem_step_vjp", a, r); e.failure()) return e;
-  // Results 0..7 may alias arguments 9..16 (the cotangents they replace): read those into scratch
-  // first, then start the results from zero.
-  thread_local std::vector<char> given[kCts];
-  const T* given_data[kCts];
-  for (int k = 0; k < kCts; ++k) {
-    const size_t bytes = a[9 + k].size_bytes();
-    given[k].resize(bytes);
-    if (bytes) std::memcpy(given[k].data(), a[9 + k].untyped_data(), bytes);
-    given_data[k] = bytes ? reinterpret_cast<const T*>(given[k].data()) : nullptr;
-  }
-  for (auto& b : r)
-    if (b.size_bytes()) std::memset(b.untyped_data(), 0, b.size_bytes());
+  if (steps < 1) return ffi::Error::InvalidArgument("dem_step_vjp: steps must be >= 1");
   if (a[7].element_type() != DT) return ffi::Error::InvalidArgument("dem_step_vjp: saved values dtype mismatch");
   const int64_t n = count(a[0]);
-  const int64_t table = n ? (count(a[8]) - 2) / 2 : 0;
+  const int64_t table_record = count(a[8]) / steps;
+  const int64_t table = n ? (table_record - 2) / 2 : 0;
   const int64_t m = n ? table / n : 0;
   const int64_t nw = a[4].dimensions().size() == 2 ? a[4].dimensions()[0] : 0;
   Flags F{hertz, per_unit_mass, rotation, friction, wall_friction, predict, {1, 1, 1}, 0};
-  int64_t sizes[8], total = 0;
+  int64_t sizes[8], record = 0;
   saved_sizes(n, m, nw, dim, F, sizes);
-  for (int k = 0; k < 8; ++k) total += sizes[k];
-  if (count(a[7]) != total || count(a[8]) != 2 * n * m + 2 || count(a[9]) != n * dim)
+  for (int k = 0; k < 8; ++k) record += sizes[k];
+  if (count(a[7]) != steps * record || count(a[8]) != steps * (2 * n * m + 2) || count(a[9]) != n * dim)
     return ffi::Error::InvalidArgument("dem_step_vjp: saved values do not match the switches");
-  const T* saved[8];
-  const T* next = a[7].template typed_data<T>();
-  for (int k = 0; k < 8; ++k) {
-    saved[k] = sizes[k] ? next : nullptr;
-    next += sizes[k];
+  // Cotangents between steps go back and forth between two scratch sets; the last step (the
+  // call's first) writes the results.  Results 0..7 may alias arguments 9..16 (the cotangents they
+  // replace), so those are read into scratch first.
+  thread_local std::vector<T> scratch[2][kCts];
+  const T* given[kCts];
+  T* spare[kCts];
+  for (int k = 0; k < kCts; ++k) {
+    const int64_t c = count(a[9 + k]);
+    if (count(r[k]) != c) return ffi::Error::InvalidArgument("dem_step_vjp: cotangent sizes do not match");
+    scratch[0][k].resize(c);
+    scratch[1][k].resize(steps > 1 ? c : 0);
+    if (c) std::memcpy(scratch[0][k].data(), a[9 + k].untyped_data(), sizeof(T) * c);
+    given[k] = c ? scratch[0][k].data() : nullptr;
+    spare[k] = c && steps > 1 ? scratch[1][k].data() : nullptr;
   }
   const int32_t* tables = a[8].template typed_data<int32_t>();
   const T* p = a[6].template typed_data<T>();
+  T* law = data_of<T>(r[8]);
+  const int64_t n_law = count(r[8]);
   auto run = [&](auto dimc) {
     constexpr int D = decltype(dimc)::value;
     AdjointArgs<T, D> A;
-    fill_constants<T>(A, a, kVjpConstants, saved[7], n, m, nw);
-    A.x = saved[0];
-    A.v = saved[1];
-    A.a = saved[2];
-    A.w = saved[3];
-    A.alpha = saved[4];
-    A.shear = saved[5];
-    A.wshear = saved[6];
-    A.old_idx = m ? tables : nullptr;
-    A.new_idx = m ? tables + table : nullptr;
-    A.rebuilt = tables[2 * table] != 0;
-    const T** outs[kCts] = {&A.gx_out, &A.gv_out, &A.ga_out, &A.gw_out, &A.galpha_out, &A.gshear_out, &A.gwshear_out,
-                            &A.gxref_out};
-    for (int k = 0; k < kCts; ++k) *outs[k] = given_data[k];
-    A.gx = data_of<T>(r[0]);
-    A.gv = data_of<T>(r[1]);
-    A.ga = data_of<T>(r[2]);
-    A.gw = data_of<T>(r[3]);
-    A.galpha = data_of<T>(r[4]);
-    A.gshear = data_of<T>(r[5]);
-    A.gwshear = data_of<T>(r[6]);
-    A.gxref = data_of<T>(r[7]);
-    A.gp = data_of<T>(r[8]);
-    advance_adjoint<T, D>(A, p, F);
+    T step_law[5 + D];
+    for (int64_t k = steps - 1; k >= 0; --k) {
+      const T* saved[8];
+      const T* next = a[7].template typed_data<T>() + k * record;
+      for (int q = 0; q < 8; ++q) {
+        saved[q] = sizes[q] ? next : nullptr;
+        next += sizes[q];
+      }
+      const int32_t* tab = tables + k * (2 * table + 2);
+      fill_constants<T>(A, a, kVjpConstants, saved[7], n, m, nw);
+      A.x = saved[0];
+      A.v = saved[1];
+      A.a = saved[2];
+      A.w = saved[3];
+      A.alpha = saved[4];
+      A.shear = saved[5];
+      A.wshear = saved[6];
+      A.old_idx = m ? tab : nullptr;
+      A.new_idx = m ? tab + table : nullptr;
+      A.rebuilt = tab[2 * table] != 0;
+      const T** ins[kCts] = {&A.gx_out, &A.gv_out, &A.ga_out, &A.gw_out, &A.galpha_out, &A.gshear_out, &A.gwshear_out,
+                             &A.gxref_out};
+      T** outs[kCts] = {&A.gx, &A.gv, &A.ga, &A.gw, &A.galpha, &A.gshear, &A.gwshear, &A.gxref};
+      T* written[kCts];
+      for (int q = 0; q < kCts; ++q) {
+        *ins[q] = given[q];
+        written[q] = k == 0 ? data_of<T>(r[q]) : spare[q];
+        if (written[q]) std::memset(written[q], 0, sizeof(T) * count(r[q]));
+        *outs[q] = written[q];
+      }
+      A.gp = step_law;
+      advance_adjoint<T, D>(A, p, F);
+      for (int64_t q = 0; q < n_law; ++q) law[q] = k == steps - 1 ? step_law[q] : law[q] + step_law[q];
+      // this step's input cotangents are the next (earlier) step's output cotangents
+      for (int q = 0; q < kCts; ++q) {
+        spare[q] = const_cast<T*>(given[q]);
+        given[q] = written[q];
+      }
+    }
   };
+  if (n_law != 5 + dim) return ffi::Error::InvalidArgument("dem_step_vjp: law cotangent must have 5 + dim entries");
   return for_dim(dim, "dem_step_vjp", run);
 }
 
@@ -1287,13 +1325,14 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
       .Attr<int64_t>("cells_y")                                                                                      \
       .Attr<int64_t>("cells_z")                                                                                      \
       .Attr<int64_t>("cell_capacity")                                                                                \
-      .Attr<int64_t>("save")
+      .Attr<int64_t>("save")                                                                                         \
+      .Attr<int64_t>("steps")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepF32, DemStepImpl<ffi::DataType::F32>, PJX_DEM_BIND);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepF64, DemStepImpl<ffi::DataType::F64>, PJX_DEM_BIND);
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepVjpF32, DemStepVjpImpl<ffi::DataType::F32>, PJX_DEM_LAW_BIND);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepVjpF64, DemStepVjpImpl<ffi::DataType::F64>, PJX_DEM_LAW_BIND);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepVjpF32, DemStepVjpImpl<ffi::DataType::F32>, PJX_DEM_LAW_BIND.Attr<int64_t>("steps"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PjxDemStepVjpF64, DemStepVjpImpl<ffi::DataType::F64>, PJX_DEM_LAW_BIND.Attr<int64_t>("steps"));
 
 extern "C" void pjx_dem_profile(int64_t* out, int reset) {
   for (int k = 0; k < 8; ++k) out[k] = reset ? g_profile[k].exchange(0) : g_profile[k].load();
