@@ -116,17 +116,26 @@ def test_native_equals_xla_float32_3d_linear_friction_walls_rebuilds():
     _assert_close(ref, out, F32)
 
 
-@pytest.mark.parametrize("dim", [3, 2])
-def test_many_steps_in_one_call_equal_single_steps_bit_for_bit(dim):
+# (dim, scene switches): friction, rotation and predicted velocities in 3D and 2D; and a frictionless,
+# non-rotating Hertz scene without predicted velocities (the records' and cotangents' empty arrays)
+_MANY_STEPS_CASES = [(3, {}), (2, {}),
+                     (3, dict(contact="hertz", damping="ratio", friction=0.0, predict=False, rotation=False,
+                              wall_friction=False))]
+
+
+@pytest.mark.parametrize("dim, switches", _MANY_STEPS_CASES)
+def test_many_steps_in_one_call_equal_single_steps_bit_for_bit(dim, switches):
     """``dem.advance`` on the native backend runs n steps in one kernel call (the runner's and
     rollout's segments).  Reference: n single native steps, which the tests above check against the
     XLA step.  The kernel does the same arithmetic in the same order, and moves the walls between
     steps as the state update does, so every leaf must be identical, with moving walls, friction on
-    pairs and walls, and the neighbour table rebuilt inside the call.  Reverse mode: one C++ reverse
+    pairs and walls (the first two cases), and the neighbour table rebuilt inside the call.  Reverse mode: one C++ reverse
     call for the n steps; the law's cotangent is summed over the steps in C++ instead of by XLA,
     which may round differently, so the cotangents are compared to 1e-5 of their largest value
     in float32 (measured identical)."""
-    state, params = _scene(dim=dim, side=4 if dim == 3 else 6, speed=1.0, backend="native")
+    state, params = _scene(dim=dim, side=4 if dim == 3 else 6, speed=1.0, backend="native", **switches)
+    friction = state.shear is not None
+    assert friction == (not switches)
     walls = state.walls
     velocity = np.zeros(walls.velocity.shape, np.float32)
     velocity[0, 0] = 0.7  # the first side wall pushes in
@@ -140,20 +149,22 @@ def test_many_steps_in_one_call_equal_single_steps_bit_for_bit(dim):
     out = fused(state, params)
     prof = native.profile()
     assert prof["calls"] == n and prof["rebuilds"] >= 2, prof  # the profile counts steps
-    assert float(jnp.max(jnp.abs(out.wall_shear))) > 0 and float(jnp.max(jnp.abs(out.shear))) > 0
+    if friction:
+        assert float(jnp.max(jnp.abs(out.wall_shear))) > 0 and float(jnp.max(jnp.abs(out.shear))) > 0
     assert float(out.walls.point[0, 0]) > float(state.walls.point[0, 0])
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(ref), jax.tree.leaves(out)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path))
 
     def loss(advance_fn):
-        def f(kn, mu, position, velocity):
-            p = dataclasses.replace(params, normal_stiffness=kn, friction=mu)
+        def f(stiffness, damping, position, velocity):
+            p = dataclasses.replace(params, **{elastic: stiffness, "normal_damping": damping})
             final = advance_fn(dataclasses.replace(state, position=position, velocity=velocity), p)
             return (jnp.sum(final.position * jnp.arange(final.position.size).reshape(final.position.shape))
-                    + jnp.sum(final.velocity ** 2) + jnp.sum(final.shear ** 2))
+                    + jnp.sum(final.velocity ** 2) + (jnp.sum(final.shear ** 2) if friction else 0.0))
         return jax.jit(jax.grad(f, argnums=(0, 1, 2, 3)))
 
-    args = (params.normal_stiffness, params.friction, state.position, state.velocity)
+    elastic = "shear_modulus" if switches.get("contact") == "hertz" else "normal_stiffness"
+    args = (getattr(params, elastic), params.normal_damping, state.position, state.velocity)
     assert _reverse_uses_kernel(loss(lambda s, p: dem.step.advance(s, p, n)), *args)
     g_fused = loss(lambda s, p: dem.step.advance(s, p, n))(*args)
     g_single = loss(lambda s, p: jax.lax.scan(lambda c, _: (native.native_step(c, p), None), s, None, length=n)[0])(*args)
