@@ -20,3 +20,15 @@ def write_json(path: str, payload: dict) -> None:
     with open(path, "w") as fh:
         json.dump(payload, fh, indent=2, default=float)
     print(f"wrote {path}")
+
+
+def dem_backends(spec: str) -> list[str]:
+    """The DEM backends of a comma-separated ``--backends`` value that can run here: "native" is
+    dropped, with a printed note, when its kernel cannot be built."""
+    backends = [b for b in spec.split(",") if b]
+    if "native" in backends:
+        from particlejax.dem import native
+        if not native.available():
+            print(f"native backend skipped: {native._state['error']}")
+            backends.remove("native")
+    return backends

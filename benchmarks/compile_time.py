@@ -27,7 +27,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from _calib_common import machine, write_json
+from _calib_common import dem_backends, machine, write_json
 from gradient_cost import objective, scene, segment_length
 from particlejax.calibrate import scenes
 from particlejax.core import precision
@@ -86,12 +86,7 @@ def main():
     ap.add_argument("--backends", default="xla,native", help="DEM backends of the rollout programs (native: "
                     "skipped with a note when the kernel cannot be built here)")
     args = ap.parse_args()
-    backends = [b for b in args.backends.split(",") if b]
-    if "native" in backends:
-        from particlejax.dem import native
-        if not native.available():
-            print(f"native backend skipped: {native._state['error']}")
-            backends.remove("native")
+    backends = dem_backends(args.backends)
     print(f"{'program':<58} {'lower [s]':>8} {'compile [s]':>10} {'first run':>10} {'run [s]':>8} {'fusions':>8}")
     rows = []
     for dtype in ("float32", "float64"):

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from _calib_common import machine, write_json
+from _calib_common import dem_backends, machine, write_json
 from particlejax import dem
 from particlejax.core.runner import rollout
 
@@ -147,12 +147,7 @@ def main():
     ap.add_argument("--backends", default="xla,native", help="dem backends to time (native: skipped with a note "
                     "when the kernel cannot be built here)")
     args = ap.parse_args()
-    backends = [b for b in args.backends.split(",") if b]
-    if "native" in backends:
-        from particlejax.dem import native
-        if not native.available():
-            print(f"native backend skipped: {native._state['error']}")
-            backends.remove("native")
+    backends = dem_backends(args.backends)
     state, params = scene()
     n = args.steps
     save_every = segment_length(n)
