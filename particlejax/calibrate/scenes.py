@@ -32,11 +32,10 @@ import numpy as np
 
 from particlejax import dem
 from particlejax.calibrate.batching import _scan_segments, batched_rollout, stack
-from particlejax.core.runner import advance
 from particlejax.calibrate.spaces import Parameter, ParameterSpace
 from particlejax.core import ParameterError
 from particlejax.core.validation import check_integer, check_positive, check_range
-from particlejax.core.runner import rollout
+from particlejax.core.runner import advance, rollout
 from particlejax.dem.step import wall_contacts
 
 
