@@ -24,13 +24,13 @@ import time
 def child(particles_per_a: int, n_steps: int, backend: str, sph_pass: str = "xla") -> dict:
     import jax
 
-    from particlejax.core.runner import _advance
+    from particlejax.core.runner import advance as advance_steps
     from particlejax.sph.cases import dam_break
     from particlejax.sph.model import step
 
     state, params = dam_break(particles_per_a, neighbor_backend=backend, backend=sph_pass)
     chunk = 100
-    advance = jax.jit(lambda s, p: _advance(step, s, p, chunk))
+    advance = jax.jit(lambda s, p: advance_steps(step, s, p, chunk))
     t0 = time.perf_counter()
     s = advance(state, params)
     jax.block_until_ready(s)

@@ -39,13 +39,13 @@ def child(n: int, steps: int, setting: str) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from particlejax.core.runner import _advance
+    from particlejax.core.runner import advance as advance_steps
     from particlejax.sph.cases import taylor_green
     from particlejax.sph.model import step
 
     state, params, rate = taylor_green(n, **SETTINGS[setting])
     chunk = 100
-    advance = jax.jit(lambda s, p: _advance(step, s, p, chunk))
+    advance = jax.jit(lambda s, p: advance_steps(step, s, p, chunk))
     ke = lambda s: float(s.frame()["observables/kinetic_energy"])  # noqa: E731
     t0 = time.perf_counter()
     jax.block_until_ready(advance(state, params))

@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import trimesh
 
-from particlejax.core.runner import _advance
+from particlejax.core.runner import advance as advance_steps
 from particlejax.sph import Scene, step
 from particlejax.sph.model import wall_force
 
@@ -54,7 +54,7 @@ print(f"{nf} fluid, {cfg.n_total - nf} wall particles ({n_obstacle} in the cylin
       f"backend {cfg.backend}")
 
 chunk = max(1, int(round(0.01 / float(params.dt))))
-advance = jax.jit(lambda s, p: _advance(step, s, p, chunk))
+advance = jax.jit(lambda s, p: advance_steps(step, s, p, chunk))
 force = jax.jit(lambda s, p: wall_force(s, p, on_cylinder))
 times, forces, snaps = [], [], []
 s = state

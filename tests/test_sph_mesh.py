@@ -77,7 +77,7 @@ def test_submerged_mesh_obstacle_feels_the_buoyancy_and_holds_the_fluid_out():
     # after 200 steps and -3.1% in the hydrostatic start (before the first step relaxes the lattice).
     import jax
 
-    from particlejax.core.runner import _advance
+    from particlejax.core.runner import advance as advance_steps
     from particlejax.sph import step
     from particlejax.sph.model import wall_force
 
@@ -93,7 +93,7 @@ def test_submerged_mesh_obstacle_feels_the_buoyancy_and_holds_the_fluid_out():
     cube[: state.config.n_fluid] = False
     assert cube.sum() == 4**3
     buoyancy = 1000.0 * g * 0.4**3
-    state = jax.jit(lambda s, p: _advance(step, s, p, 200))(state, params)
+    state = jax.jit(lambda s, p: advance_steps(step, s, p, 200))(state, params)
     f = np.asarray(wall_force(state, params, cube))
     assert abs(f[2] / buoyancy - 1.0) < 0.03, f
     assert np.all(np.abs(f[:2]) < 1e-3 * buoyancy), f  # symmetric: no net sideways force

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from particlejax.core import ParameterError, precision, replace
-from particlejax.core.runner import _advance
+from particlejax.core.runner import advance as advance_steps
 from particlejax.sph import native, step
 from particlejax.sph.cases import dam_break, poiseuille, toy_star
 
@@ -25,7 +25,7 @@ def _native(state):
 
 
 def _run(state, params, n):
-    return jax.jit(lambda s, p: _advance(step, s, p, n))(state, params)
+    return jax.jit(lambda s, p: advance_steps(step, s, p, n))(state, params)
 
 
 def _close(a, b, fields=("position", "velocity", "density", "pressure", "acceleration"), rtol=1e-5):
