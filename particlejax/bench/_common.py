@@ -10,6 +10,8 @@ from collections.abc import Callable, Sequence
 import jax
 import numpy as np
 
+from particlejax.core.runner import scan_steps
+
 # Error levels a user can pick from (relative errors).
 THRESHOLDS = (1e-2, 1e-3, 1e-4)
 THRESHOLD_LABELS = {1e-2: "1%", 1e-3: "0.1%", 1e-4: "0.01%"}
@@ -137,7 +139,7 @@ def _scan(step: Callable, observe: Callable | None, state, params, n: int):
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 4))
 def _scan_last(step: Callable, observe: Callable | None, state, params, n: int):
-    state = jax.lax.scan(lambda s, _: (step(s, params), None), state, None, length=n)[0]
+    state = scan_steps(step, state, params, n)
     return state, jax.tree_util.tree_map(lambda a: a[None], observe(state, params))
 
 

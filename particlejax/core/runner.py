@@ -78,12 +78,13 @@ def advance(step: Step, state, params, n: int):
     fused = getattr(step, "advance", None)
     if fused is not None:
         return fused(state, params, n)
+    return scan_steps(step, state, params, n)
 
-    def body(s, _):
-        return step(s, params), None
 
-    state, _ = jax.lax.scan(body, state, None, length=n)
-    return state
+def scan_steps(step: Step, state, params, n: int):
+    """``n`` calls of ``step`` in a ``lax.scan`` (the fallback of :func:`advance`, and the plain
+    loop of a method's own ``advance``)."""
+    return jax.lax.scan(lambda s, _: (step(s, params), None), state, None, length=n)[0]
 
 
 def _segment(step: Step, state, params, save_every: int):

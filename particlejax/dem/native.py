@@ -66,6 +66,7 @@ from jax_md import partition
 
 from particlejax.core import native_build
 from particlejax.core.native_build import NativeBuildError  # noqa: F401  (re-exported: tests and callers catch it here)
+from particlejax.core.runner import scan_steps
 from particlejax.core.validation import check_integer
 
 SOURCE = Path(__file__).with_name("_native") / "dem_step.cc"
@@ -415,8 +416,7 @@ def _instantiate(ct):
 
 def _xla_outputs(state, params, steps: int = 1):
     """The state after ``steps`` XLA steps as the kernel's results (the reference of the reverse pass)."""
-    after = jax.lax.scan(lambda s, _: (xla_step(s, params), None), state, None, length=steps)[0]
-    ins = _kernel_inputs(after, params)
+    ins = _kernel_inputs(scan_steps(xla_step, state, params, steps), params)
     return tuple(ins[k] for k in ALIASED) + (jnp.zeros((2,), jnp.int32),)
 
 

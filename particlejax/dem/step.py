@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from typing import NamedTuple
 
 from particlejax.core.precision import require_scope
+from particlejax.core.runner import scan_steps
 from particlejax.core.validation import check_integer
 from particlejax.dem.contact import cadd, cdot, contact_response_c, cmoment, cscale, csub, cspin_velocity, dot, stiffness
 from particlejax.dem.params import ContactParams, HertzMindlin, LinearContact, RollingResistance, split
@@ -305,11 +306,15 @@ def rebuild_with_history(updater, position, neighbors, shear, rolling):
     return new, shear, rolling
 
 
+def _require_state_scope(state: DEMState) -> None:
+    require_scope(state.position.dtype, "a float64 DEM state",
+                  "create the state and run it inside `with particlejax.core.precision('float64'):`")
+
+
 def step(state: DEMState, params) -> DEMState:
     """Advance one time step (seed eq. 9-24; gravity with a = F/m + g, not eq. 15's -g)."""
     config = state.config
-    require_scope(state.position.dtype, "a float64 DEM state",
-                  "create the state and run it inside `with particlejax.core.precision('float64'):`")
+    _require_state_scope(state)
     if config.backend == "native":
         from particlejax.dem.native import native_step
 
@@ -392,10 +397,9 @@ def advance(state: DEMState, params, n_steps: int) -> DEMState:
     if state.config.backend == "native":
         from particlejax.dem.native import native_steps
 
-        require_scope(state.position.dtype, "a float64 DEM state",
-                      "create the state and run it inside `with particlejax.core.precision('float64'):`")
+        _require_state_scope(state)  # native_steps does not pass through step()
         return native_steps(state, params, n_steps)
-    return jax.lax.scan(lambda s, _: (step(s, params), None), state, None, length=n_steps)[0]
+    return scan_steps(step, state, params, n_steps)
 
 
 # the runner's hook for a method's fused multi-step path (particlejax.core.runner.advance)

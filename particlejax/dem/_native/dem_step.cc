@@ -1238,6 +1238,8 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
   for (int k = 0; k < 8; ++k) record += sizes[k];
   if (count(a[7]) != steps * record || count(a[8]) != steps * (2 * n * m + 2) || count(a[9]) != n * dim)
     return ffi::Error::InvalidArgument("dem_step_vjp: saved values do not match the switches");
+  if (count(r[8]) != 5 + dim)
+    return ffi::Error::InvalidArgument("dem_step_vjp: law cotangent must have 5 + dim entries");
   // Cotangents between steps go back and forth between two scratch sets; the last step (the
   // call's first) writes the results.  Results 0..7 may alias arguments 9..16 (the cotangents they
   // replace), so those are read into scratch first.
@@ -1256,7 +1258,7 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
   const int32_t* tables = a[8].template typed_data<int32_t>();
   const T* p = a[6].template typed_data<T>();
   T* law = data_of<T>(r[8]);
-  const int64_t n_law = count(r[8]);
+  const int64_t n_law = 5 + dim;
   auto run = [&](auto dimc) {
     constexpr int D = decltype(dimc)::value;
     AdjointArgs<T, D> A;
@@ -1300,7 +1302,6 @@ ffi::Error DemStepVjpImpl(ffi::RemainingArgs args, ffi::RemainingRets rets, int6
       }
     }
   };
-  if (n_law != 5 + dim) return ffi::Error::InvalidArgument("dem_step_vjp: law cotangent must have 5 + dim entries");
   return for_dim(dim, "dem_step_vjp", run);
 }
 
