@@ -31,8 +31,10 @@ def main():
     rho_a = np.where(a_rich, 1.0, 0.06) + 0.01 * rng.random((args.n, args.n))
     rho_b = np.where(a_rich, 0.06, 1.0) + 0.01 * rng.random((args.n, args.n))
     geo = lbm.make_geometry((args.n, args.n))
-    state = lbm.init(geo, rho_a, density_2=rho_b, shan_chen="two")
     params = lbm.make_params(1.0, sc_coupling=args.coupling)
+    # with params, init takes F/2 off the populations' momentum so that the Guo velocity (j + F/2)/rho
+    # starts at rest: the random mixture's Shan-Chen forces would otherwise start it at Ma ~ 0.4
+    state = lbm.init(geo, rho_a, density_2=rho_b, shan_chen="two", params=params)
     save = args.steps // 4
     with GridWriter(os.path.join(args.out, "phase_separation.h5"), geometry=geo) as out:
         result = lbm.run(state, params, 4 * save, save_every=save, output=out)
