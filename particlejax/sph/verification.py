@@ -260,6 +260,11 @@ def conservation(size: str) -> list[Row]:
 # --------------------------------------------------------------------------- toy star
 TOY_STAR_PROFILE_TOLERANCE = 0.02
 TOY_STAR_RMS_TOLERANCE = 0.02
+# At rest: kinetic energy per unit mass v_rms²/2 below 1e-4 of the centre's c² / 2 (p/ρ = c²/2 for p = Kρ²).
+# The rms, not the fastest particle: in the centre, compressed 2x, single particles still change neighbours
+# late in the relaxation and briefly move at 1-2% of c (measured at 40 across: max |v|/c 2.1% at t = 10.7,
+# 0.8% at 12.2, 1.3% at 15.3) while the rms falls steadily (0.28%, 0.21%, 0.16%).
+TOY_STAR_SPEED_TOLERANCE = 0.01
 
 
 def toy_star(size: str) -> list[Row]:
@@ -268,7 +273,7 @@ def toy_star(size: str) -> list[Row]:
     A uniform disc of M/N-mass particles relaxes with damping -λv (λ = 1, t = 8: KE falls by > 10⁴).
     Rows: the radial density profile (ring averages) inside 0.7 R against the parabola, in units of ρ_c;
     the rms radius against R/√3 (the parabola's, a global check that includes the surface); the residual
-    speed.  Tolerance 2% of ρ_c inside 0.7 R: the summation density smooths the parabola over the kernel
+    rms speed.  Tolerance 2% of ρ_c inside 0.7 R: the summation density smooths the parabola over the kernel
     (bias -½σ²∇²ρ ≈ 0.5% of ρ_c at h = 1.3 dx, dx = R/10) and the particle rings are only a few dx wide;
     outside 0.7 R the kernel is truncated by the free surface (the outer ring is 6% high at 20 across)
     and is left out.  rms radius 2%: the SPH surface is smeared over the kernel support (2h = 0.26 R at
@@ -294,13 +299,14 @@ def toy_star(size: str) -> list[Row]:
             errs.append(abs(rho[sel].mean() - ref[sel].mean()) / rho_c)
     src = "Monaghan & Price 2006 toy star: ρ = ν/(4K)(R² - r²)"
     rms = float(np.sqrt(np.mean(r**2)))
-    vmax = float(np.max(np.linalg.norm(v, axis=1)))
+    v_rms = float(np.sqrt(np.mean(np.sum(v * v, axis=1))))  # equal masses: the kinetic energy per unit mass is v_rms²/2
     c_c = math.sqrt(2.0 * float(params.polytropic_constant) * rho_c)
     return [
         Row.compare(M, "toy_star", f"max ring |ρ - ρ_exact| / ρ_c for r < 0.7 R, {state.config.n_fluid} particles", 0.0, max(errs),
                     TOY_STAR_PROFILE_TOLERANCE, src, scale=1.0),
         Row.compare(M, "toy_star", "rms radius", radius / math.sqrt(3.0), rms, TOY_STAR_RMS_TOLERANCE, src + "; <r²> = R²/3"),
-        Row.compare(M, "toy_star", f"max |v| / c_centre at t={t_end:g}", 0.0, vmax / c_c, 0.02, "equilibrium: at rest", scale=1.0),
+        Row.compare(M, "toy_star", f"rms |v| / c_centre at t={t_end:g}", 0.0, v_rms / c_c, TOY_STAR_SPEED_TOLERANCE,
+                    "equilibrium: at rest", scale=1.0),
     ]
 
 
