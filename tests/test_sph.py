@@ -21,6 +21,53 @@ def test_verification_small(case):
     assert not failed, failed
 
 
+@pytest.mark.parametrize("backend", ["xla", "native"])
+def test_continuity_density_energy_error_is_second_order_in_dt(backend):
+    """No viscosity, periodic box: the only energy error is the time integration's.  Kick-drift-kick is
+    second order; the continuity density must not spoil it (it adds the change of the kernel sum over the
+    drift, exact).  The flux at the drift's end alone, the update before, was first order (measured order
+    0.98: 9.0e-4, 4.8e-4, 2.3e-4 at dt, dt/2, dt/4 below; now 5.0e-5, 1.6e-5, 3.9e-6, order 1.84 between dt
+    and dt/4)."""
+    from particlejax.core.runner import run
+    from particlejax.sph import total_energy
+
+    with precision("float64"):  # round-off far below the 4e-6 at dt/4
+        rng = np.random.default_rng(1)
+        sc = Scene(1.0 / 16, 2, h_factor=1.3, periodic=(True, True), domain=([0, 0], [1, 1]))
+        sc.add_fluid_block([0, 0], [1, 1], velocity=lambda p: 0.05 * rng.standard_normal(p.shape) + np.array([0.3, -0.2]))
+        state, params = sc.build(density="continuity", eos="tait", sound_speed=10.0, reference_density=1.0, alpha=0.0,
+                                 dt=0.25 * 1.3 / 16 / 10.0, expected_max_velocity=1.0, backend=backend)
+        e0 = float(total_energy(state, params))
+        errors = []
+        for k in (1, 2, 4):  # the same end time; k runs of 200 steps share one compiled chunk
+            p, s = replace(params, dt=params.dt / k), state
+            for _ in range(k):
+                s = run(step, s, p, int(s.step_count) + 200, save_every=200, keep_frames=False).state
+            errors.append(abs(float(total_energy(s, p)) - e0) / e0)
+    order = np.log2(errors[0] / errors[2]) / 2
+    assert order > 1.6, (errors, order)
+    assert errors[0] < 1e-4, errors
+
+
+def test_continuity_state_without_its_kernel_sums_is_refused():
+    import dataclasses
+
+    from particlejax.sph import initialise_forces
+
+    state, params = _tiny_dam(density="summation")
+    assert state.kernel_sum.shape == (0,)  # summation density carries none
+    switched = replace(state, config=dataclasses.replace(state.config, density="continuity"))
+    with pytest.raises(ParameterError, match=r"kernel_sum has shape \(0,\); continuity density needs"):
+        step(switched, params)
+    ready = initialise_forces(switched, params)
+    nf = state.config.n_fluid
+    assert ready.kernel_sum.shape == (nf,)
+    # the kernel sums of a fresh build are the summation densities, and a step keeps continuity's offset at zero
+    np.testing.assert_allclose(np.asarray(ready.kernel_sum), np.asarray(state.density[:nf]), rtol=1e-6)
+    after = step(ready, params)
+    np.testing.assert_allclose(np.asarray(after.density[:nf]), np.asarray(after.kernel_sum), rtol=1e-5)
+
+
 def _tiny_dam(**kw):
     sc = Scene(0.125, 2, h_factor=1.3)
     sc.add_fluid_block([0, 0], [0.5, 1.0]).add_tank([0, 0], [1.5, 1.5])
@@ -167,12 +214,16 @@ def test_grad_matches_central_differences_float64():
         f = jax.jit(loss)
         for name in GRAD_PARAMS:
             value = getattr(params, name)
-            eps = 1e-6 * max(abs(float(value)), 1e-3)
+            # Central differences at 1e-4 of each value: truncation O(eps²) ~ 1e-8 of the gradient; the loss's
+            # round-off (~1e-14: the continuity density is ρ + S_new - S_old with kernel sums S ~ ρ0 = 1000)
+            # over eps stays below 1e-7 of it.  At 1e-6 of the value that round-off reaches 1e-4 (viscosity).
+            # Measured: all seven within 3e-7 of jax.grad.
+            eps = 1e-4 * max(abs(float(value)), 1e-3)
             plus = f(replace(params, **{name: value + eps}))
             minus = f(replace(params, **{name: value - eps}))
             fd = float(plus - minus) / (2 * eps)
             g = float(getattr(grads, name))
-            assert abs(g - fd) <= 1e-4 * max(abs(fd), 1e-8) + 1e-9, (name, g, fd)
+            assert abs(g - fd) <= 1e-5 * max(abs(fd), 1e-8) + 1e-9, (name, g, fd)
             assert g != 0.0, name
 
 

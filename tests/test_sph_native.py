@@ -42,10 +42,16 @@ def test_native_equals_xla_dam_break_float32():
     assert sn.config.backend == "native" and sx.config.backend == "xla"
     one = jax.jit(step)  # one compilation per backend
     a, b = one(sx, params), one(sn, params)
-    _close(a, b)  # one step: round-off (float32 summation order)
+    # One step: round-off.  The continuity density is ρ + S_new - S_old with kernel sums S ~ ρ0 = 1000 that
+    # the two backends add in different orders: a few float32 ulps of ρ0 (measured 2.4e-7 of it), which the
+    # Tait EOS turns into ρ0 c0² 2.4e-7 ≈ 0.9 Pa, 4.8e-5 of the largest pressure ρ g 2a (measured); the
+    # accelerations and velocities follow (3.2e-5, 1.6e-5).
+    _close(a, b, fields=("position", "density", "kernel_sum"), rtol=1e-6)
+    _close(a, b, fields=("velocity", "pressure", "acceleration"), rtol=1e-4)
     for _ in range(39):  # 40 steps: the walls push back and the rows start to slide; round-off growth only
         a, b = one(a, params), one(b, params)
-    _close(a, b, fields=("position", "velocity"), rtol=1e-4)
+    _close(a, b, fields=("position", "density"), rtol=1e-5)  # measured 7.9e-8, 1.7e-6
+    _close(a, b, fields=("velocity",), rtol=1e-3)  # measured 1.2e-4
 
 
 def test_native_equals_xla_periodic_no_slip_summation_float64():

@@ -13,6 +13,7 @@ from particlejax.sph.model import (
     total_momentum,
     pressure_of,
     density_of,
+    initialise_forces,
 )
 from particlejax.sph.scene import Scene, lattice
 
@@ -31,6 +32,7 @@ __all__ = [
     "total_momentum",
     "pressure_of",
     "density_of",
+    "initialise_forces",
     "Scene",
     "lattice",
 ]

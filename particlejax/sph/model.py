@@ -8,8 +8,11 @@ CFL, force and viscous criteria):
    transport-velocity correction from the previous force pass.
 2. Density at ``x_new``: summation ``ρ_a = Σ_b m_b W_ab`` (the seed's eq. 33
    with W -- the seed prints ∇W, a slip) or continuity
-   ``ρ_a += dt Σ_b m_b v_ab·∇_a W_ab`` (eq. 34 in its energy-consistent form,
-   see docs/sph.md), plus the optional δ-SPH diffusion term.
+   ``dρ_a/dt = Σ_b m_b v_ab·∇_a W_ab`` (eq. 34 in its energy-consistent form,
+   see docs/sph.md) integrated exactly over the drift: it is the time
+   derivative of the kernel sum ``S_a = Σ_b m_b W_ab``, so
+   ``ρ_a += S_a(x_new) - S_a(x)`` (``State.kernel_sum`` carries S_a(x));
+   plus the optional δ-SPH diffusion term (dt times its rate).
 3. Equation of state; wall pressure, density and (no-slip) ghost velocity by
    the Adami, Hu & Adams (2012) extrapolation from the fluid neighbours.
 4. Accelerations (symmetric pressure form, Monaghan artificial viscosity,
@@ -153,6 +156,9 @@ class State:
     time: jax.Array
     dt_last: jax.Array
     closest_wall: jax.Array  # (n_fluid,): closest approach of each fluid particle to a wall particle so far (inf: none)
+    # (n_fluid,) with continuity density: S_a = Σ_b m_b W_ab (self term included) at `position`, from the last pass
+    # (initialise_forces recomputes it, as it does the accelerations, after positions are edited); (0,) with summation.
+    kernel_sum: jax.Array
     config: Config = static_field()
     neighbor_fns: _Fns = static_field()
 
@@ -376,6 +382,19 @@ def summation_density(x, mass, idx, cfg: Config):
     return mass[:nf] * cfg.kernel.w(jnp.zeros(()), cfg.h) + jnp.sum(mb * w, -1)
 
 
+def _kernel_sum_and_delta(x, rho, mass, idx, params: Params, cfg: Config):
+    """(S_a = m_a W(0) + Σ_b m_b W_ab, the δ-SPH rate or 0) at positions ``x`` for fluid rows, from one pair pass."""
+    nf = cfg.n_fluid
+    nb, d, r, valid = _pairs(x, idx, slice(0, nf), cfg)
+    w = jnp.where(valid, cfg.kernel.w(r, cfg.h), 0.0)
+    kernel_sum = mass[:nf] * cfg.kernel.w(jnp.zeros(()), cfg.h) + jnp.sum(_pad(mass)[nb] * w, -1)
+    if not cfg.delta_sph:
+        return kernel_sum, jnp.zeros_like(kernel_sum)
+    dw = jnp.where(valid, cfg.kernel.dw(r, cfg.h), 0.0)
+    grad = (dw / r)[..., None] * d
+    return kernel_sum, _delta_term(d, r, valid, grad, nb, rho, mass, params, cfg)
+
+
 def continuity_rate(x, v, rho, mass, idx, params: Params, cfg: Config):
     """dρ_a/dt = Σ_b m_b v_ab·∇_a W_ab (+ δ-SPH diffusion), for fluid rows."""
     nf = cfg.n_fluid
@@ -564,14 +583,18 @@ def time_step(state: State, params: Params):
 # ----------------------------------------------------------------------------
 
 
-def _update_density_pressure(x, v, rho_old, p_old, mass, idx, params, cfg, dt):
+def _update_density_pressure(x, v, rho_old, p_old, kernel_sum_old, mass, idx, params, cfg, dt):
     nf = cfg.n_fluid
+    kernel_sum, diffusion = _kernel_sum_and_delta(x, rho_old, mass, idx, params, cfg)
     if cfg.density == "summation":
-        rho_f = summation_density(x, mass, idx, cfg)
-        if cfg.delta_sph:
-            rho_f = rho_f + dt * _delta_only(x, rho_old, mass, idx, params, cfg)
+        rho_f = kernel_sum + dt * diffusion
+        kernel_sum = kernel_sum_old  # (0,): not carried
     else:
-        rho_f = rho_old[:nf] + dt * continuity_rate(x, v, rho_old, mass, idx, params, cfg)
+        # Continuity, integrated exactly along the drift (whatever velocity moved the particles): dρ_a/dt =
+        # Σ_b m_b v_ab·∇_a W_ab is dS_a/dt, so the change over the step is S_a(x_new) - S_a(x_old).  The flux
+        # dt Σ_b m_b v½_ab·∇_a W_ab at x_new alone (explicit Euler, this code before) is first order: its energy
+        # error grows like dt (docs/sph.md, "Time").
+        rho_f = rho_old[:nf] + (kernel_sum - kernel_sum_old) + dt * diffusion
     p_f = pressure_of(rho_f, params, cfg)
     rho = rho_old.at[:nf].set(rho_f)
     p = p_old.at[:nf].set(p_f)
@@ -582,25 +605,18 @@ def _update_density_pressure(x, v, rho_old, p_old, mass, idx, params, cfg, dt):
         p = p.at[nf:].set(p_w)
     else:
         ghost = jnp.zeros((0, cfg.dim), x.dtype)
-    return rho, p, ghost
+    return rho, p, ghost, kernel_sum
 
 
-def _fluid_pass_xla(x, v, rho_old, p_old, mass, idx, dt, params, cfg, advection=None):
-    """Density (and walls) at the drifted positions, then the forces: ``(rho, p, acc_f, corr_f, closest)``.
+def _fluid_pass_xla(x, v, rho_old, p_old, kernel_sum_old, mass, idx, dt, params, cfg, advection=None):
+    """Density (and walls) at the drifted positions, then the forces:
+    ``(rho, p, acc_f, corr_f, closest, kernel_sum)`` (``kernel_sum``: State.kernel_sum at ``x``).
 
     The XLA reference of the native kernel (:mod:`particlejax.sph.native`), whose backward pass is this
     function's VJP."""
-    rho, p, ghost = _update_density_pressure(x, v, rho_old, p_old, mass, idx, params, cfg, dt)
+    rho, p, ghost, kernel_sum = _update_density_pressure(x, v, rho_old, p_old, kernel_sum_old, mass, idx, params, cfg, dt)
     acc_f, corr_f, closest = forces(x, v, rho, p, mass, ghost, idx, params, cfg, advection)
-    return rho, p, acc_f, corr_f, closest
-
-
-def _delta_only(x, rho, mass, idx, params, cfg):
-    nf = cfg.n_fluid
-    nb, d, r, valid = _pairs(x, idx, slice(0, nf), cfg)
-    dw = jnp.where(valid, cfg.kernel.dw(r, cfg.h), 0.0)
-    grad = (dw / r)[..., None] * d
-    return _delta_term(d, r, valid, grad, nb, rho, mass, params, cfg)
+    return rho, p, acc_f, corr_f, closest, kernel_sum
 
 
 def step(state: State, params: Params) -> State:
@@ -608,6 +624,11 @@ def step(state: State, params: Params) -> State:
     check_precision(state, params)
     cfg = state.config
     nf = cfg.n_fluid
+    if cfg.density == "continuity" and state.kernel_sum.shape != (nf,):
+        from particlejax.core import ParameterError
+
+        raise ParameterError(f"state.kernel_sum has shape {state.kernel_sum.shape}; continuity density needs ({nf},): build the "
+                             "state with Scene.build, or pass it through sph.initialise_forces after changing Config.density")
     dt = time_step(state, params)
     fluid = (jnp.arange(cfg.n_total) < nf)[:, None]
     v_half = state.velocity + jnp.where(fluid, 0.5 * dt * state.acceleration, 0.0)
@@ -621,11 +642,12 @@ def step(state: State, params: Params) -> State:
     if cfg.backend == "native":
         from particlejax.sph import native
 
-        rho, p, acc_f, corr_f, closest = native.fluid_pass(x, v_half, state.density, state.pressure, state.mass, nbrs.idx, dt, params, cfg)
+        rho, p, acc_f, corr_f, closest, kernel_sum = native.fluid_pass(x, v_half, state.density, state.pressure, state.kernel_sum,
+                                                                       state.mass, nbrs.idx, dt, params, cfg)
     else:
         advection = drift[:nf] if cfg.transport_velocity else None
-        rho, p, acc_f, corr_f, closest = _fluid_pass_xla(x, v_half, state.density, state.pressure, state.mass, nbrs.idx, dt, params, cfg,
-                                                         advection)
+        rho, p, acc_f, corr_f, closest, kernel_sum = _fluid_pass_xla(x, v_half, state.density, state.pressure, state.kernel_sum,
+                                                                     state.mass, nbrs.idx, dt, params, cfg, advection)
     acc = state.acceleration.at[:nf].set(acc_f)
     corr = state.velocity_correction.at[:nf].set(corr_f)
     v = v_half + jnp.where(fluid, 0.5 * dt * acc, 0.0)
@@ -642,6 +664,7 @@ def step(state: State, params: Params) -> State:
         time=state.time + dt,
         dt_last=dt,
         closest_wall=jnp.minimum(state.closest_wall, jax.lax.stop_gradient(closest)),
+        kernel_sum=kernel_sum,
     )
 
 
@@ -651,10 +674,12 @@ def initialise_forces(state: State, params: Params) -> State:
     cfg = state.config
     nf = cfg.n_fluid
     nbrs = state.nbrs
+    kernel_sum = state.kernel_sum
     if cfg.density == "summation":
         rho_f = summation_density(state.position, state.mass, nbrs.idx, cfg)
     else:
         rho_f = state.density[:nf]
+        kernel_sum = summation_density(state.position, state.mass, nbrs.idx, cfg)
     p_f = pressure_of(rho_f, params, cfg)
     rho = state.density.at[:nf].set(rho_f)
     p = state.pressure.at[:nf].set(p_f)
@@ -672,6 +697,7 @@ def initialise_forces(state: State, params: Params) -> State:
         pressure=p,
         acceleration=state.acceleration.at[:nf].set(acc_f),
         velocity_correction=state.velocity_correction.at[:nf].set(corr_f),
+        kernel_sum=kernel_sum,
     )
 
 

@@ -155,15 +155,16 @@ def _flags(cfg) -> int:
     return f
 
 
-def _ffi(x, v, rho_old, mass, idx, pvec, cfg):
+def _ffi(x, v, rho_old, kernel_sum_old, mass, idx, pvec, cfg):
     dtype = x.dtype
     name = TARGETS[str(jnp.dtype(dtype))]
     n, nf, dim = cfg.n_total, cfg.n_fluid, cfg.dim
     shapes = (jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((n,), dtype),
-              jax.ShapeDtypeStruct((nf, dim), dtype), jax.ShapeDtypeStruct((nf,), dtype))
+              jax.ShapeDtypeStruct((nf, dim), dtype), jax.ShapeDtypeStruct((nf,), dtype),
+              jax.ShapeDtypeStruct(kernel_sum_old.shape, dtype))
     call = jax.ffi.ffi_call(name, shapes, vmap_method="sequential")
     periodic = sum(1 << i for i, p in enumerate(cfg.periodic) if p)
-    return call(x, v, rho_old, mass, idx.astype(jnp.int32), pvec, n_fluid=np.int64(nf), kernel=np.int64(_KERNEL_CODE[cfg.kernel.name]),
+    return call(x, v, rho_old, kernel_sum_old, mass, idx.astype(jnp.int32), pvec, n_fluid=np.int64(nf), kernel=np.int64(_KERNEL_CODE[cfg.kernel.name]),
                 density=np.int64(0 if cfg.density == "summation" else 1), eos=np.int64(0 if cfg.eos == "tait" else 1),
                 flags=np.int64(_flags(cfg)), periodic=np.int64(periodic))
 
@@ -173,28 +174,29 @@ def _pass_fn(cfg):
     from particlejax.sph import model
 
     @jax.custom_vjp
-    def run(x, v, rho_old, p_old, mass, idx, dt, params):
+    def run(x, v, rho_old, p_old, kernel_sum_old, mass, idx, dt, params):
         pvec = _param_vector(params, cfg, dt, x.dtype)
-        rho, p, acc, closest = _ffi(x, v, rho_old, mass, idx, pvec, cfg)
-        return rho, p, acc, jnp.zeros_like(acc), closest
+        rho, p, acc, closest, kernel_sum = _ffi(x, v, rho_old, kernel_sum_old, mass, idx, pvec, cfg)
+        return rho, p, acc, jnp.zeros_like(acc), closest, kernel_sum
 
-    def fwd(x, v, rho_old, p_old, mass, idx, dt, params):
-        return run(x, v, rho_old, p_old, mass, idx, dt, params), (x, v, rho_old, p_old, mass, idx, dt, params)
+    def fwd(x, v, rho_old, p_old, kernel_sum_old, mass, idx, dt, params):
+        args = (x, v, rho_old, p_old, kernel_sum_old, mass, idx, dt, params)
+        return run(*args), args
 
     def bwd(res, ct):
-        x, v, rho_old, p_old, mass, idx, dt, params = res
+        x, v, rho_old, p_old, kernel_sum_old, mass, idx, dt, params = res
 
-        def ref(x, v, rho_old, p_old, mass, dt, params):
-            return model._fluid_pass_xla(x, v, rho_old, p_old, mass, idx, dt, params, cfg)
+        def ref(x, v, rho_old, p_old, kernel_sum_old, mass, dt, params):
+            return model._fluid_pass_xla(x, v, rho_old, p_old, kernel_sum_old, mass, idx, dt, params, cfg)
 
-        _, vjp = jax.vjp(ref, x, v, rho_old, p_old, mass, dt, params)
+        _, vjp = jax.vjp(ref, x, v, rho_old, p_old, kernel_sum_old, mass, dt, params)
         g = vjp(ct)
-        return (*g[:5], None, *g[5:])
+        return (*g[:6], None, *g[6:])
 
     run.defvjp(fwd, bwd)
     return run
 
 
-def fluid_pass(x, v, rho_old, p_old, mass, idx, dt, params, cfg):
-    """Native counterpart of ``model._fluid_pass_xla``: (rho, p, acc_fluid, correction_fluid, closest_wall)."""
-    return _pass_fn(cfg)(x, v, rho_old, p_old, mass, idx, dt, params)
+def fluid_pass(x, v, rho_old, p_old, kernel_sum_old, mass, idx, dt, params, cfg):
+    """Native counterpart of ``model._fluid_pass_xla``: (rho, p, acc_fluid, correction_fluid, closest_wall, kernel_sum)."""
+    return _pass_fn(cfg)(x, v, rho_old, p_old, kernel_sum_old, mass, idx, dt, params)

@@ -423,6 +423,7 @@ class Scene:
             time=jnp.zeros((), dtype),
             dt_last=jnp.zeros((), dtype),
             closest_wall=jnp.full((cfg.n_fluid,), jnp.inf, dtype),
+            kernel_sum=jnp.zeros((cfg.n_fluid if cfg.density == "continuity" else 0,), dtype),  # set by initialise_forces
             config=cfg,
             neighbor_fns=holder,
         )

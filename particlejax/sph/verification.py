@@ -232,6 +232,13 @@ def dam_break(size: str) -> list[Row]:
 
 
 # --------------------------------------------------------------------------- conservation
+# Kick-drift-kick with the continuity density integrated exactly over the drift (model.py) is second order:
+# measured ΔE/E 4.7e-5 (small, 400 steps) and 6.3e-5 (full, 2000 steps) at dt = 0.25 h/c.  A first-order
+# density update (the flux at the drift's end only, the update before) gives 2.0e-3 and 1.9e-2, which this
+# tolerance refuses.
+CONSERVATION_ENERGY_TOLERANCE = 5e-4
+
+
 def conservation(size: str) -> list[Row]:
     """Periodic box, no physical viscosity: momentum exact (pairwise antisymmetric forces), energy drift O(dt²)."""
     from particlejax.sph import Scene, total_energy, total_momentum
@@ -253,7 +260,8 @@ def conservation(size: str) -> list[Row]:
         rows.append(Row.compare(M, "conservation", f"|ΔP| / Σm|v| after {n_steps} steps, α={alpha}", 0.0, dp, 1e-5, "Newton's third law (symmetric pair forces)", scale=1.0))
         if alpha == 0.0:
             de = abs(float(total_energy(res.state, params)) - e0) / e0
-            rows.append(Row.compare(M, "conservation", f"|ΔE| / E after {n_steps} steps, α=0", 0.0, de, 5e-3, "energy of the barotropic fluid (kinetic + ∫p/ρ² dρ)", scale=1.0))
+            rows.append(Row.compare(M, "conservation", f"|ΔE| / E after {n_steps} steps, α=0", 0.0, de, CONSERVATION_ENERGY_TOLERANCE,
+                                    "energy of the barotropic fluid (kinetic + ∫p/ρ² dρ)", scale=1.0))
     return rows
 
 

@@ -3,7 +3,9 @@
 // The same maths as particlejax/sph/model.py `_fluid_pass_xla` (its XLA version), particle by particle,
 // over the Dense neighbour table idx (N, K) (entry N = empty):
 //   1. fluid rows: density by summation  rho_a = m_a W(0) + sum_b m_b W_ab  (+ dt * delta term)
-//      or by continuity  rho_a = rho_a^old + dt (sum_b m_b v_ab . grad_a W_ab + delta term);
+//      or by continuity, integrated exactly over the drift: d rho_a / dt = sum_b m_b v_ab . grad_a W_ab is the
+//      time derivative of the kernel sum S_a = m_a W(0) + sum_b m_b W_ab, so
+//      rho_a = rho_a^old + S_a(x) - S_a^old + dt * delta term  (S_a^old: the last pass's, State.kernel_sum);
 //      delta-SPH (Molteni & Colagrossi 2009, hydrostatic part removed as Fourtakas et al. 2019) on the old
 //      densities, fluid pairs only; pressure from the Tait or linear EOS;
 //   2. wall rows (Adami, Hu & Adams 2012): p_w = (sum_f p_f W + g . sum_f rho_f r_wf W) / sum_f W,
@@ -13,9 +15,11 @@
 // One OpenMP parallel region, three loops (implicit barriers between them); each row is written by one
 // thread only, so the result does not depend on the thread count.
 //
-// XLA FFI handler (jax.ffi): arguments x (N, D), v (N, D), rho_old (N), mass (N), idx (N, K) int32,
+// XLA FFI handler (jax.ffi): arguments x (N, D), v (N, D), rho_old (N), kernel_sum_old (n_fluid with
+// continuity density, else 0), mass (N), idx (N, K) int32,
 // params [dt, c0, rho0, alpha, nu, delta, p_bg, damping, gamma, h, cutoff^2, eta^2, w_scale, dw_scale,
-// g_0..g_{D-1}, box_0..box_{D-1}]; results rho (N), p (N), acc (n_fluid, D), closest (n_fluid);
+// g_0..g_{D-1}, box_0..box_{D-1}]; results rho (N), p (N), acc (n_fluid, D), closest (n_fluid), kernel_sum
+// (S_a at x; the size of kernel_sum_old);
 // attributes n_fluid, kernel (0 gaussian, 1 cubic spline, 2 Wendland C2), density (0 summation,
 // 1 continuity), eos (0 Tait, 1 linear), flags (bits: 1 artificial viscosity, 2 laminar viscosity,
 // 4 delta-SPH, 8 gravity, 16 no-slip, 32 damping, 64 wall pressure floor at p_bg), periodic (bit per axis).
@@ -105,8 +109,9 @@ inline bool pair(const T* x, int64_t a, int64_t b, int64_t n, const P<T>& p, int
 }
 
 template <typename T, int D>
-void run(const T* x, const T* v, const T* rho_old, const T* mass, const int32_t* idx, int64_t n, int64_t nf, int64_t K,
-         const P<T>& p, int dens, int eos, int64_t flags, int64_t periodic, T* rho, T* pr, T* acc, T* closest) {
+void run(const T* x, const T* v, const T* rho_old, const T* sum_old, const T* mass, const int32_t* idx, int64_t n, int64_t nf,
+         int64_t K, const P<T>& p, int dens, int eos, int64_t flags, int64_t periodic, T* rho, T* pr, T* acc, T* closest,
+         T* sum_new) {
   const int64_t nw = n - nf;
   std::vector<T> ghost(size_t(nw) * D + 1);
   const bool gravity = flags & GRAVITY, delta = flags & DELTA;
@@ -124,19 +129,12 @@ void run(const T* x, const T* v, const T* rho_old, const T* mass, const int32_t*
         const int64_t b = nb[j];
         if (!pair<T, D>(x, a, b, n, p, periodic, d, r)) continue;
         const T mb = mass[b];
-        if (dens == 0) {
-          sum += mb * kw<T>(r, p);
-        }
-        if (dens == 1 || delta) {
+        sum += mb * kw<T>(r, p);
+        if (delta) {
           const T dwr = kdw<T>(r, p) / r;
           T grad[D];
           for (int k = 0; k < D; ++k) grad[k] = dwr * d[k];
-          if (dens == 1) {
-            T vg = T(0);
-            for (int k = 0; k < D; ++k) vg += (v[a * D + k] - v[b * D + k]) * grad[k];
-            sum += mb * vg;
-          }
-          if (delta && b < nf) {
+          if (b < nf) {
             T drho = rho_old[a] - rho_old[b];
             if (gravity) {
               T gd = T(0);
@@ -149,12 +147,15 @@ void run(const T* x, const T* v, const T* rho_old, const T* mass, const int32_t*
           }
         }
       }
+      const T kernel_sum = mass[a] * w0 + sum;
+      const T dterm = delta ? p.dt * (p.delta * p.h * p.c0 * dsum) : T(0);
       T ra;
-      const T dterm = delta ? p.delta * p.h * p.c0 * dsum : T(0);
-      if (dens == 0)
-        ra = mass[a] * w0 + sum + (delta ? p.dt * dterm : T(0));
-      else
-        ra = rho_old[a] + p.dt * (sum + dterm);
+      if (dens == 0) {
+        ra = kernel_sum + dterm;
+      } else {
+        ra = rho_old[a] + (kernel_sum - sum_old[a]) + dterm;
+        sum_new[a] = kernel_sum;
+      }
       rho[a] = ra;
       pr[a] = eos_p<T>(ra, p, eos);
     }
@@ -238,9 +239,11 @@ void run(const T* x, const T* v, const T* rho_old, const T* mass, const int32_t*
 }
 
 template <ffi::DataType DT>
-ffi::Error SphPassImpl(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> rho_old, ffi::Buffer<DT> mass,
+ffi::Error SphPassImpl(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> rho_old, ffi::Buffer<DT> kernel_sum_old,
+                       ffi::Buffer<DT> mass,
                        ffi::Buffer<ffi::DataType::S32> idx, ffi::Buffer<DT> prm, ffi::ResultBuffer<DT> rho,
-                       ffi::ResultBuffer<DT> pr, ffi::ResultBuffer<DT> acc, ffi::ResultBuffer<DT> closest, int64_t n_fluid,
+                       ffi::ResultBuffer<DT> pr, ffi::ResultBuffer<DT> acc, ffi::ResultBuffer<DT> closest,
+                       ffi::ResultBuffer<DT> kernel_sum, int64_t n_fluid,
                        int64_t kernel, int64_t density, int64_t eos, int64_t flags, int64_t periodic) {
   using T = ffi::NativeType<DT>;
   auto xd = x.dimensions();
@@ -252,6 +255,9 @@ ffi::Error SphPassImpl(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> rho
   if (dim < 1 || dim > 3) return ffi::Error::InvalidArgument("sph_pass: dim must be 1, 2 or 3");
   if (prm.element_count() != size_t(14 + 2 * dim)) return ffi::Error::InvalidArgument("sph_pass: params size mismatch");
   if (n_fluid < 0 || n_fluid > n) return ffi::Error::InvalidArgument("sph_pass: bad n_fluid");
+  const size_t sums = density == 1 ? size_t(n_fluid) : 0;
+  if (kernel_sum_old.element_count() != sums || kernel_sum->element_count() != sums)
+    return ffi::Error::InvalidArgument("sph_pass: kernel_sum must have n_fluid entries with continuity density, else 0");
   const T* q = prm.typed_data();
   P<T> p;
   p.dt = q[0]; p.c0 = q[1]; p.rho0 = q[2]; p.alpha = q[3]; p.nu = q[4]; p.delta = q[5]; p.pbg = q[6];
@@ -265,6 +271,8 @@ ffi::Error SphPassImpl(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> rho
   const T* xs = x.typed_data();
   const T* vs = v.typed_data();
   const T* ro = rho_old.typed_data();
+  const T* so = kernel_sum_old.typed_data();
+  T* s_out = kernel_sum->typed_data();
   const T* ms = mass.typed_data();
   const int32_t* ix = idx.typed_data();
   T* r_out = rho->typed_data();
@@ -272,11 +280,14 @@ ffi::Error SphPassImpl(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> rho
   T* a_out = acc->typed_data();
   T* c_out = closest->typed_data();
   if (dim == 1)
-    run<T, 1>(xs, vs, ro, ms, ix, n, n_fluid, K, p, int(density), int(eos), flags, periodic, r_out, p_out, a_out, c_out);
+    run<T, 1>(xs, vs, ro, so, ms, ix, n, n_fluid, K, p, int(density), int(eos), flags, periodic, r_out, p_out, a_out, c_out,
+              s_out);
   else if (dim == 2)
-    run<T, 2>(xs, vs, ro, ms, ix, n, n_fluid, K, p, int(density), int(eos), flags, periodic, r_out, p_out, a_out, c_out);
+    run<T, 2>(xs, vs, ro, so, ms, ix, n, n_fluid, K, p, int(density), int(eos), flags, periodic, r_out, p_out, a_out, c_out,
+              s_out);
   else
-    run<T, 3>(xs, vs, ro, ms, ix, n, n_fluid, K, p, int(density), int(eos), flags, periodic, r_out, p_out, a_out, c_out);
+    run<T, 3>(xs, vs, ro, so, ms, ix, n, n_fluid, K, p, int(density), int(eos), flags, periodic, r_out, p_out, a_out, c_out,
+              s_out);
   return ffi::Error::Success();
 }
 
@@ -286,8 +297,10 @@ ffi::Error SphPassImpl(ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<DT> rho
       .Arg<ffi::Buffer<DT>>()                                                                                         \
       .Arg<ffi::Buffer<DT>>()                                                                                         \
       .Arg<ffi::Buffer<DT>>()                                                                                         \
+      .Arg<ffi::Buffer<DT>>()                                                                                         \
       .Arg<ffi::Buffer<ffi::DataType::S32>>()                                                                         \
       .Arg<ffi::Buffer<DT>>()                                                                                         \
+      .Ret<ffi::Buffer<DT>>()                                                                                         \
       .Ret<ffi::Buffer<DT>>()                                                                                         \
       .Ret<ffi::Buffer<DT>>()                                                                                         \
       .Ret<ffi::Buffer<DT>>()                                                                                         \
