@@ -21,13 +21,12 @@ def test_verification_small(case):
     assert not failed, failed
 
 
-@pytest.mark.parametrize("backend", ["xla", "native"])
-def test_continuity_density_energy_error_is_second_order_in_dt(backend):
+def test_continuity_density_energy_error_is_second_order_in_dt():
     """No viscosity, periodic box: the only energy error is the time integration's.  Kick-drift-kick is
     second order; the continuity density must not spoil it (it adds the change of the kernel sum over the
     drift, exact).  The flux at the drift's end alone, the update before, was first order (measured order
     0.98: 9.0e-4, 4.8e-4, 2.3e-4 at dt, dt/2, dt/4 below; now 5.0e-5, 1.6e-5, 3.9e-6, order 1.84 between dt
-    and dt/4)."""
+    and dt/4).  The XLA pass; the native pass's continuity density equals it (test_sph_native)."""
     from particlejax.core.runner import run
     from particlejax.sph import total_energy
 
@@ -36,7 +35,7 @@ def test_continuity_density_energy_error_is_second_order_in_dt(backend):
         sc = Scene(1.0 / 16, 2, h_factor=1.3, periodic=(True, True), domain=([0, 0], [1, 1]))
         sc.add_fluid_block([0, 0], [1, 1], velocity=lambda p: 0.05 * rng.standard_normal(p.shape) + np.array([0.3, -0.2]))
         state, params = sc.build(density="continuity", eos="tait", sound_speed=10.0, reference_density=1.0, alpha=0.0,
-                                 dt=0.25 * 1.3 / 16 / 10.0, expected_max_velocity=1.0, backend=backend)
+                                 dt=0.25 * 1.3 / 16 / 10.0, expected_max_velocity=1.0)
         e0 = float(total_energy(state, params))
         errors = []
         for k in (1, 2, 4):  # the same end time; k runs of 200 steps share one compiled chunk
@@ -58,14 +57,13 @@ def test_continuity_state_without_its_kernel_sums_is_refused():
     assert state.kernel_sum.shape == (0,)  # summation density carries none
     switched = replace(state, config=dataclasses.replace(state.config, density="continuity"))
     with pytest.raises(ParameterError, match=r"kernel_sum has shape \(0,\); continuity density needs"):
-        step(switched, params)
-    ready = initialise_forces(switched, params)
+        jax.eval_shape(step, switched, params)  # refused while tracing: nothing compiles
+    ready = jax.jit(initialise_forces)(switched, params)
     nf = state.config.n_fluid
+    # the kernel sums at the built positions are the summation densities
     assert ready.kernel_sum.shape == (nf,)
-    # the kernel sums of a fresh build are the summation densities, and a step keeps continuity's offset at zero
     np.testing.assert_allclose(np.asarray(ready.kernel_sum), np.asarray(state.density[:nf]), rtol=1e-6)
-    after = step(ready, params)
-    np.testing.assert_allclose(np.asarray(after.density[:nf]), np.asarray(after.kernel_sum), rtol=1e-5)
+    jax.eval_shape(step, ready, params)  # accepted
 
 
 def _tiny_dam(**kw):

@@ -375,38 +375,25 @@ def _pairs(x, idx, rows, cfg: Config):
 
 def summation_density(x, mass, idx, cfg: Config):
     """ρ_a = m_a W(0) + Σ_b m_b W_ab over fluid and wall neighbours (seed eq. 33, with W not ∇W)."""
-    nf = cfg.n_fluid
-    nb, d, r, valid = _pairs(x, idx, slice(0, nf), cfg)
+    nb, _, r, valid = _pairs(x, idx, slice(0, cfg.n_fluid), cfg)
+    return _kernel_sum(nb, r, valid, mass, cfg)
+
+
+def _kernel_sum(nb, r, valid, mass, cfg: Config):
     w = jnp.where(valid, cfg.kernel.w(r, cfg.h), 0.0)
-    mb = _pad(mass)[nb]
-    return mass[:nf] * cfg.kernel.w(jnp.zeros(()), cfg.h) + jnp.sum(mb * w, -1)
+    return mass[: cfg.n_fluid] * cfg.kernel.w(jnp.zeros(()), cfg.h) + jnp.sum(_pad(mass)[nb] * w, -1)
 
 
 def _kernel_sum_and_delta(x, rho, mass, idx, params: Params, cfg: Config):
-    """(S_a = m_a W(0) + Σ_b m_b W_ab, the δ-SPH rate or 0) at positions ``x`` for fluid rows, from one pair pass."""
-    nf = cfg.n_fluid
-    nb, d, r, valid = _pairs(x, idx, slice(0, nf), cfg)
-    w = jnp.where(valid, cfg.kernel.w(r, cfg.h), 0.0)
-    kernel_sum = mass[:nf] * cfg.kernel.w(jnp.zeros(()), cfg.h) + jnp.sum(_pad(mass)[nb] * w, -1)
+    """(the kernel sums S_a of :func:`summation_density`, the δ-SPH rate or 0) at positions ``x``, from one
+    pair pass.  Continuity density's rate Σ_b m_b v_ab·∇_a W_ab is dS_a/dt (see ``_update_density_pressure``)."""
+    nb, d, r, valid = _pairs(x, idx, slice(0, cfg.n_fluid), cfg)
+    kernel_sum = _kernel_sum(nb, r, valid, mass, cfg)
     if not cfg.delta_sph:
         return kernel_sum, jnp.zeros_like(kernel_sum)
     dw = jnp.where(valid, cfg.kernel.dw(r, cfg.h), 0.0)
     grad = (dw / r)[..., None] * d
     return kernel_sum, _delta_term(d, r, valid, grad, nb, rho, mass, params, cfg)
-
-
-def continuity_rate(x, v, rho, mass, idx, params: Params, cfg: Config):
-    """dρ_a/dt = Σ_b m_b v_ab·∇_a W_ab (+ δ-SPH diffusion), for fluid rows."""
-    nf = cfg.n_fluid
-    nb, d, r, valid = _pairs(x, idx, slice(0, nf), cfg)
-    dw = jnp.where(valid, cfg.kernel.dw(r, cfg.h), 0.0)
-    grad = (dw / r)[..., None] * d
-    mb = _pad(mass)[nb]
-    vab = v[:nf, None, :] - _pad(v)[nb]
-    rate = jnp.sum(mb * jnp.sum(vab * grad, -1), -1)
-    if cfg.delta_sph:
-        rate = rate + _delta_term(d, r, valid, grad, nb, rho, mass, params, cfg)
-    return rate
 
 
 def _delta_term(d, r, valid, grad, nb, rho, mass, params, cfg):
