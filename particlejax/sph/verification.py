@@ -278,7 +278,8 @@ TOY_STAR_SPEED_TOLERANCE = 0.01
 def toy_star(size: str) -> list[Row]:
     """2D toy star (Monaghan & Price 2006): p = K ρ², force -ν r, at rest ρ = ν/(4K)(R² - r²).
 
-    A uniform disc of M/N-mass particles relaxes with damping -λv (λ = 1, t = 8: KE falls by > 10⁴).
+    A uniform disc of M/N-mass particles relaxes with damping -λv (λ = 1; at 40 across the rms speed falls
+    from 13.5% of c_centre at t ≈ 1.5 to 0.28% at t = 10.7, the kinetic energy by ~2300).
     Rows: the radial density profile (ring averages) inside 0.7 R against the parabola, in units of ρ_c;
     the rms radius against R/√3 (the parabola's, a global check that includes the surface); the residual
     rms speed.  Tolerance 2% of ρ_c inside 0.7 R: the summation density smooths the parabola over the kernel
