@@ -31,11 +31,7 @@ def test_continuity_density_energy_error_is_second_order_in_dt():
     from particlejax.sph import total_energy
 
     with precision("float64"):  # round-off far below the 4e-6 at dt/4
-        rng = np.random.default_rng(1)
-        sc = Scene(1.0 / 16, 2, h_factor=1.3, periodic=(True, True), domain=([0, 0], [1, 1]))
-        sc.add_fluid_block([0, 0], [1, 1], velocity=lambda p: 0.05 * rng.standard_normal(p.shape) + np.array([0.3, -0.2]))
-        state, params = sc.build(density="continuity", eos="tait", sound_speed=10.0, reference_density=1.0, alpha=0.0,
-                                 dt=0.25 * 1.3 / 16 / 10.0, expected_max_velocity=1.0)
+        state, params = verification.periodic_box(16, 0.0, np.random.default_rng(1))  # the small conservation case
         e0 = float(total_energy(state, params))
         errors = []
         for k in (1, 2, 4):  # the same end time; k runs of 200 steps share one compiled chunk

@@ -239,19 +239,27 @@ def dam_break(size: str) -> list[Row]:
 CONSERVATION_ENERGY_TOLERANCE = 5e-4
 
 
+def periodic_box(n: int, alpha: float, rng):
+    """The `conservation` scene: n x n particles in a periodic unit box, Tait, continuity density, no
+    viscosity, velocities (0.3, -0.2) + 0.05 N(0, 1) from ``rng``, dt = 0.25 h / c (c = 10)."""
+    from particlejax.sph import Scene
+
+    scene = Scene(1.0 / n, 2, h_factor=1.3, periodic=(True, True), domain=([0, 0], [1, 1]))
+    scene.add_fluid_block([0, 0], [1, 1], velocity=lambda p: 0.05 * rng.standard_normal(p.shape) + np.array([0.3, -0.2]))
+    h = 1.3 / n
+    return scene.build(density="continuity", eos="tait", sound_speed=10.0, reference_density=1.0, alpha=alpha, dt=0.25 * h / 10.0,
+                       expected_max_velocity=1.0)
+
+
 def conservation(size: str) -> list[Row]:
     """Periodic box, no physical viscosity: momentum exact (pairwise antisymmetric forces), energy drift O(dt²)."""
-    from particlejax.sph import Scene, total_energy, total_momentum
+    from particlejax.sph import total_energy, total_momentum
 
     n, n_steps = (30, 2000) if size == "full" else (16, 400)
-    dx = 1.0 / n
     rng = np.random.default_rng(1)
     rows = []
     for alpha in (0.0, 0.1):
-        scene = Scene(dx, 2, h_factor=1.3, periodic=(True, True), domain=([0, 0], [1, 1]))
-        scene.add_fluid_block([0, 0], [1, 1], velocity=lambda p: 0.05 * rng.standard_normal(p.shape) + np.array([0.3, -0.2]))
-        h = 1.3 * dx
-        state, params = scene.build(density="continuity", eos="tait", sound_speed=10.0, reference_density=1.0, alpha=alpha, dt=0.25 * h / 10.0, expected_max_velocity=1.0)
+        state, params = periodic_box(n, alpha, rng)
         p0 = np.asarray(total_momentum(state))
         e0 = float(total_energy(state, params))
         res = _run(state, params, n_steps, save_every=n_steps // 4)
