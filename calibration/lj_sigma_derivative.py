@@ -8,16 +8,34 @@ against secants of RUNS independent runs at theta e^{+-h} (h = 0.01, 0.02); the 
 two runs recomputed in float64 on the same samples.  r_c = 2.5 sigma for N = 108, 3 sigma otherwise.
 Writes calibration/results/lj_sigma_derivative_<N>.json.  Results: docs/calibration.md (MD section).
 """
+import argparse
 import os
-import sys, math, time, json
+import math, time, json
+
+
+def _at_least(low):
+    def parse(text):
+        value = int(text)
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {value}")
+        return value
+    return parse
+
+
+cli = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+# the library checks the rest: N = 4 k^3 (an fcc start) and a box of at least 2 r_cut
+cli.add_argument("N", nargs="?", type=_at_least(1), default=108, help="atoms, 4 k^3 (default 108)")
+# the standard errors over runs need two runs at least
+cli.add_argument("RUNS", nargs="?", type=_at_least(2), default=6, help="independent runs per estimate (>= 2; default 6)")
+cli.add_argument("N_EQUILIBRATE", nargs="?", type=_at_least(0), default=500, help="equilibration steps per run (default 500)")
+args = cli.parse_args()
+
 import numpy as np, jax.numpy as jnp
 from particlejax.calibrate import md as cmd
 from particlejax.core import precision
 
 EPS, SIG = cmd.ARGON["epsilon"], cmd.ARGON["sigma"]
-N = int(sys.argv[1]) if len(sys.argv) > 1 else 108
-RUNS = int(sys.argv[2]) if len(sys.argv) > 2 else 6
-NEQ = int(sys.argv[3]) if len(sys.argv) > 3 else 500
+N, RUNS, NEQ = args.N, args.RUNS, args.N_EQUILIBRATE
 rc = 2.5 if N == 108 else 3.0
 system = cmd.LJSystem(N, r_cut=rc * SIG, mass=EPS / SIG**2)
 point = cmd.StatePoint(0.85 * EPS, 0.86 / SIG**3)

@@ -9,6 +9,7 @@ model (and its resolution) recovers the physical viscosity.
 
 from __future__ import annotations
 
+import argparse
 import os
 
 import numpy as np
@@ -45,4 +46,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    # no options: the parser gives `--help` (which must not overwrite the shipped targets) and refuses typos
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     main()

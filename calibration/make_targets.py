@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 
 import jax
@@ -38,4 +39,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    # no options: the parser gives `--help` (which must not overwrite the shipped targets) and refuses typos
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     main()

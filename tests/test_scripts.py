@@ -113,9 +113,25 @@ def _has_parser(path: pathlib.Path) -> bool:
     return "parse_args(" in text or ("__main__" in text and "import main" in text)
 
 
+def _is_helper(path: pathlib.Path) -> bool:
+    """A module a sibling script imports (benchmarks/_calib_common.py), with no ``__main__`` block."""
+    if "__main__" in path.read_text():
+        return False
+    siblings = (p for p in path.parent.glob("*.py") if p != path)
+    return any(module == path.stem for p in siblings for _, module, _ in _imports(p))
+
+
+def test_every_script_but_a_helper_has_an_argument_parser():
+    # without one, `SCRIPT --help` runs the script (make_targets.py rewrote the shipped targets) and a
+    # mistyped option is ignored
+    bare = [_rel(p) for p in SCRIPTS if not _has_parser(p) and not _is_helper(p)]
+    assert not bare, f"scripts without an argument parser: {bare}"
+    assert sorted(p.name for p in SCRIPTS if _is_helper(p)) == ["_calib_common.py", "profile_fit.py"]
+
+
 def test_every_command_line_script_parses_help():
     scripts = [str(p) for p in SCRIPTS if _has_parser(p)]
-    assert len(scripts) >= 30
+    assert len(scripts) == len(SCRIPTS) - 2  # all but the two helpers
     env = dict(os.environ, MPLBACKEND="Agg", JAX_PLATFORMS="cpu")
     done = subprocess.run([sys.executable, "-c", _HELP_DRIVER, *scripts], capture_output=True, text=True,
                           timeout=600, env=env, cwd=ROOT)
