@@ -88,5 +88,8 @@ axes[-1].legend(fontsize=7)
 fig.tight_layout()
 fig.savefig(args.out, dpi=110)
 i = int(np.argmax(forces[:, 0]))
-print(f"wrote {args.out}; peak F_x = {forces[i, 0]:.4g} N at t = {times[i]:.3f} s; "
+# a coarse or short run may end before the front reaches the cylinder: no push, rather than "peak -0 N"
+peak = (f"peak F_x = {forces[i, 0]:.4g} N at t = {times[i]:.3f} s" if forces[i, 0] > 0.0
+        else f"F_x never positive up to t = {times[-1]:.3f} s (no downstream push on the cylinder)")
+print(f"wrote {args.out}; {peak}; "
       f"closest approach of fluid to any wall particle: {closest / dx:.2f} dx (entering a wall trips below 0.25 dx)")
