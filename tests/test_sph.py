@@ -21,6 +21,28 @@ def test_verification_small(case):
     assert not failed, failed
 
 
+def test_taylor_green_field_check_refuses_a_vortex_of_the_right_energy_but_the_wrong_field():
+    """The jax-cfd field row sees what the kinetic-energy rows cannot: the analytic vortex at t passes (jax-cfd's
+    own error, ~0.3%), the same speeds with the sign flipped, shifted by a quarter period, or decayed at twice
+    the viscosity fail."""
+    nu, t = 0.01, 0.46
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0.0, 1.0, (400, 2))
+
+    def vortex(p, viscosity):
+        a = np.exp(-8 * np.pi**2 * viscosity * t)
+        return a * np.stack([-np.cos(2 * np.pi * p[:, 0]) * np.sin(2 * np.pi * p[:, 1]),
+                             np.sin(2 * np.pi * p[:, 0]) * np.cos(2 * np.pi * p[:, 1])], -1)
+
+    check = verification.taylor_green_field_vs_jax_cfd
+    tolerance = verification.TAYLOR_GREEN_FIELD_TOLERANCE
+    assert check(x, vortex(x, nu), t, nu) < 0.01
+    # the vortex's rms speed is amplitude / sqrt(2)
+    assert check(x, -vortex(x, nu), t, nu) > 1.3  # sqrt(2)
+    assert check(x, vortex(np.mod(x + [0.25, 0.0], 1.0), nu), t, nu) > 0.8  # orthogonal fields: 1
+    assert check(x, vortex(x, 2 * nu), t, nu) > 2 * tolerance  # (1 - e^{-8 pi^2 nu t}) / sqrt(2) = 0.22
+
+
 def test_continuity_density_energy_error_is_second_order_in_dt():
     """No viscosity, periodic box: the only energy error is the time integration's.  Kick-drift-kick is
     second order; the continuity density must not spoil it (it adds the change of the kernel sum over the

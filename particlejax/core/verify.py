@@ -112,3 +112,30 @@ def write_json(rows: Sequence[Row], path: str) -> None:
     keys = ("method", "case", "quantity", "reference", "value", "rel_error", "tolerance", "passed", "source")
     with open(path, "w") as fh:
         json.dump([{k: r.as_dict()[k] for k in keys} for r in rows], fh, indent=2)
+
+
+def jax_cfd_taylor_green(n: int, viscosity: float, t_end: float, dt: float = 0.01):
+    """The independent reference of the fluid solvers' Taylor-Green cases: jax-cfd's semi-implicit
+    finite-volume Navier-Stokes (``jax_cfd.base``, a test extra) on an n x n staggered periodic grid.
+
+    jax-cfd's units: domain [0, 2 pi]^2, u = cos X sin Y, v = -sin X cos Y at t = 0, density 1, U = 1
+    (amplitude exp(-2 viscosity t)).  Runs to ``t_end`` with the step nearest ``dt`` that divides it.
+    Returns ``(computed, exact, offsets)``: the (u, v) face arrays (numpy, indexed [x, y]) at ``t_end``,
+    jax-cfd's analytic field there, and each component's grid offset (in cells).
+    """
+    import jax
+    import numpy as np
+
+    try:
+        import jax_cfd.base as cfd  # noqa: PLC0415 - optional dependency of the cross-checks only
+    except ModuleNotFoundError as err:
+        raise ModuleNotFoundError(f"the Taylor-Green cross-check needs jax-cfd, a test extra: pip install "
+                                  f"'particlejax[test]' ({err})", name=err.name) from err
+
+    problem = cfd.validation_problems.TaylorGreen((n, n), density=1.0, viscosity=viscosity)
+    steps = max(1, int(round(t_end / dt)))
+    stepper = cfd.equations.semi_implicit_navier_stokes(density=1.0, viscosity=viscosity, dt=t_end / steps, grid=problem.grid)
+    computed = jax.jit(cfd.funcutils.repeated(stepper, steps))(problem.velocity(0.0))
+    exact = problem.velocity(t_end)
+    return ([np.asarray(c.data, float) for c in computed], [np.asarray(c.data, float) for c in exact],
+            [tuple(c.offset) for c in computed])

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import precision
-from particlejax.core.verify import Case, Row
+from particlejax.core.verify import Case, Row, jax_cfd_taylor_green
 from particlejax.lbm import flows
 from particlejax.lbm import lattice as L
 from particlejax.lbm import model as M
@@ -152,8 +152,6 @@ def zou_he_channel(size: str) -> list[Row]:
 
 def taylor_green(size: str) -> list[Row]:
     """Decay vs exp(-2 nu k^2 t) and the velocity field vs jax-cfd at the same Re and time."""
-    import jax_cfd.base as cfd  # noqa: PLC0415 - optional dependency of this case only
-
     case = "taylor_green"
     rows = []
     n = 32 if size == "small" else 64
@@ -172,14 +170,10 @@ def taylor_green(size: str) -> list[Row]:
     tol = 1e-2 if n < 64 else 3e-3
     rows.append(_row(case, f"amplitude at t = Re/4 (n={n}, Ma={u0 * np.sqrt(3):.3f})", amp_ref, amp, tol, "analytic exp(-2 nu k^2 t)"))
     # jax-cfd: semi-implicit finite-volume Navier-Stokes on a staggered grid, same Re
-    problem = cfd.validation_problems.TaylorGreen((n, n), density=1.0, viscosity=1.0 / reynolds)
-    n_cfd = int(round(t_phys / 0.01))
-    dt = t_phys / n_cfd
-    stepper = cfd.equations.semi_implicit_navier_stokes(density=1.0, viscosity=1.0 / reynolds, dt=dt, grid=problem.grid)
-    v = jax.jit(cfd.funcutils.repeated(stepper, n_cfd))(problem.velocity(0.0))
-    u_cfd = np.asarray(v[0].data, float).T  # jax-cfd arrays are [x, y]
+    computed, exact, _ = jax_cfd_taylor_green(n, 1.0 / reynolds, t_phys)
+    u_cfd = computed[0].T  # jax-cfd arrays are [x, y]
     diff = float(np.max(np.abs(u_lbm - u_cfd)))
-    cfd_err = float(np.max(np.abs(u_cfd - np.asarray(problem.velocity(t_phys)[0].data).T)))
+    cfd_err = float(np.max(np.abs(u_cfd - exact[0].T)))
     rows.append(
         _row(case, "max|u_LBM - u_jax-cfd| / amplitude", 0.0, diff / amp_ref, 1.5e-2,
              f"jax-cfd 0.2.1 semi_implicit_navier_stokes, dt=0.01 (its own error vs analytic {cfd_err / amp_ref:.2%})")

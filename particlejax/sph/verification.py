@@ -151,16 +151,48 @@ def taylor_green_run(n: int = 30, t_end: float = 0.5, **overrides):
     return t, ke, vmax, rate, res
 
 
+# rms |u_SPH - u_jax-cfd| / amplitude at the particles: the jittered start's particle noise (the same against the
+# analytic field) is 3.4%, 4.0%, 3.3% for seeds 0, 1, 2 at 30² and 3.0% at 50²; jax-cfd's own error 0.3-0.45%
+TAYLOR_GREEN_FIELD_TOLERANCE = 0.05
+
+
+def taylor_green_field_vs_jax_cfd(position, velocity, t: float, nu: float, u0: float = 1.0, n_grid: int = 64) -> float:
+    """rms over the particles of |u_SPH - u_jax-cfd| / (U exp(-8π²νt)): the whole field, so a vortex of the right
+    energy but the wrong orientation, sign or position fails, which the kinetic-energy rows cannot see.
+
+    The SPH vortex u = -U cos 2πx sin 2πy on [0, 1]² is jax-cfd's cos X sin Y (2π-periodic, U = 1) at
+    X = 2πx + π, Y = 2πy; times scale by 2π (T = 2πt/U) and the viscosity by 2π (ν_cfd = 2πν/U).  jax-cfd's
+    staggered face values are sampled at the particles by periodic cubic splines (scipy.ndimage)."""
+    from scipy import ndimage
+
+    from particlejax.core.verify import jax_cfd_taylor_green
+
+    computed, _, offsets = jax_cfd_taylor_green(n_grid, 2.0 * math.pi * nu / u0, 2.0 * math.pi * u0 * t)
+    x = np.asarray(position, float)
+    cell = 2.0 * math.pi / n_grid
+    grid_x = np.mod(2.0 * math.pi * x[:, 0] + math.pi, 2.0 * math.pi) / cell
+    grid_y = np.mod(2.0 * math.pi * x[:, 1], 2.0 * math.pi) / cell
+    reference = np.stack([u0 * ndimage.map_coordinates(face, [grid_x - off[0], grid_y - off[1]], order=3, mode="grid-wrap")
+                          for face, off in zip(computed, offsets)], -1)
+    error = np.linalg.norm(np.asarray(velocity, float) - reference, axis=-1)
+    return float(np.sqrt(np.mean(error**2))) / (u0 * math.exp(-8.0 * math.pi**2 * nu * t))
+
+
 def taylor_green(size: str) -> list[Row]:
-    """Kinetic-energy decay rate 16 π² ν at Re = 100 (least-squares slope of log KE over the run)."""
+    """Kinetic-energy decay rate 16 π² ν at Re = 100 (least-squares slope of log KE over the run), and the final
+    velocity field against jax-cfd's at the same Re and time."""
     n, t_end = (50, 1.0) if size == "full" else (30, 0.5)
-    t, ke, vmax, rate, _ = taylor_green_run(n, t_end)
+    t, ke, vmax, rate, res = taylor_green_run(n, t_end)
     fit = -np.polyfit(t, np.log(ke), 1)[0]
     nu = 0.01
+    t_final = float(res.state.time)
+    field = taylor_green_field_vs_jax_cfd(res.state.position, res.state.velocity, t_final, nu)
     return [
         Row.compare(M, "taylor_green", f"KE decay rate, t in [0, {t_end}], {n}x{n}", rate, fit, 0.05, "Taylor-Green: KE ∝ exp(-16π²νt)"),
         Row.compare(M, "taylor_green", f"KE / analytic KE at t={t[-1]:.2f}", 1.0, ke[-1] / ke[0] / math.exp(-rate * t[-1]), 0.05, "Taylor-Green: KE ∝ exp(-16π²νt)"),
         Row.compare(M, "taylor_green", f"peak speed at t={t[-1]:.2f}", math.exp(-8 * math.pi**2 * nu * t[-1]), vmax, 0.10, "Taylor-Green: |u|max = U exp(-8π²νt); noise of the jittered start"),
+        Row.compare(M, "taylor_green", f"rms |u - u_jax-cfd| / amplitude at t={t_final:.2f}", 0.0, field, TAYLOR_GREEN_FIELD_TOLERANCE,
+                    "jax-cfd 0.2.1 semi_implicit_navier_stokes, 64², dt ≈ 0.01, same Re; noise of the jittered start", scale=1.0),
     ]
 
 
