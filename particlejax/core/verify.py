@@ -13,6 +13,8 @@ import dataclasses
 import importlib
 import json
 import math
+import sys
+import traceback
 from collections.abc import Callable, Sequence
 
 METHODS = ("dem", "sph", "lbm", "md", "calibrate")
@@ -86,12 +88,21 @@ def cases_for(method: str) -> list[Case]:
 
 
 def run_cases(methods: Sequence[str] | None = None, size: str = "full", case_filter: str | None = None) -> list[Row]:
+    """The rows of every matching case.  A case that raises gives one failed row naming the error (its traceback
+    goes to stderr) and the others still run: a full ``particlejax verify`` takes many minutes, and one broken
+    case (or a missing optional reference, e.g. jax-cfd) must not throw away the rows already computed."""
     rows: list[Row] = []
     for method in methods or METHODS:
         for case in cases_for(method):
             if case_filter and case_filter not in case.name:
                 continue
-            rows.extend(case.fn(size))
+            try:
+                rows.extend(case.fn(size))
+            except Exception as err:  # noqa: BLE001 - reported as a failed row, never dropped
+                traceback.print_exc(file=sys.stderr)
+                message = f"{type(err).__name__}: {err}"
+                rows.append(Row(method, case.name, "raised " + (message if len(message) <= 100 else message[:97] + "..."),
+                                float("nan"), float("nan"), 0.0, message, float("inf"), False))
     return rows
 
 

@@ -1,0 +1,48 @@
+"""`particlejax verify`'s driver: a case that raises costs one failed row, not the rows of the others."""
+
+import math
+import sys
+
+import pytest
+
+from particlejax.core import verify
+from particlejax.core.verify import Case, Row
+
+
+def _cases(method):
+    def broken(size):
+        raise RuntimeError("reference table missing")
+
+    def fine(size):
+        return [Row.compare(method, "fine", "x", 1.0, 1.0, 1e-3, "identity")]
+
+    return [Case(method, "broken", broken), Case(method, "fine", fine)]
+
+
+def test_a_case_that_raises_is_a_failed_row_and_the_others_still_run(monkeypatch, capsys):
+    monkeypatch.setattr(verify, "cases_for", _cases)
+    rows = verify.run_cases(["sph", "lbm"], size="small")
+    assert [(r.method, r.case, r.passed) for r in rows] == [
+        ("sph", "broken", False), ("sph", "fine", True), ("lbm", "broken", False), ("lbm", "fine", True)]
+    broken = rows[0]
+    assert broken.quantity == "raised RuntimeError: reference table missing"
+    assert broken.source == "RuntimeError: reference table missing"
+    assert math.isnan(broken.value) and broken.rel_error == math.inf
+    assert "reference table missing" in capsys.readouterr().err  # the traceback, for whoever debugs the case
+    assert "NO" in verify.format_table(rows).splitlines()[2]
+
+
+def test_the_verify_command_fails_when_a_case_raises(monkeypatch, capsys, tmp_path):
+    from particlejax import cli
+
+    monkeypatch.setattr(verify, "cases_for", _cases)
+    out = tmp_path / "rows.json"
+    assert cli.main(["verify", "sph", "--size", "small", "--json", str(out)]) == 1
+    printed = capsys.readouterr().out
+    assert "1 passed, 1 failed" in printed and out.exists()
+
+
+def test_the_jax_cfd_reference_names_the_extra_it_needs(monkeypatch):
+    monkeypatch.setitem(sys.modules, "jax_cfd.base", None)  # as if jax-cfd were not installed
+    with pytest.raises(ModuleNotFoundError, match=r"needs jax-cfd, a test extra: pip install 'particlejax\[test\]'"):
+        verify.jax_cfd_taylor_green(8, 0.1, 0.1)
