@@ -60,13 +60,28 @@ def _cmd_verify(args) -> int:
         if m not in METHODS:
             raise ParameterError(f"method must be one of {', '.join(METHODS)}; got {m!r}")
     t0 = time.perf_counter()
-    rows = run_cases(methods, size=args.size, case_filter=args.case)
+    done: list = []  # the rows of the finished cases, kept if the run is interrupted
+
+    def report(index, total, case, case_rows, seconds):
+        done.extend(case_rows)
+        bad = sum(not r.passed for r in case_rows)
+        print(f"[{index}/{total}] {case.method} {case.name}: {len(case_rows)} rows, {bad} failed ({seconds:.0f} s)",
+              file=sys.stderr, flush=True)
+
+    interrupted = False
+    try:
+        rows = run_cases(methods, size=args.size, case_filter=args.case, progress=report)
+    except KeyboardInterrupt:
+        rows, interrupted = done, True
     print(format_table(rows))
     failed = [r for r in rows if not r.passed]
-    print(f"\n{len(rows) - len(failed)} passed, {len(failed)} failed ({time.perf_counter() - t0:.0f} s, size {args.size})")
+    print(f"\n{len(rows) - len(failed)} passed, {len(failed)} failed ({time.perf_counter() - t0:.0f} s, size {args.size})"
+          + (": INTERRUPTED, the rows of the finished cases only" if interrupted else ""))
     if args.json:
         write_json(rows, args.json)
         print(f"wrote {args.json}")
+    if interrupted:
+        return 130
     if not rows:
         print("no verification case matched", file=sys.stderr)
         return 1

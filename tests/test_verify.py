@@ -46,3 +46,25 @@ def test_the_jax_cfd_reference_names_the_extra_it_needs(monkeypatch):
     monkeypatch.setitem(sys.modules, "jax_cfd.base", None)  # as if jax-cfd were not installed
     with pytest.raises(ModuleNotFoundError, match=r"needs jax-cfd, a test extra: pip install 'particlejax\[test\]'"):
         verify.jax_cfd_taylor_green(8, 0.1, 0.1)
+
+
+def test_the_verify_command_reports_each_case_and_keeps_the_finished_rows_when_interrupted(monkeypatch, capsys,
+                                                                                            tmp_path):
+    import json
+
+    from particlejax import cli
+
+    def interrupted(size):
+        raise KeyboardInterrupt  # Ctrl-C during the second case
+
+    def cases(method):
+        return [Case(method, "fine", lambda size: [Row.compare(method, "fine", "x", 1.0, 1.0, 1e-3, "identity")]),
+                Case(method, "slow", interrupted)]
+
+    monkeypatch.setattr(verify, "cases_for", cases)
+    out = tmp_path / "rows.json"
+    assert cli.main(["verify", "sph", "--size", "small", "--json", str(out)]) == 130
+    captured = capsys.readouterr()
+    assert "[1/2] sph fine: 1 rows, 0 failed" in captured.err
+    assert "1 passed, 0 failed" in captured.out and "INTERRUPTED" in captured.out
+    assert [r["case"] for r in json.loads(out.read_text())] == ["fine"]

@@ -14,6 +14,7 @@ import importlib
 import json
 import math
 import sys
+import time
 import traceback
 from collections.abc import Callable, Sequence
 
@@ -87,22 +88,28 @@ def cases_for(method: str) -> list[Case]:
     return list(module.CASES)
 
 
-def run_cases(methods: Sequence[str] | None = None, size: str = "full", case_filter: str | None = None) -> list[Row]:
+def run_cases(methods: Sequence[str] | None = None, size: str = "full", case_filter: str | None = None,
+              progress: Callable[[int, int, Case, list[Row], float], None] | None = None) -> list[Row]:
     """The rows of every matching case.  A case that raises gives one failed row naming the error (its traceback
     goes to stderr) and the others still run: a full ``particlejax verify`` takes many minutes, and one broken
-    case (or a missing optional reference, e.g. jax-cfd) must not throw away the rows already computed."""
+    case (or a missing optional reference, e.g. jax-cfd) must not throw away the rows already computed.
+
+    ``progress(index, total, case, rows, seconds)``, if given, is called after each case (index from 1)."""
+    selected = [case for method in (methods or METHODS) for case in cases_for(method)
+                if not case_filter or case_filter in case.name]
     rows: list[Row] = []
-    for method in methods or METHODS:
-        for case in cases_for(method):
-            if case_filter and case_filter not in case.name:
-                continue
-            try:
-                rows.extend(case.fn(size))
-            except Exception as err:  # noqa: BLE001 - reported as a failed row, never dropped
-                traceback.print_exc(file=sys.stderr)
-                message = f"{type(err).__name__}: {err}"
-                rows.append(Row(method, case.name, "raised " + (message if len(message) <= 100 else message[:97] + "..."),
-                                float("nan"), float("nan"), 0.0, message, float("inf"), False))
+    for index, case in enumerate(selected, start=1):
+        start = time.perf_counter()
+        try:
+            case_rows = list(case.fn(size))
+        except Exception as err:  # noqa: BLE001 - reported as a failed row, never dropped
+            traceback.print_exc(file=sys.stderr)
+            message = f"{type(err).__name__}: {err}"
+            case_rows = [Row(case.method, case.name, "raised " + (message if len(message) <= 100 else message[:97] + "..."),
+                             float("nan"), float("nan"), 0.0, message, float("inf"), False)]
+        rows.extend(case_rows)
+        if progress is not None:
+            progress(index, len(selected), case, case_rows, time.perf_counter() - start)
     return rows
 
 
