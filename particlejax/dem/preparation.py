@@ -265,11 +265,15 @@ def install_stress(state: DEMState, params, target_stress: float, *, genesis_por
                         radius_limit=jnp.asarray(factor * r0.max(), dtype), quasi_static=jnp.asarray(quasi_static, dtype))
     grow_steps = int(np.ceil(np.log(factor) / np.log1p(max_strain) / chunk)) * chunk
     done = 0
+    # growth and relaxation run chunks of one frame of ``chunk`` steps, one compiled program for both (grow_step at
+    # the radius limit is a plain step); a chunk of another length would compile again (~2-4 s of a DEM step)
     if grow_steps:
-        state = run(grow_step, state, servo, int(state.step_count) + grow_steps, save_every=chunk, keep_frames=False).state
+        state = run(grow_step, state, servo, int(state.step_count) + grow_steps, save_every=chunk, frames_per_chunk=1,
+                    keep_frames=False).state
         done += grow_steps
-    if relax_steps:  # grow_step at the radius limit is a plain step (its scan of another length compiles once, ~4 s)
-        state = run(grow_step, state, servo, int(state.step_count) + relax_steps, save_every=relax_steps,
+    if relax_steps:
+        every = chunk if relax_steps % chunk == 0 else relax_steps
+        state = run(grow_step, state, servo, int(state.step_count) + relax_steps, save_every=every, frames_per_chunk=1,
                     keep_frames=False).state
         done += relax_steps
     # phase 2 with the real friction: a frictional packing is hyperstatic, so the servo is not chasing the slow
