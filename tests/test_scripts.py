@@ -113,20 +113,19 @@ def _has_parser(path: pathlib.Path) -> bool:
     return "parse_args(" in text or ("__main__" in text and "import main" in text)
 
 
-def _is_helper(path: pathlib.Path) -> bool:
-    """A module a sibling script imports (benchmarks/_calib_common.py), with no ``__main__`` block."""
-    if "__main__" in path.read_text():
-        return False
-    siblings = (p for p in path.parent.glob("*.py") if p != path)
-    return any(module == path.stem for p in siblings for _, module, _ in _imports(p))
+def _helpers() -> set[pathlib.Path]:
+    """The modules a sibling script imports (benchmarks/_calib_common.py), with no ``__main__`` block."""
+    imported = {(p.parent, module) for p in SCRIPTS for _, module, _ in _imports(p)}
+    return {p for p in SCRIPTS if (p.parent, p.stem) in imported and "__main__" not in p.read_text()}
 
 
 def test_every_script_but_a_helper_has_an_argument_parser():
     # without one, `SCRIPT --help` runs the script (make_targets.py rewrote the shipped targets) and a
     # mistyped option is ignored
-    bare = [_rel(p) for p in SCRIPTS if not _has_parser(p) and not _is_helper(p)]
+    helpers = _helpers()
+    bare = [_rel(p) for p in SCRIPTS if not _has_parser(p) and p not in helpers]
     assert not bare, f"scripts without an argument parser: {bare}"
-    assert sorted(p.name for p in SCRIPTS if _is_helper(p)) == ["_calib_common.py", "profile_fit.py"]
+    assert sorted(p.name for p in helpers) == ["_calib_common.py", "profile_fit.py"]
 
 
 def test_every_command_line_script_parses_help():
