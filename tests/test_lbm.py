@@ -95,6 +95,29 @@ def test_blow_up_reports_step_and_node():
     assert "tau" in msg  # the hint names the relaxation time
 
 
+def test_blow_up_keeps_the_frames_before_the_failing_step(tmp_path):
+    """A blow-up in the middle of a chunk: the chunk's earlier frames are on disk and in the error's result."""
+    geo = lbm.make_geometry((32, 32), walls=("left", "right", "bottom"), lid="top")
+    state = lbm.init(geo)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # grid Reynolds number: the point of the test
+        params = lbm.make_params(0.52, wall_velocity=(0.15, 0.0))
+        path = tmp_path / "blow.h5"
+        with GridWriter(path) as out, pytest.raises(SimulationError) as err:
+            lbm.run(state, params, 2000, save_every=20, output=out)  # chunks of 10 frames: 200 steps
+    at = int(str(err.value).split("at step ")[1].split()[0])
+    assert 200 < at < 400 and at % 20  # fails inside the second chunk, between two frames
+    kept = list(range(0, at, 20))
+    assert read_fields(path)["step"].tolist() == kept  # was [0 .. 200]: the second chunk's good frames were lost
+    result = err.value.result
+    assert result.steps.tolist() == kept and len(result.frames["velocity"]) == len(kept)
+    assert np.all(np.isfinite(result.frames["velocity"]))
+    assert int(result.state.step_count) == 200  # the last checkpoint: the failing chunk's start
+    # the kept frames are the ones a run stopped before the failure writes
+    clean = lbm.run(state, params, kept[-1], save_every=20)
+    np.testing.assert_array_equal(result.frames["velocity"], clean.frames["velocity"])
+
+
 def test_runner_frames_and_grid_writer(tmp_path):
     state, params = flows.cavity(12, 100.0, 0.1)
     path = tmp_path / "cavity.h5"

@@ -64,6 +64,9 @@ class RunnableState(Protocol):
 
     # Optional: ``locate_nonfinite(self, quantity) -> str`` names where (node, particle)
     # the first non-finite value of ``quantity`` sits; called on the first bad state.
+    # Optional: ``check_params(self, params)`` raises ParameterError for parameters this state cannot run
+    # with (a physics term set in ``params`` that the state was built without, a dt above the critical
+    # step of these params); :func:`run` calls it before the first step when ``params`` are concrete.
     # Optional: ``health_checks``, a class attribute naming the health entries that are
     # pass/fail flags (finite = pass) rather than physical quantities, so the error
     # says "check failed" instead of "became NaN/Inf".
@@ -187,6 +190,12 @@ def run(
       max_reallocations: give up after this many capacity increases.
       keep_frames: keep all frames in memory in the result (turn off for long
         runs that only write to ``output``).
+
+    Raises:
+      SimulationError: a ``health()`` quantity became non-finite (or a check failed); the message
+        names it and the first bad step.  Every frame before that step is written to ``output``
+        (flushed; the checkpoint stays at the start of the failing chunk) and the error's
+        ``result`` attribute is the :class:`RunResult` up to there, its ``state`` that checkpoint.
     """
     check_integer("n_steps", n_steps, 0)
     check_integer("save_every", save_every, 1)
@@ -195,6 +204,9 @@ def run(
     check_integer("frames_per_chunk", frames_per_chunk, 1)
     check_integer("max_reallocations", max_reallocations, 0)
 
+    check_params = getattr(state, "check_params", None)
+    if check_params is not None and not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params)):
+        check_params(params)  # before anything is written: a refused run leaves ``output`` as it was
     if resume is not None:
         from particlejax.core.io import read_checkpoint_into
 
@@ -247,20 +259,35 @@ def run(
                 )
             state = _reallocate(start, state)
             continue
-        bad = _first_bad(state.health())
-        if bad is not None:
-            at, quantity, where = _locate_blowup(step, start, params, n_frames * save_every)
-            what = "check failed" if quantity in getattr(start, "health_checks", ()) else "became NaN/Inf"
-            raise SimulationError(
-                f"{quantity} {what} at step {at}{where} (the chunk started at time {float(start.time):.6g}). "
-                f"{start.instability_hint(params)}"
-            )
-        if compile_time == 0.0:
-            compile_time = elapsed
         frame_steps, frame_times, frame_data = chunk_frames
         host = {k: np.asarray(v) for k, v in frame_data.items()}
         steps_arr = np.asarray(frame_steps).astype(np.int64)
         times_arr = np.asarray(frame_times).astype(np.float64)
+        bad = _first_bad(state.health())
+        if bad is not None:
+            at, quantity, where = _locate_blowup(step, start, params, n_frames * save_every)
+            what = "check failed" if quantity in getattr(start, "health_checks", ()) else "became NaN/Inf"
+            # the chunk's frames before the failing step are sound: keep them (on disk and in the error), so a
+            # blow-up late in a chunk does not lose up to frames_per_chunk - 1 good frames; a replay that did not
+            # find the bad step ("unknown") keeps none
+            good = steps_arr < at if quantity != "unknown" else np.zeros(len(steps_arr), bool)
+            if good.any():
+                kept = {k: v[good] for k, v in host.items()}
+                if output is not None:
+                    output.append_frames(steps_arr[good], times_arr[good], kept)
+                    output.flush()  # no checkpoint: the last one (the chunk's start) stays the resume point
+                if keep_frames:
+                    _collect(frames, kept)
+                    steps_list.append(steps_arr[good])
+                    times_list.append(times_arr[good])
+            error = SimulationError(
+                f"{quantity} {what} at step {at}{where} (the chunk started at time {float(start.time):.6g}). "
+                f"{start.instability_hint(params)}"
+            )
+            error.result = _result(start, frames, steps_list, times_list, reallocations, t_start, compile_time)
+            raise error
+        if compile_time == 0.0:
+            compile_time = elapsed
         if output is not None:
             output.append_frames(steps_arr, times_arr, host)
             output.write_checkpoint(state)
@@ -274,14 +301,17 @@ def run(
             bar.update(n_frames * save_every)
     if bar is not None:
         bar.close()
-    wall = _time.perf_counter() - t_start
+    return _result(state, frames, steps_list, times_list, reallocations, t_start, compile_time)
+
+
+def _result(state, frames, steps_list, times_list, reallocations, t_start, compile_time) -> RunResult:
     return RunResult(
         state=state,
         frames={k: np.concatenate(v) for k, v in frames.items()},
         steps=np.concatenate(steps_list) if steps_list else np.zeros(0, int),
         times=np.concatenate(times_list) if times_list else np.zeros(0),
         reallocations=reallocations,
-        wall_time=wall,
+        wall_time=_time.perf_counter() - t_start,
         compile_time=compile_time,
     )
 
