@@ -24,6 +24,7 @@ frames), except :func:`love_weber_stress_jax`, which is differentiable.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 
@@ -37,8 +38,19 @@ from particlejax.dem.params import split
 from particlejax.dem.state import DEMState, Walls
 
 
+def _contact_view(state: DEMState) -> DEMState:
+    """The state without the fields the contact forces do not read (bonds, servo, meshes, membrane, rolling), so that
+    the jitted force kernels below compile once per scene shape whichever of those a frame carries."""
+    return dataclasses.replace(state, bonds=None, servo=None, meshes=None, membrane=None, rolling=None, wall_rolling=None)
+
+
 def _slot_forces(state: DEMState, params):
     """Per neighbour slot: touching, normal (i -> j), f_n (compression > 0), normal/tangential force on i, arm_i, j."""
+    return _slot_forces_jit(_contact_view(state), params)
+
+
+@jax.jit  # eagerly: ~60 small compiles on the first call and ~50 ms per call after (80 discs)
+def _slot_forces_jit(state: DEMState, params):
     from particlejax.dem.step import _current_spin, _current_velocity, _minimum_image
 
     contact = split(params)[0]
@@ -98,11 +110,9 @@ def contact_list(state: DEMState, params) -> dict[str, np.ndarray]:
     return out
 
 
-def wall_contact_list(state: DEMState, params) -> dict[str, np.ndarray]:
-    """Particle-wall contacts: ``particle``, ``wall``, ``point``, ``force`` (on the particle), ``normal_force``."""
-    if state.walls is None:
-        return {k: np.zeros((0,) + s) for k, s in (("particle", ()), ("wall", ()), ("point", (state.config.dim,)),
-                                                     ("force", (state.config.dim,)), ("normal_force", ()))}
+@jax.jit
+def _wall_slot_forces(state: DEMState, params):
+    """Per (particle, wall): touching, normal (into the particle), normal/tangential force on it, arm (as _slot_forces)."""
     from particlejax.dem.step import _current_spin, _current_velocity
 
     contact = split(params)[0]
@@ -123,15 +133,22 @@ def wall_contact_list(state: DEMState, params) -> dict[str, np.ndarray]:
     f_normal, f_tangent, _ = contact_response(contact, config.damping, normal, overlap, touching,
                                               walls.velocity.T[:, None, :] - vel, jnp.broadcast_to(state.mass[:, None], gap.shape),
                                               jnp.broadcast_to(radius, gap.shape), state.wall_shear, state.dt)
-    touching = np.asarray(touching)
+    return touching, normal, f_normal, f_tangent, arm
+
+
+def wall_contact_list(state: DEMState, params) -> dict[str, np.ndarray]:
+    """Particle-wall contacts: ``particle``, ``wall``, ``point``, ``force`` (on the particle), ``normal_force``."""
+    if state.walls is None:
+        return {k: np.zeros((0,) + s) for k, s in (("particle", ()), ("wall", ()), ("point", (state.config.dim,)),
+                                                     ("force", (state.config.dim,)), ("normal_force", ()))}
+    touching, normal, f_normal, f_tangent, arm = (np.asarray(a) for a in _wall_slot_forces(_contact_view(state), params))
     p, w_idx = np.nonzero(touching)
-    force = np.asarray(f_normal + f_tangent)
     return {
         "particle": p,
         "wall": w_idx,
-        "point": np.asarray(state.position)[p] + np.asarray(arm)[:, p, w_idx].T,
-        "force": force[:, p, w_idx].T,
-        "normal_force": -np.einsum("dm,dm->m", np.asarray(f_normal)[:, p, w_idx], np.asarray(normal)[:, p, w_idx]),
+        "point": np.asarray(state.position)[p] + arm[:, p, w_idx].T,
+        "force": (f_normal + f_tangent)[:, p, w_idx].T,
+        "normal_force": -np.einsum("dm,dm->m", f_normal[:, p, w_idx], normal[:, p, w_idx]),
     }
 
 

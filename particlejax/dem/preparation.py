@@ -58,12 +58,18 @@ def expand_to_porosity(position, radius, params, *, walls, volume: float, target
     return state
 
 
+@jax.jit  # eagerly, the force computation compiles ~40 small programs on the first call
+def _net_force(state, params) -> jax.Array:
+    from particlejax.dem.step import compute_forces
+
+    return compute_forces(state, params).force
+
+
 def unbalanced_force_ratio(state, params) -> float:
     """PFC's equilibrium measure: mean |net force| over the particles / mean contact normal force."""
     from particlejax.dem.analysis import contact_list, wall_contact_list
-    from particlejax.dem.step import compute_forces
 
-    net = np.linalg.norm(np.asarray(compute_forces(state, params).force), axis=1)
+    net = np.linalg.norm(np.asarray(_net_force(state, params)), axis=1)
     fn = np.concatenate([contact_list(state, params)["normal_force"], wall_contact_list(state, params)["normal_force"]])
     return float(net.mean() / fn.mean()) if fn.size and fn.mean() > 0 else float("inf")
 
