@@ -5,6 +5,7 @@ compiled program (``init`` reuses its displacement functions), so sweeps over
 stiffness, damping, friction or dt cost one compilation each.
 """
 
+import dataclasses
 import functools
 import math
 
@@ -16,6 +17,7 @@ import pytest
 from particlejax import dem
 from particlejax.core import ParameterError, SimulationError, precision
 from particlejax.core.runner import run
+from particlejax.dem.generate import radii_lognormal
 from particlejax.dem.verification import _hertz_reference
 
 RADIUS, DENSITY = 1e-3, 2500.0  # 1 mm glass-like spheres
@@ -328,3 +330,66 @@ def test_all_particles_fixed_follow_their_prescribed_motion():
     np.testing.assert_allclose(np.asarray(final.position), np.asarray(position) + np.asarray(velocity) * 5.0, atol=1e-5)
     np.testing.assert_array_equal(np.asarray(final.velocity), np.asarray(state.velocity))
     np.testing.assert_array_equal(np.asarray(final.angular_velocity), 0.0)
+
+
+def test_damping_mode_given_to_create_is_the_one_init_and_step_use():
+    """LAMMPS's gamma per unit mass given once, to ``create``: the collision has the restitution of zeta = 0.3.
+
+    (The mode used to be dropped: ``init`` read gamma as a ratio beta.)  Tolerance as for the ratio form above."""
+    k, zeta = 1e6, 0.3
+    gamma = 2.0 * zeta * math.sqrt(k / (0.5 * MASS))  # c = m* gamma = 2 zeta sqrt(m* k)
+    params = dem.LinearContact.create(normal_stiffness=k, normal_damping=gamma, damping="per_unit_mass")
+    velocity = 0.01 * RADIUS * math.sqrt(k / (0.5 * MASS))
+    e, _, final, _ = _collide(params, 0.02, velocity)
+    assert final.config.damping == "per_unit_mass"
+    assert abs(e / _linear_reference(k, zeta)[0] - 1) < 1.5e-2, e
+    with pytest.raises(ParameterError, match=r"damping='ratio' given to dem.init, but .* created with damping='per_unit_mass'"):
+        _pair(params, 1e-6, velocity, damping="ratio")
+    ratio_state = _pair(dem.LinearContact.create(normal_stiffness=k, normal_damping=zeta, damping="ratio"), 1e-6, velocity)
+    with pytest.raises(ParameterError, match="created with damping='per_unit_mass', but the state was built with damping='ratio'"):
+        dem.step(ratio_state, params)
+
+
+def test_run_refuses_physics_the_state_was_built_without():
+    """friction, local damping or rolling resistance set in the run's parameters but not traced by the state would be
+    ignored (a sliding sphere kept its speed): the runner refuses them, naming the parameter and the remedy."""
+    plain = dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0, -9.81))
+    state = dem.init([[0.0, 0.0, 0.5]], 0.5, plain, dt=1e-3, velocity=[[1.0, 0.0, 0.0]], walls=dem.make_walls([[0, 0, 0]], [[0, 0, 1]]))
+    assert not state.config.friction and not state.config.local_damping
+    sliding = dem.LinearContact.create(normal_stiffness=1e4, friction=0.5, gravity=(0.0, 0.0, -9.81))
+    with pytest.raises(ParameterError, match=r"friction = 0.5 in the parameters, but the state was built without friction"):
+        run(dem.step, state, sliding, 10, save_every=10)
+    damped = dem.LinearContact.create(normal_stiffness=1e4, local_damping=0.7, gravity=(0.0, 0.0, -9.81))
+    with pytest.raises(ParameterError, match=r"local_damping = 0.7 .* dem.init\(..., local_damping=True\)"):
+        run(dem.step, state, damped, 10, save_every=10)
+    rolling = dem.DEMParams(plain, rolling=dem.RollingResistance.create(0.3))
+    with pytest.raises(ParameterError, match="rolling resistance, but the state keeps no rolling history"):
+        run(dem.step, state, rolling, 10, save_every=10)
+    with pytest.raises(ParameterError, match="friction must be"):  # values the constructors refuse are refused here too
+        run(dem.step, state, dataclasses.replace(plain, friction=jnp.asarray(-1.0)), 10, save_every=10)
+    assert int(run(dem.step, state, plain, 10, save_every=10).state.step_count) == 10
+
+
+def test_malformed_scenes_are_refused_naming_the_argument():
+    params = dem.LinearContact.create(normal_stiffness=1e4)
+    two = [[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]]
+    with pytest.raises(ParameterError, match=r"radius must be a scalar or one value per particle, shape \(2,\); got shape \(3,\)"):
+        dem.init(two, [0.5, 0.5, 0.5], params, dt=1e-3)
+    with pytest.raises(ParameterError, match=r"density must be .* got shape \(3,\)"):
+        dem.init(two, 0.5, params, dt=1e-3, density=[1.0, 1.0, 1.0])
+    with pytest.raises(ParameterError, match="walls are 2D but particles are 3D"):
+        dem.init(two, 0.5, params, dt=1e-3, walls=dem.box_walls([-1, -1], [3, 1]))
+    with pytest.raises(ParameterError, match="lower and upper corners of the same length"):
+        dem.box_walls([0, 0], [1, 1, 1])
+    with pytest.raises(ParameterError, match="wall points must be finite"):
+        dem.make_walls([[0.0, np.nan, 0.0]], [[0, 0, 1]])
+    with pytest.raises(ParameterError, match="gravity must be finite"):
+        dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0, np.nan))
+    # periodic: a pair 0.195 apart in a box of 0.39 touches through both images (forces were -50, +50, not 0)
+    with pytest.raises(ParameterError, match=r"periodic box side 0.39 on axis 0 must exceed .* 0.4"):
+        dem.init([[0.0, 0.5, 0.5], [0.195, 0.5, 0.5]], 0.1, params, dt=1e-4, periodic=True, box=(0.39, 1.0, 1.0))
+    with pytest.raises(ParameterError, match=r"window \[r_min, r_max\] = \[0.3, 0.4\] holds a fraction"):
+        radii_lognormal(10, 0.1, 0.2, r_min=0.3, r_max=0.4)  # looped for ever
+    with pytest.raises(ParameterError, match="r_max must be > r_min"):
+        radii_lognormal(10, 0.1, 0.2, r_min=0.3, r_max=0.1)
+    assert np.all(radii_lognormal(50, 0.1, 0.2, r_min=0.08, r_max=0.12) >= 0.08)

@@ -68,6 +68,18 @@ def radii_lognormal(n: int, median: float, sigma: float, r_min: float | None = N
     rng = np.random.default_rng(seed)
     lo = 0.0 if r_min is None else r_min
     hi = np.inf if r_max is None else r_max
+    if not lo < hi:
+        raise ParameterError(f"r_max must be > r_min = {lo}; got {hi}")
+    # probability of the truncation window: the rejection loop below needs it to be reasonable
+    if sigma > 0:
+        def cdf(r):
+            return 0.5 * (1.0 + math.erf(math.log(r / median) / (sigma * math.sqrt(2.0)))) if r > 0 else 0.0
+        inside = (1.0 if hi == np.inf else cdf(hi)) - cdf(lo)
+    else:
+        inside = float(lo <= median <= hi)
+    if inside < 1e-6:
+        raise ParameterError(f"the window [r_min, r_max] = [{lo:g}, {hi:g}] holds a fraction {inside:.3g} of the lognormal "
+                             f"(median {median:g}, sigma {sigma:g}); it must hold at least 1e-6: widen it or move the median")
     out = np.empty(0)
     while out.size < n:  # rejection for truncation
         draw = median * np.exp(sigma * rng.standard_normal(2 * int(n) + 16))

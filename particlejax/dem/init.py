@@ -37,6 +37,9 @@ def make_walls(points, normals, velocities=None) -> Walls:
     velocity = jnp.zeros_like(point) if velocities is None else jnp.asarray(velocities, dtype=float)
     if velocity.shape != point.shape:
         raise ParameterError(f"wall velocities must have shape {point.shape}; got {velocity.shape}")
+    for name, value in (("wall points", point), ("wall normals", normal), ("wall velocities", velocity)):
+        if not isinstance(value, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(value))):
+            raise ParameterError(f"{name} must be finite; got {np.asarray(value).tolist()}")
     return Walls(point=point, normal=normal, velocity=velocity)
 
 
@@ -44,6 +47,8 @@ def box_walls(lower: Sequence[float], upper: Sequence[float], open_top: bool = F
     """Walls on the faces of an axis-aligned box (inward normals); ``open_top`` omits the upper face of the last axis."""
     lower = np.asarray(lower, float)
     upper = np.asarray(upper, float)
+    if lower.ndim != 1 or lower.shape != upper.shape or lower.size not in (2, 3):
+        raise ParameterError(f"box_walls needs lower and upper corners of the same length 2 or 3; got shapes {lower.shape} and {upper.shape}")
     dim = lower.size
     points, normals = [], []
     for axis in range(dim):
@@ -72,7 +77,7 @@ def init(
     periodic: bool = False,
     rotation: bool | None = None,
     friction: bool | None = None,
-    damping: str = "ratio",
+    damping: str | None = None,
     local_damping: bool = False,
     skin: float | None = None,
     predict_velocity: bool = True,
@@ -111,7 +116,9 @@ def init(
       rotation, friction: trace rotation / shear history; default: shear history when
         mu > 0, rotation when something exerts moments (mu > 0, rolling resistance or bond
         parameters in ``DEMParams``).
-      damping: "ratio" (beta, seed eq. 7) or "per_unit_mass" (LAMMPS gamma).
+      damping: "ratio" (beta, seed eq. 7) or "per_unit_mass" (LAMMPS gamma); default: the mode the
+        contact parameters were created with (``create(..., damping=...)``), else "ratio".  Refused when
+        it contradicts theirs.
       local_damping: PFC local damping with ``params.local_damping``.
       skin: neighbour-list skin (default 0.2 * mean diameter).
       predict_velocity: second-order velocity in the dashpots (see :class:`DEMConfig`).
@@ -148,11 +155,21 @@ def init(
     pos_np = np.asarray(position)
     if not np.all(np.isfinite(pos_np)):
         raise ParameterError("position must be finite")
+    for name, value in (("radius", radius), ("density", density)):
+        shape = np.shape(value)
+        if shape not in ((), (n,)):
+            raise ParameterError(f"{name} must be a scalar or one value per particle, shape ({n},); got shape {shape}")
     radius = jnp.broadcast_to(jnp.asarray(radius, dtype=float), (n,))
     check_positive("radius", radius)
     check_positive("density", density)
     check_positive("dt", dt)
     check_positive("position_resolution", position_resolution)
+    declared = getattr(split(params)[0], "damping", None)
+    if damping is None:
+        damping = declared or "ratio"
+    elif declared is not None and declared != damping:
+        raise ParameterError(f"damping={damping!r} given to dem.init, but the contact parameters were created with "
+                             f"damping={declared!r}: give one mode (or none here to take theirs)")
     validate(params, damping, dim)
     full_params = params
     params, rolling_params, _ = split(params)
@@ -187,6 +204,8 @@ def init(
     if rotation:
         inertia = (0.4 if dim == 3 else 0.5) * mass * radius**2  # J = 2/5 m R^2 (sphere), 1/2 m R^2 (disc)
 
+    if walls is not None and walls.point.shape[1] != dim:  # before the domain bounds mix their coordinates
+        raise ParameterError(f"walls are {walls.point.shape[1]}D but particles are {dim}D")
     mesh_specs = _mesh_specs(meshes, dim, rolling_params is not None)
     walls_np = None if walls is None else np.asarray(walls.point)
     if mesh_specs:
@@ -199,6 +218,13 @@ def init(
         box_arr = np.broadcast_to(np.asarray(box, float), (dim,)).copy()
         check_positive("box", box_arr)
         origin_arr = np.zeros(dim) if origin is None else np.broadcast_to(np.asarray(origin, float), (dim,)).copy()
+        # minimum image: a pair closer than the contact distance 2 r_max through two images at once (or a
+        # particle touching its own image) is counted once, with the wrong force
+        small = box_arr <= 4.0 * r_np.max()
+        if np.any(small):
+            axis = int(np.argmax(small))
+            raise ParameterError(f"periodic box side {box_arr[axis]:.6g} on axis {axis} must exceed twice the largest contact "
+                                 f"distance, 2 * 2 r_max = {4.0 * r_np.max():.6g} (a pair would touch through two images)")
         pos_np = origin_arr + np.mod(pos_np - origin_arr, box_arr)
         position = jnp.asarray(pos_np, dtype=float)
         disp = nbr.periodic_displacement(box_arr)

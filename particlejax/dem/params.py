@@ -16,7 +16,9 @@ Damping (seed eq. 5-7) is given either as damping *ratios* beta in [0, 1]
 (``damping="ratio"``: c = 2 beta sqrt(m* k), k the tangent stiffness dF/du),
 or as LAMMPS's damping *per unit effective mass* gamma >= 0
 (``damping="per_unit_mass"``: c = m* gamma, as in ``gran/hooke/history``).
-The choice is static and lives in :class:`particlejax.dem.state.DEMConfig`.
+The choice is static and lives in :class:`particlejax.dem.state.DEMConfig`; a mode given to
+``create`` is kept in the parameters (a static field) so that :func:`particlejax.dem.init` takes it,
+and a step with parameters of the other mode is refused.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError, check_positive, check_range, pytree_dataclass
+from particlejax.core import ParameterError, check_positive, check_range, pytree_dataclass, static_field
 
 
 def _as_float(x: Any) -> jax.Array:
@@ -46,6 +48,8 @@ class LinearContact:
       friction: Coulomb coefficient mu >= 0 (seed eq. 8).
       gravity: acceleration vector [m/s^2], shape (dim,).
       local_damping: PFC local damping coefficient alpha in [0, 1) (used only when the config enables it).
+      damping: static, "ratio" or "per_unit_mass" as given to ``create``; None: not said (ratio unless
+        ``dem.init`` is told otherwise).
     """
 
     normal_stiffness: jax.Array
@@ -55,6 +59,7 @@ class LinearContact:
     friction: jax.Array
     gravity: jax.Array
     local_damping: jax.Array
+    damping: str | None = static_field(default=None)
 
     @staticmethod
     def create(
@@ -65,13 +70,16 @@ class LinearContact:
         friction=0.0,
         gravity=(0.0, 0.0, 0.0),
         local_damping=0.0,
-        damping: str = "ratio",
+        damping: str | None = None,
     ) -> "LinearContact":
-        """Validated constructor (``damping`` says how to read the damping values)."""
+        """Validated constructor (``damping`` says how to read the damping values: "ratio", the default, or
+        "per_unit_mass"; kept for :func:`particlejax.dem.init`)."""
         check_positive("normal_stiffness", normal_stiffness)
         check_range("shear_stiffness", shear_stiffness, 0.0)
+        check_range("gravity", gravity)  # finite
         _check_common(normal_damping, shear_damping, friction, local_damping, damping)
-        return LinearContact(*(map(_as_float, (normal_stiffness, shear_stiffness, normal_damping, shear_damping, friction, gravity, local_damping))))
+        values = map(_as_float, (normal_stiffness, shear_stiffness, normal_damping, shear_damping, friction, gravity, local_damping))
+        return LinearContact(*values, damping=damping)
 
 
 @pytree_dataclass
@@ -81,7 +89,7 @@ class HertzMindlin:
     Attributes:
       shear_modulus: G [Pa] (> 0).
       poisson_ratio: nu in (-1, 0.5).
-      normal_damping, shear_damping, friction, gravity, local_damping: as in :class:`LinearContact`.
+      normal_damping, shear_damping, friction, gravity, local_damping, damping: as in :class:`LinearContact`.
     """
 
     shear_modulus: jax.Array
@@ -91,6 +99,7 @@ class HertzMindlin:
     friction: jax.Array
     gravity: jax.Array
     local_damping: jax.Array
+    damping: str | None = static_field(default=None)
 
     @staticmethod
     def create(
@@ -101,12 +110,14 @@ class HertzMindlin:
         friction=0.0,
         gravity=(0.0, 0.0, 0.0),
         local_damping=0.0,
-        damping: str = "ratio",
+        damping: str | None = None,
     ) -> "HertzMindlin":
         check_positive("shear_modulus", shear_modulus)
         check_range("poisson_ratio", poisson_ratio, -1.0, 0.5, low_inclusive=False, high_inclusive=False)
+        check_range("gravity", gravity)  # finite
         _check_common(normal_damping, shear_damping, friction, local_damping, damping)
-        return HertzMindlin(*(map(_as_float, (shear_modulus, poisson_ratio, normal_damping, shear_damping, friction, gravity, local_damping))))
+        values = map(_as_float, (shear_modulus, poisson_ratio, normal_damping, shear_damping, friction, gravity, local_damping))
+        return HertzMindlin(*values, damping=damping)
 
 
 ContactParams = LinearContact | HertzMindlin
@@ -119,8 +130,8 @@ def _check_common(normal_damping, shear_damping, friction, local_damping, dampin
     check_range("local_damping", local_damping, 0.0, 1.0, high_inclusive=False)
 
 
-def _check_damping(normal, shear, damping: str) -> None:
-    if damping == "ratio":
+def _check_damping(normal, shear, damping: str | None) -> None:
+    if damping is None or damping == "ratio":
         check_range("normal_damping (ratio beta_n)", normal, 0.0, 1.0)
         check_range("shear_damping (ratio beta_s)", shear, 0.0, 1.0)
     elif damping == "per_unit_mass":

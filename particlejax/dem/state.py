@@ -17,6 +17,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax_md import partition
 
 from particlejax.core import pytree_dataclass, static_field
@@ -226,6 +227,35 @@ class DEMState:
             out["bond shear force"] = self.bonds.shear_force
             out["bond bending moment"] = self.bonds.bend_moment
         return out
+
+    def check_params(self, params: Any) -> None:
+        """Refuse concrete contact parameters that this state would silently ignore (runner hook): a friction,
+        local damping or rolling resistance the state was built without traces nothing, so a run (or a
+        sweep's gradient) would not see it.  Other parameter pytrees (a custom step's) pass."""
+        from particlejax.core import ParameterError
+        from particlejax.dem.params import DEMParams, HertzMindlin, LinearContact, split, validate
+
+        if not isinstance(params, (LinearContact, HertzMindlin, DEMParams)):
+            return
+        config = self.config
+        validate(params, config.damping, config.dim)
+        contact, rolling, _ = split(params)
+        built = "dem.init with these parameters"
+
+        def shown(value):
+            value = np.asarray(value, float)
+            return f"{value.item():.6g}" if value.size == 1 else str(np.round(value, 6).tolist())
+
+        if not config.friction and np.any(np.asarray(contact.friction) > 0):
+            raise ParameterError(f"friction = {shown(contact.friction)} in the parameters, but the state was built without "
+                                 f"friction (no shear history: friction 0 at dem.init, or friction=False), so it would be "
+                                 f"ignored; build the state by {built} (or friction=True)")
+        if not config.local_damping and np.any(np.asarray(contact.local_damping) > 0):
+            raise ParameterError(f"local_damping = {shown(contact.local_damping)} in the parameters, but the state was built "
+                                 f"without local damping, so it would be ignored; build it with dem.init(..., local_damping=True)")
+        if rolling is not None and not config.rolling:
+            raise ParameterError("the parameters carry rolling resistance, but the state keeps no rolling history, so it "
+                                 f"would be ignored; build the state by {built} (DEMParams with rolling=...)")
 
     def instability_hint(self, params: Any) -> str:
         from particlejax.dem.timestep import critical_time_step

@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 from particlejax.core.precision import require_scope
 from particlejax.core.runner import scan_steps
-from particlejax.core.validation import check_integer
+from particlejax.core.validation import ParameterError, check_integer
 from particlejax.dem.contact import cadd, cdot, contact_response_c, cmoment, cscale, csub, cspin_velocity, dot, stiffness
 from particlejax.dem.params import ContactParams, HertzMindlin, LinearContact, RollingResistance, split
 from particlejax.dem.state import DEMConfig, DEMState, remap_history
@@ -215,6 +215,10 @@ class ForceResult(NamedTuple):
 def compute_forces(state: DEMState, params) -> ForceResult:
     """Every contact, rolling and bond force and moment, with the updated histories."""
     contact, rolling, bond = split(params)
+    declared = getattr(contact, "damping", None)
+    if declared is not None and declared != state.config.damping:  # static: refused at trace time
+        raise ParameterError(f"the contact parameters were created with damping={declared!r}, but the state was built "
+                             f"with damping={state.config.damping!r}: the damping values would be misread")
     use_rolling = state.config.rolling
     if use_rolling and rolling is None:
         raise ValueError("the state keeps rolling history (config.rolling) but params has no RollingResistance: pass DEMParams(contact, rolling=...)")
