@@ -9,7 +9,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
-import numpy as np
 
 from particlejax import md
 from particlejax.core.runner import run
@@ -30,8 +29,9 @@ def main():
     prod = run(md.step, eq.state, params, args.steps, save_every=50)
     r, g = md.radial_distribution(prod.frames["position"][::4], box, r_max=0.5 * box[0] - 1e-6, n_bins=120)
     T = prod.frames["observables/temperature"].mean()
-    P = prod.frames["observables/pressure"].mean() + float(md.tail_corrections(params.terms, cut, [len(pos)], float(np.prod(box)))[1])
-    U = (prod.frames["observables/potential_energy"].mean() + float(md.tail_corrections(params.terms, cut, [len(pos)], float(np.prod(box)))[0])) / len(pos)
+    # the saved observables include the cut-off's tail corrections (the state was built with tail_correction=True)
+    P = prod.frames["observables/pressure"].mean()
+    U = prod.frames["observables/potential_energy"].mean() / len(pos)
     print(f"rho*={args.density} T*={T:.3f} (target {args.kT}) P*={P:.4f} U/N={U:.4f} (tail-corrected)")
     plt.plot(r, g)
     plt.xlabel("r / sigma")

@@ -85,3 +85,56 @@ def test_energy_check_is_off_for_thermostats_and_can_be_reset_or_disabled():
     hotter = replace(state, velocity=2.0 * state.velocity)
     assert float(md.energy_drift(hotter)) > 0.1
     assert float(md.energy_drift(md.reset_energy_reference(hotter))) == pytest.approx(0.0, abs=1e-6)
+
+
+# ---------------------------------------------------------------- input checks (108 atoms, brute-force pairs)
+POS108, BOX108 = md.fcc_lattice(3, 0.8442)
+N108 = len(POS108)
+
+
+def test_saved_observables_include_the_tail_correction():
+    params = md.MDParams.create(md.LennardJones.create(), dt=0.005, cutoff=md.Cutoff(2.5, "truncate", tail_correction=True))
+    res = run(md.step, md.init(POS108, BOX108, params, kT=1.0, skin=None), params, 1, save_every=1, progress=False)
+    assert res.frames["observables/potential_energy"][-1] == pytest.approx(float(md.potential_energy(res.state, params)), rel=1e-6)
+    assert res.frames["observables/pressure"][-1] == pytest.approx(float(md.pressure(res.state, params)), rel=1e-6)
+    assert float(md.potential_energy(res.state, params)) < float(res.state.potential_energy) - 10.0  # the tail is there
+
+
+def test_run_refuses_params_the_state_was_not_initialised_for():
+    cut = md.Cutoff(2.5, "truncate")
+    state = md.init(POS108, BOX108, md.MDParams.create(md.LennardJones.create(), cutoff=cut), kT=1.0, skin=None)
+    nh = md.MDParams.create(md.LennardJones.create(), cutoff=cut, integrator="nose_hoover")
+    with pytest.raises(ParameterError, match=r"integrator='nose_hoover'.*without a Nose-Hoover chain.*md.init"):
+        run(md.step, state, nh, 10, save_every=10, progress=False)
+    tail = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(2.5, "truncate", tail_correction=True))
+    with pytest.raises(ParameterError, match=r"tail_correction.*md.init"):
+        run(md.step, state, tail, 10, save_every=10, progress=False)
+    coulomb = md.MDParams.create(md.Coulomb.create([1.0, -1.0]), cutoff=cut)
+    with pytest.raises(ParameterError, match=r"Coulomb charge .*\(108,\)"):
+        run(md.step, state, coulomb, 10, save_every=10, progress=False)
+
+
+def test_per_particle_and_species_parameters_must_match_n_and_n_species():
+    none = md.Cutoff(2.5, "none")
+    with pytest.raises(ParameterError, match=r"Coulomb charge .*shape \(N,\) = \(108,\); got shape \(2,\)"):
+        md.init(POS108, BOX108, md.MDParams.create(md.Coulomb.create([1.0, -1.0]), cutoff=none), kT=1.0)
+    with pytest.raises(ParameterError, match=r"SoftenedGravity mass .*\(108,\); got shape \(5,\)"):
+        md.init(POS108, BOX108, md.MDParams.create(md.SoftenedGravity.create(np.ones(5)), cutoff=none), kT=1.0)
+    sig, eps = md.lorentz_berthelot([1.0, 1.2], [1.0, 0.5])
+    p2 = md.MDParams.create(md.LennardJones.create(eps, sig), cutoff=md.Cutoff(2.5, "truncate"))
+    with pytest.raises(ParameterError, match=r"LennardJones epsilon .*S >= n_species = 3.*got shape \(2, 2\)"):
+        md.init(POS108, BOX108, p2, kT=1.0, species=np.arange(N108) % 3, skin=None, min_separation=None)
+
+
+def test_velocity_and_mass_shapes_are_checked_at_init():
+    params = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(2.5, "truncate"))
+    with pytest.raises(ParameterError, match=r"velocity must have shape \(N, 3\) = \(108, 3\); got \(108, 2\)"):
+        md.init(POS108, BOX108, params, velocity=np.zeros((N108, 2)), skin=None)
+    with pytest.raises(ParameterError, match=r"mass must be a scalar or have shape \(N,\) = \(108,\); got shape \(109,\)"):
+        md.init(POS108, BOX108, params, kT=1.0, mass=np.ones(N108 + 1), skin=None)
+
+
+def test_kT_together_with_velocity_is_refused():
+    params = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(2.5, "truncate"))
+    with pytest.raises(ParameterError, match="velocity or kT, not both"):  # kT would be ignored
+        md.init(POS108, BOX108, params, kT=5.0, velocity=np.zeros((N108, 3)), skin=None)

@@ -82,6 +82,8 @@ def lorentz_berthelot(sigma, epsilon):
 class LennardJones:
     """12-6 Lennard-Jones, seed eq. 51: ``4 eps [(sigma/r)^12 - (sigma/r)^6]`` (eq. 49 with n=12, m=6, alpha=4)."""
 
+    species_matrices = ("epsilon", "sigma")  # (S, S) leaves: md.init checks S against n_species
+
     epsilon: jax.Array
     sigma: jax.Array
 
@@ -111,6 +113,8 @@ class Mie:
     leaves (differentiable); evaluating ``x^n`` for traced ``n`` costs a log
     and two exps per pair, so use :class:`LennardJones` for fixed 12-6.
     """
+
+    species_matrices = ("epsilon", "sigma", "n", "m")
 
     epsilon: jax.Array
     sigma: jax.Array
@@ -149,6 +153,8 @@ class Mie:
 class Morse:
     """Morse potential ``D [(1 - exp(-a (r - r0)))^2 - 1]``: minimum -D at r0, zero at infinity."""
 
+    species_matrices = ("well_depth", "width", "r_min")
+
     well_depth: jax.Array
     width: jax.Array  # a, inverse length
     r_min: jax.Array
@@ -180,6 +186,8 @@ class Coulomb:
         ``k_rf = (eps_rf - 1) / ((2 eps_rf + 1) rc^3)``, ``c_rf = 1/rc + k_rf rc^2`` (Tironi et al. 1995).
     """
 
+    per_particle = ("charge",)  # (N,) leaves: md.init checks them against N
+
     charge: jax.Array  # (N,)
     coulomb_constant: jax.Array
     dielectric_rf: jax.Array
@@ -209,6 +217,8 @@ class Coulomb:
 @pytree_dataclass
 class SoftenedGravity:
     """Plummer-softened gravity ``-G m_i m_j / sqrt(r^2 + s^2)`` (use cut-off mode ``"none"`` for true long range)."""
+
+    per_particle = ("mass",)
 
     mass: jax.Array  # (N,)
     gravitational_constant: jax.Array

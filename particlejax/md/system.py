@@ -139,23 +139,43 @@ class MDState:
     overflow: jax.Array
     reference_energy: jax.Array  # total energy at init (NaN when a thermostat is used): the NVE health check
     energy_scale: jax.Array  # KE0 + |PE0|: drifts are measured in this unit
+    tail_energy: jax.Array  # long-range corrections of the params (0 without tail_correction), set by init and step
+    tail_pressure: jax.Array
     n_species: int = static_field(1)
     skin: float = static_field(0.3)
     capacity_multiplier: float = static_field(1.25)
     builder: str = static_field("particlejax")
     r_cut: float = static_field(2.5)
     max_energy_drift: float | None = static_field(0.05)
+    tail_correction: bool = static_field(False)  # the init params' cutoff.tail_correction
 
     # -- runner protocol ------------------------------------------------------
     def frame(self):
+        pe, p = self.potential_energy, pressure(self)
+        if self.tail_correction:  # saved values = md.potential_energy / md.pressure(state, params)
+            pe, p = pe + self.tail_energy, p + self.tail_pressure
         return {
             "position": self.position,
             "velocity": self.velocity,
             "observables/kinetic_energy": kinetic_energy(self),
-            "observables/potential_energy": self.potential_energy,
+            "observables/potential_energy": pe,
             "observables/temperature": temperature(self),
-            "observables/pressure": pressure(self),
+            "observables/pressure": p,
         }
+
+    def check_params(self, params):
+        """Refuse params this state was not initialised for (called by ``run`` on concrete params)."""
+        remedy = "pass these params to md.init (md.init(position, box, params, ...)) to build a state for them"
+        if params.integrator == "nose_hoover":
+            length = None if self.chain is None else int(self.chain.position.shape[0])
+            if length != params.chain_length:
+                has = "without a Nose-Hoover chain" if length is None else f"with a Nose-Hoover chain of length {length}"
+                raise ParameterError(
+                    f"integrator='nose_hoover' (chain_length={params.chain_length}) needs a thermostat chain, but this "
+                    f"state was initialised {has}; {remedy}")
+        if params.cutoff.tail_correction and not self.tail_correction:
+            raise ParameterError(f"cutoff.tail_correction=True, but this state was initialised without tail corrections; {remedy}")
+        _check_term_shapes(params.terms, self.position.shape[0], self.n_species)
 
     def overflowed(self):
         return self.overflow
@@ -343,6 +363,22 @@ def _brute_update(R, nbrs, **kwargs):
     return nbrs
 
 
+def _check_term_shapes(terms, N: int, n_species: int):
+    """Per-particle leaves must be (N,), species matrices (S, S) with S >= n_species (or scalar): JAX would clamp the gathers."""
+    for t in terms:
+        name = type(t).__name__
+        for field in getattr(t, "per_particle", ()):
+            shape = tuple(jnp.shape(getattr(t, field)))
+            if shape != (N,):
+                raise ParameterError(f"{name} {field} must have one value per particle, shape (N,) = ({N},); got shape {shape}")
+        for field in getattr(t, "species_matrices", ()):
+            shape = tuple(jnp.shape(getattr(t, field)))
+            if shape not in ((), (1, 1)) and not (len(shape) == 2 and shape[0] >= n_species):
+                raise ParameterError(
+                    f"{name} {field} must be a scalar or an (S, S) species matrix with S >= n_species = {n_species} "
+                    f"(species in [0, {n_species - 1}]); got shape {shape} (md.lorentz_berthelot builds it from one value per species)")
+
+
 def init(
     position,
     box,
@@ -362,7 +398,7 @@ def init(
     min_capacity: int = 0,
     min_cell_capacity: int = 0,
 ) -> MDState:
-    """Initial state.  ``velocity`` or ``kT`` (Gaussian velocities, zero momentum, scaled to exactly kT).
+    """Initial state.  ``velocity`` or ``kT``, not both (Gaussian velocities, zero momentum, scaled to exactly kT).
 
     ``skin=None`` (or cut-off mode ``"none"``) uses all pairs instead of a neighbour list.
     ``min_capacity`` / ``min_cell_capacity``: smallest neighbour-table width and cell size to allocate
@@ -378,6 +414,8 @@ def init(
       ``SimulationError`` naming the step, dt and a suggested dt once ``|E - E0| > max_energy_drift (KE0 + |PE0|)``
       (a blow-up; a healthy LJ run drifts ~1e-4); ``None`` disables it.
     """
+    if velocity is not None and kT is not None:
+        raise ParameterError("give velocity or kT, not both: kT draws thermal velocities, and would be ignored with velocity given")
     f = jnp.zeros(()).dtype
     box = jnp.broadcast_to(jnp.asarray(box, f), (3,))
     check_positive("box", box)
@@ -389,7 +427,10 @@ def init(
         raise ParameterError(f"number of particles must be >= 2; got {N}")
     check_range("position", position)
     position = jnp.mod(position, box)
-    mass = jnp.broadcast_to(jnp.asarray(mass, f), (N,))
+    mass = jnp.asarray(mass, f)
+    if mass.shape not in ((), (1,), (N,)):
+        raise ParameterError(f"mass must be a scalar or have shape (N,) = ({N},); got shape {mass.shape}")
+    mass = jnp.broadcast_to(mass, (N,))
     check_positive("mass", mass)
     species = jnp.zeros(N, jnp.int32) if species is None else jnp.asarray(species, jnp.int32)
     if species.shape != (N,):
@@ -397,6 +438,7 @@ def init(
     n_species = int(np.max(np.asarray(species))) + 1 if n_species is None else int(n_species)
     if np.min(np.asarray(species)) < 0 or np.max(np.asarray(species)) >= n_species:
         raise ParameterError(f"species must be in [0, {n_species - 1}]")
+    _check_term_shapes(params.terms, N, n_species)
     if skin is not None and skin < 0:
         raise ParameterError(f"skin must be in [0, inf) or None; got {skin!r}")
     key = jax.random.PRNGKey(seed)
@@ -407,6 +449,8 @@ def init(
         check_positive("kT", kT)
         velocity = _thermal_velocity(sub, mass, jnp.asarray(kT, f))
     velocity = jnp.asarray(velocity, f)
+    if velocity.shape != (N, 3):
+        raise ParameterError(f"velocity must have shape (N, 3) = ({N}, 3); got {velocity.shape}")
     if params.cutoff.mode != "none":
         # minimum image: a pair may interact through one periodic image only
         reach = float(params.cutoff.r_cut) + (0.0 if skin is None else float(skin))
@@ -428,11 +472,16 @@ def init(
     ke = 0.5 * jnp.sum(mass[:, None] * velocity**2)
     reference = ke + pe if params.integrator == "nve" else jnp.asarray(jnp.nan, f)
     scale = ke + jnp.abs(pe)
+    tail_e = tail_p = jnp.zeros((), f)
+    if params.cutoff.tail_correction:
+        tail_e, tail_p = _tail_jit(params.terms, params.cutoff, species, n_species, box)
     state = MDState(
         position, velocity, force, mass, species, box, nbrs, pe, virial, chain, key, zero_i, jnp.zeros((), f), zero_i,
         jnp.asarray(nbrs.did_buffer_overflow, bool), jnp.asarray(reference, f), jnp.where(scale > 0, scale, 1.0).astype(f),
+        jnp.asarray(tail_e, f), jnp.asarray(tail_p, f),
         n_species, 0.0 if skin is None else float(skin), float(capacity_multiplier), builder,
         float(params.cutoff.r_cut), None if max_energy_drift is None else float(max_energy_drift),
+        bool(params.cutoff.tail_correction),
     )
     return state
 
@@ -447,6 +496,12 @@ def _concrete(x):
 # One compiled program each (cached by shape) for the numeric parts of init: run eagerly they were ~90 tiny
 # programs per call, ~10 s of compilation for each new system size on a 2-core CPU.
 _forces_energy_virial_jit = jax.jit(forces_energy_virial, static_argnums=5)
+
+
+@jax.jit(static_argnums=(1, 3))
+def _tail_jit(terms, cutoff, species, n_species, box):
+    counts = jnp.zeros(n_species, box.dtype).at[species].add(1.0)
+    return tail_corrections(terms, cutoff, counts, jnp.prod(box))
 
 
 @jax.jit
@@ -583,6 +638,9 @@ def step(state: MDState, params: MDParams) -> MDState:
         state = replace(state, velocity=p / state.mass[:, None], chain=chain)
     if params.integrator != "nve":  # the total energy is not conserved: no NVE health check
         state = replace(state, reference_energy=jnp.full_like(state.reference_energy, jnp.nan))
+    if state.tail_correction:  # the tail of these params, for frame()
+        tail_e, tail_p = tail_corrections(params.terms, params.cutoff, _species_counts(state), _volume(state))
+        state = replace(state, tail_energy=tail_e, tail_pressure=tail_p)
     return replace(state, step_count=state.step_count + 1, time=state.time + dt)
 
 
