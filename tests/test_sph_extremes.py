@@ -72,3 +72,74 @@ def test_impact_beyond_the_sound_speed_is_caught_naming_the_particle(block_at_wa
     state = replace(state, velocity=state.velocity.at[:nf, 0].set(-30.0))
     with pytest.raises(SimulationError, match=rf"fluid_inside_wall check failed at step \d+ \(fluid particle \d+ at .*closer than {WALL_ENTRY_FRACTION} dx.*raise sound_speed"):
         run(step, state, params, 400, save_every=100)
+
+
+# --------------------------------------------------------------------------- input validation (audit)
+def test_term_built_off_refuses_a_nonzero_parameter(block_at_wall):
+    """Built without laminar viscosity / gravity: a later nonzero value would be silently ignored."""
+    state, params = block_at_wall
+    with pytest.raises(ParameterError, match=r"viscosity must be 0 for this state.*laminar_viscosity.*nonzero viscosity"):
+        run(step, state, replace(params, viscosity=np.float32(0.1)), 2, save_every=1)
+    with pytest.raises(ParameterError, match=r"gravity must be 0.*use_gravity=True"):
+        run(step, state, replace(params, gravity=np.array([0.0, -9.81], np.float32)), 2, save_every=1)
+    state.check_params(replace(params, alpha=np.float32(0.3)))  # a term built on may change
+
+
+def test_param_dtype_must_match_the_state(block_at_wall):
+    import jax.numpy as jnp
+
+    from particlejax.core import precision
+
+    state, params = block_at_wall
+    with precision("float64"):
+        with pytest.raises(ParameterError, match=r"params\.alpha must have the state's dtype float32; got float64"):
+            run(step, state, replace(params, alpha=jnp.asarray(0.1, jnp.float64)), 2, save_every=1)
+        # a float32 state and params stepped inside the float64 scope keep float32 (no scan carry TypeError)
+        import jax
+
+        out = jax.eval_shape(step, state, params)
+    assert out.kernel_sum.dtype == state.kernel_sum.dtype == np.float32
+
+
+def test_wrongly_shaped_points_and_velocities_are_refused():
+    sc = Scene(0.1, 2)
+    with pytest.raises(ParameterError, match=r"points must have shape \(N, 2\) in a 2D scene; got \(64, 3\)"):
+        sc.add_fluid_points(np.random.default_rng(0).random((64, 3)))
+    with pytest.raises(ParameterError, match=r"velocity\(points\) must have shape \(2,\) or \(100, 2\).*got \(2, 100\)"):
+        sc.add_fluid_block([0, 0], [1, 1], velocity=lambda x: np.stack([np.ones(len(x)), np.zeros(len(x))]))
+    with pytest.raises(ParameterError, match=r"velocity must have shape \(2,\).*got \(3,\)"):
+        sc.add_fluid_block([0, 0], [1, 1], velocity=(1, 2, 3))
+    with pytest.raises(ParameterError, match=r"lower must have shape \(2,\) in a 2D scene; got \(3,\)"):
+        sc.add_fluid_block([0, 0, 0], [1, 1, 1])
+    with pytest.raises(ParameterError, match=r"points must have shape \(N, 2\)"):
+        sc.add_wall_points(np.zeros((4, 3)))
+    assert not sc._fluid and not sc._walls
+    sc.add_fluid_block([0, 0], [0.4, 0.4], velocity=lambda x: np.ones_like(x))
+    assert sc._fluid[0].shape == sc._fluid_v[0].shape == (16, 2)
+
+
+def _box_scene():
+    sc = Scene(0.1, 2)
+    sc.add_fluid_block([0, 0], [0.5, 0.5]).add_tank([0, 0], [1.0, 1.0])
+    return sc
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(gamma=0.0), r"gamma must be in \(0, inf\); got 0"),
+    (dict(gamma=-7.0), r"gamma must be in \(0, inf\); got -7"),
+    (dict(initial_density=0.0), r"initial_density must be in \(0, inf\); got 0"),
+    (dict(initial_density=lambda x: -np.ones(len(x))), r"initial_density must be in \(0, inf\)"),
+])
+def test_bad_gamma_and_initial_density_are_refused(kw, match):
+    with pytest.raises(ParameterError, match=match):
+        _box_scene().build(sound_speed=50.0, dt=1e-4, **kw)
+
+
+def test_empty_and_coincident_fluid_are_refused():
+    sc = Scene(0.1, 2)
+    sc.add_fluid_block([1, 1], [0, 0]).add_tank([0, 0], [2, 2])
+    with pytest.raises(ParameterError, match=r"no fluid particles \(n_fluid must be >= 1\)"):
+        sc.build(sound_speed=50.0, dt=1e-4)
+    sc = _box_scene().add_fluid_block([0, 0], [0.5, 0.5])  # the same block twice
+    with pytest.raises(ParameterError, match=r"fluid particles must be at least 0\.01 dx=0\.001 apart: 50 fluid particles"):
+        sc.build(sound_speed=50.0, dt=1e-4)

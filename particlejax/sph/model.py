@@ -185,6 +185,24 @@ class State:
         nbrs = _grow(self.neighbor_fns, self.nbrs, self.position)
         return replace(self, nbrs=nbrs)
 
+    def check_params(self, params) -> None:
+        """Refuse a nonzero value of a term this state was built without (it would be silently ignored)."""
+        check_precision(self, params)
+        cfg = self.config
+        for name, flag, switch in _SWITCHED_TERMS:
+            value = getattr(params, name, None)
+            if value is None or getattr(cfg, flag):
+                continue
+            arr = np.asarray(value)
+            if np.any(arr != 0):
+                from particlejax.core import ParameterError
+
+                raise ParameterError(
+                    f"{name} must be 0 for this state, built without the {flag} term (it is not traced: the value "
+                    f"would be ignored and its gradient would be 0); got {name}={_show_value(arr)}. Build the scene "
+                    f"with a nonzero {name} (or {switch}=True) to trace it"
+                )
+
     health_checks = frozenset({"fluid_inside_wall"})  # a pass/fail flag, not a quantity (see core.runner)
 
     def health(self) -> dict:
@@ -234,6 +252,24 @@ class State:
 
 WALL_ENTRY_FRACTION = 0.25  # a fluid particle this close (in dx) to a wall particle has entered the wall
 
+# (parameter, Config flag, Scene.build switch): terms compiled in only when switched on at build time
+_SWITCHED_TERMS = (
+    ("alpha", "artificial_viscosity", "artificial_viscosity"),
+    ("viscosity", "laminar_viscosity", "laminar_viscosity"),
+    ("delta", "delta_sph", "delta_sph"),
+    ("xsph_epsilon", "xsph", "xsph"),
+    ("transport_pressure", "transport_velocity", "transport_velocity"),
+    ("gravity", "gravity", "use_gravity"),
+    ("gravitational_constant", "self_gravity", "self_gravity"),
+    ("confinement", "confinement", "use_confinement"),
+    ("damping", "damping", "use_damping"),
+)
+
+
+def _show_value(arr) -> str:
+    flat = np.ravel(arr)
+    return f"{float(flat[0]):g}" if flat.size == 1 else np.array2string(flat, precision=4, threshold=6)
+
 
 def check_precision(state: "State", params: "Params | None" = None) -> None:
     """Refuse a float64 state (or parameters) used outside a ``precision("float64")`` scope, and mixed precisions.
@@ -248,11 +284,13 @@ def check_precision(state: "State", params: "Params | None" = None) -> None:
                   "this state was built inside `with particlejax.core.precision(\"float64\")` but is stepped (or "
                   "framed) outside it, where JAX would truncate it to float32; step it inside the same scope")
     if params is not None:
-        for name in ("dt", "sound_speed", "reference_density"):
+        for field in dataclasses.fields(params):
+            name = field.name
             value = getattr(params, name)
-            if not hasattr(value, "dtype"):  # a Python number: takes the state's dtype
+            # a Python number or weakly typed array takes the state's dtype
+            if not hasattr(value, "dtype") or getattr(value, "weak_type", False) or not jnp.issubdtype(value.dtype, jnp.floating):
                 continue
-            pd = jnp.dtype(value.dtype)
+            pd = jnp.dtype(jax.dtypes.canonicalize_dtype(value.dtype))
             if pd != dtype:
                 from particlejax.core import ParameterError
 
@@ -381,7 +419,7 @@ def summation_density(x, mass, idx, cfg: Config):
 
 def _kernel_sum(nb, r, valid, mass, cfg: Config):
     w = jnp.where(valid, cfg.kernel.w(r, cfg.h), 0.0)
-    return mass[: cfg.n_fluid] * cfg.kernel.w(jnp.zeros(()), cfg.h) + jnp.sum(_pad(mass)[nb] * w, -1)
+    return mass[: cfg.n_fluid] * cfg.kernel.w(jnp.zeros((), mass.dtype), cfg.h) + jnp.sum(_pad(mass)[nb] * w, -1)
 
 
 def _kernel_sum_and_delta(x, rho, mass, idx, params: Params, cfg: Config):

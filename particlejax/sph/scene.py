@@ -31,6 +31,7 @@ from particlejax.sph.model import (
 
 
 MIN_PARTICLES_ACROSS = 4  # fewest particles across a fluid block (see Scene._check_resolution)
+FLUID_MIN_SEPARATION = 0.01  # in dx; closer fluid particles are duplicates (the wall de-duplication tolerance)
 
 
 def lattice(lower, upper, dx) -> np.ndarray:
@@ -112,25 +113,46 @@ class Scene:
 
     # --- fluid -------------------------------------------------------------
     def add_fluid_block(self, lower, upper, velocity=None):
-        pts = lattice(lower, upper, self.dx)
+        pts = lattice(*self._corners(lower, upper), self.dx)
         return self.add_fluid_points(pts, velocity)
 
     def add_fluid_points(self, points, velocity=None):
-        pts = np.asarray(points, float).reshape(-1, self.dim)
+        pts = self._points("points", points)
         if velocity is None:
             vel = np.zeros_like(pts)
-        elif callable(velocity):
-            vel = np.asarray(velocity(pts), float).reshape(pts.shape)
         else:
-            vel = np.broadcast_to(np.asarray(velocity, float), pts.shape).copy()
+            name = "velocity(points)" if callable(velocity) else "velocity"
+            vel = np.asarray(velocity(pts) if callable(velocity) else velocity, float)
+            if self.dim == 1 and vel.shape == (len(pts),) and len(pts) > 1:
+                vel = vel[:, None]
+            try:
+                vel = np.broadcast_to(vel, pts.shape).copy()
+            except ValueError:
+                raise ParameterError(f"{name} must have shape ({self.dim},) or ({len(pts)}, {self.dim}) (one row per point); got {vel.shape}") from None
         self._fluid.append(pts)
         self._fluid_v.append(vel)
         return self
 
     # --- walls -------------------------------------------------------------
     def add_wall_points(self, points):
-        self._walls.append(np.asarray(points, float).reshape(-1, self.dim))
+        self._walls.append(self._points("points", points))
         return self
+
+    def _points(self, name, points):
+        """``points`` as (N, dim); refuse other shapes instead of reshaping them."""
+        pts = np.asarray(points, float)
+        if self.dim == 1 and pts.ndim == 1:
+            pts = pts[:, None]
+        if pts.ndim != 2 or pts.shape[1] != self.dim:
+            raise ParameterError(f"{name} must have shape (N, {self.dim}) in a {self.dim}D scene; got {pts.shape}")
+        return pts
+
+    def _corners(self, lower, upper):
+        lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+        for name, c in (("lower", lower), ("upper", upper)):
+            if c.shape != (self.dim,):
+                raise ParameterError(f"{name} must have shape ({self.dim},) in a {self.dim}D scene; got {c.shape}")
+        return lower, upper
 
     def add_tank(self, lower, upper, open_top: bool = True):
         """Walls around the box [lower, upper] (inner faces there), ``wall_layers`` thick.
@@ -138,7 +160,7 @@ class Scene:
         Axes marked periodic get no walls.  The top (last axis, upper side) is
         left open when ``open_top``.
         """
-        lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+        lower, upper = self._corners(lower, upper)
         t = self.wall_layers * self.dx
         lo = np.where(self.periodic, lower, lower - t)
         hi = np.where(self.periodic, upper, upper + t)
@@ -152,7 +174,7 @@ class Scene:
 
     def add_obstacle_box(self, lower, upper):
         """A solid block of wall particles filling [lower, upper]."""
-        self._walls.append(lattice(lower, upper, self.dx))
+        self._walls.append(lattice(*self._corners(lower, upper), self.dx))
         return self
 
     def add_obstacle_polygon(self, vertices):
@@ -259,6 +281,10 @@ class Scene:
         compress (each overflow otherwise costs a redo and a recompilation).
         ``backend``: "xla" (default), "native" (the fused C++ particle pass of :mod:`particlejax.sph.native`;
         refused for features it lacks) or "auto" (native where it applies and builds, else XLA).
+
+        A term built off (e.g. ``viscosity=0``, the default, or ``alpha=0``) is not traced: setting its parameter
+        later changes nothing and its gradient is zero (``run`` refuses a nonzero value for it).  To vary or
+        differentiate it, build with a nonzero value or its switch on (``laminar_viscosity=True``, ...).
         """
         if density not in DENSITY_MODES:
             raise ParameterError(f"density must be one of {DENSITY_MODES}; got {density!r}")
@@ -266,8 +292,10 @@ class Scene:
             raise ParameterError(f"eos must be one of {EOS_KINDS}; got {eos!r}")
         if wall not in WALL_MODES:
             raise ParameterError(f"wall must be one of {WALL_MODES}; got {wall!r}")
-        if not self._fluid:
-            raise ParameterError("the scene has no fluid particles: call add_fluid_block first")
+        if not sum(len(f) for f in self._fluid):
+            raise ParameterError("the scene has no fluid particles (n_fluid must be >= 1): call add_fluid_block with lower < upper first")
+        if eos != "linear":
+            check_positive("gamma", gamma)
         dim = self.dim
         params = make_params(dim, **param_values)
         pv = {k: np.asarray(getattr(params, k)) for k in ("dt", "sound_speed", "reference_density", "alpha", "viscosity", "delta", "gravity", "xsph_epsilon", "transport_pressure", "gravitational_constant", "softening", "polytropic_constant", "confinement", "damping")}
@@ -301,6 +329,7 @@ class Scene:
         walls = np.concatenate(self._walls) if self._walls else np.zeros((0, dim))
         walls = _dedupe(walls, self.dx)
         self._check_fluid_outside_walls(fluid, walls)
+        self._check_fluid_apart(fluid)
 
         # Time-step limits at the start (c0-based CFL; gravity force limit).
         c0 = float(np.max(pv["sound_speed"]))
@@ -394,10 +423,12 @@ class Scene:
                 p = rho0 * g * (top - fluid[:, -1])
                 b = rho0 * c0**2 / gamma
                 rho_init = rho0 * (p / b + 1.0) ** (1.0 / gamma)
-        elif callable(initial_density):
-            rho_init = np.asarray(initial_density(fluid), float)
         else:
-            rho_init = np.broadcast_to(np.asarray(initial_density, float), (len(fluid),))
+            rho_init = np.asarray(initial_density(fluid) if callable(initial_density) else initial_density, float)
+            if rho_init.shape not in ((), (1,), (len(fluid),)):
+                raise ParameterError(f"initial_density must be a scalar or have shape ({len(fluid)},) (one per fluid particle); got {rho_init.shape}")
+            check_positive("initial_density", rho_init)
+            rho_init = np.broadcast_to(rho_init, (len(fluid),))
         density_arr = jnp.asarray(np.concatenate([rho_init, np.full(len(walls), rho0)]), dtype)
         vel = jnp.asarray(np.concatenate([fluid_v, np.zeros_like(walls)]), dtype)
         check_range("neighbor_capacity", neighbor_capacity, 1.0, None)
@@ -451,6 +482,21 @@ class Scene:
                     f"{MIN_PARTICLES_ACROSS} are needed (low resolution: the kernel support {self.kernel.support * self.h:.3g} "
                     "is wider than the block)"
                 )
+
+    def _check_fluid_apart(self, fluid):
+        """Coincident fluid particles (a block added twice) give r = 0 pairs: NaN at the first step."""
+        if len(fluid) < 2:
+            return
+        from scipy.spatial import cKDTree
+
+        tol = FLUID_MIN_SEPARATION * self.dx
+        d = cKDTree(fluid).query(fluid, k=2)[0][:, 1]
+        bad = d < tol
+        if np.any(bad):
+            raise ParameterError(
+                f"fluid particles must be at least {FLUID_MIN_SEPARATION:g} dx={tol:g} apart: {int(bad.sum())} fluid particles "
+                f"(near-)coincide with another, e.g. at {fluid[bad][0]} (was the same block added twice?)"
+            )
 
     def _check_fluid_outside_walls(self, fluid, walls):
         if len(walls) == 0:
