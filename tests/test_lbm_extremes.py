@@ -53,13 +53,20 @@ def test_tau_just_above_half_blows_up_with_step_node_and_cause():
         with pytest.raises(SimulationError) as err:
             lbm.run(state, params, 3000, save_every=100)
     msg = str(err.value)
-    assert msg.startswith("density became NaN/Inf")
+    # the supersonic check fires a few steps before the density becomes NaN
+    assert msg.startswith("supersonic check failed")
     assert "tau close to 1/2" in msg and "grid Reynolds number" in msg
     at, node = _step_and_node(msg)
-    # the reported step and node are exact: one step earlier every node is fine
+    # the reported step and node are exact: one step earlier every node is subsonic
     before = _advance(state, params, at - 1)
-    assert lbm.locate_nonfinite(before) is None
-    assert lbm.locate_nonfinite(_advance(before, params, 1)) == node
+    assert _first_supersonic(before) is None
+    assert _first_supersonic(_advance(before, params, 1)) == node
+
+
+def _first_supersonic(state):
+    u = np.asarray(lbm.macroscopic(state)[1], float)
+    bad = np.argwhere(~(np.hypot(u[..., 0], u[..., 1]) < M.SOUND_SPEED))
+    return tuple(int(i) for i in bad[0]) if len(bad) else None
 
 
 def test_high_reynolds_cavity_at_fixed_resolution_warns_then_reports_node():
@@ -127,3 +134,74 @@ def test_negative_density_counts_as_a_failure():
     assert "at lattice node (y=3, x=5)" in bad.locate_nonfinite("density") and "not positive" in bad.locate_nonfinite("density")
     with pytest.raises(SimulationError, match="initial state is not finite: density"):
         lbm.run(bad, lbm.make_params(0.8), 10, save_every=10)
+
+
+# --------------------------------------------------------------------------- input validation (audit)
+@pytest.mark.parametrize("tau", [np.array([0.4, 0.9]), [0.4]])
+def test_tau_array_is_checked_element_wise(tau):
+    with pytest.raises(ParameterError, match=r"tau must be in \(0\.5, inf\).*got tau = \[0\.4\] \(1 of"):
+        lbm.make_params(tau)
+
+
+def test_run_rechecks_tau_and_param_dtype():
+    from particlejax.core import precision, replace
+
+    state = lbm.init(lbm.make_geometry((8, 8)))
+    p = lbm.make_params(0.8)
+    with pytest.raises(ParameterError, match=r"tau must be in \(0\.5, inf\).*got tau = 0\.2"):
+        lbm.run(state, replace(p, tau=0.2), 10, save_every=10)
+    with precision("float64"):
+        p64 = lbm.make_params(0.8)
+        with pytest.raises(ParameterError, match=r"params\.tau must have the state's dtype float32; got float64"):
+            state.check_params(p64)  # what the runner calls first
+    assert "tau = 0.6" in state.instability_hint(lbm.make_params(np.array([0.6, 0.9])))
+
+
+def test_supersonic_flow_is_stopped_naming_the_node():
+    """A body force driving a periodic flow past c_s: the health check stops the run."""
+    state = lbm.init(lbm.make_geometry((32, 32)))  # the shear layer's lattice and chunks: its compiled run is reused
+    params = lbm.make_params(0.8, body_force=(0.1, 0.0))  # |u| = 0.1 (t + 1/2): 0.65 >= c_s at step 6
+    with pytest.raises(SimulationError, match=r"supersonic check failed at step 6 at lattice node \(y=0, x=0\).*\|u\| = 0\.65 >= the lattice sound speed"):
+        lbm.run(state, params, 3000, save_every=100)
+
+
+def test_inlet_profile_counts_in_the_inlet_mach_limit():
+    geo = lbm.make_geometry((8, 8), walls=("bottom", "top"), velocity_side="left", pressure_side="right", inlet_profile=np.full(8, 4.0))
+    state = lbm.init(geo)
+    params = lbm.make_params(0.8, inlet_velocity=(0.15, 0.0))
+    with pytest.raises(ParameterError, match=r"inlet_velocity \* max\|inlet_profile\| \(4\).*must be below the lattice sound speed"):
+        lbm.run(state, params, 10, save_every=10)
+    assert "max |u| = 0.6 " in state.instability_hint(params)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(velocity_side="left", pressure_side="left"), r"velocity_side and pressure_side must be different sides; both are 'left'"),
+    (dict(walls=("left", "bottom", "top"), velocity_side="left", pressure_side="right"), r"velocity_side='left' must be an open side"),
+    (dict(walls=("bottom",), lid="top", pressure_side="top"), r"pressure_side='top' must be an open side"),
+])
+def test_contradictory_boundaries_are_refused(kw, match):
+    with pytest.raises(ParameterError, match=match):
+        lbm.make_geometry((8, 8), **kw)
+
+
+def test_init_with_params_reports_the_given_velocity_at_frame_0():
+    params = lbm.make_params(0.8, body_force=(1e-3, 0.0))
+    state = lbm.init(lbm.make_geometry((4, 4)), 1.0, (0.05, 0.0), params=params)
+    np.testing.assert_allclose(np.asarray(state.frame()["velocity"])[..., 0], 0.05, rtol=1e-6)
+
+
+def test_grid_writer_append_drops_frames_after_the_checkpoint(tmp_path):
+    from particlejax.lbm.io import GridWriter, read_fields
+
+    state = lbm.init(lbm.make_geometry((4, 4)))
+    params = lbm.make_params(0.8)
+    path = tmp_path / "resume.h5"
+    with GridWriter(path) as out:
+        lbm.run(state, params, 20, save_every=10, frames_per_chunk=1, output=out)
+        ckpt = lbm.run(state, params, 10, save_every=10).state
+        out.write_checkpoint(ckpt)  # as if killed after the chunk ending at 10, before the checkpoint at 20
+    with GridWriter(path, mode="a") as out:
+        lbm.run(state, params, 30, save_every=10, frames_per_chunk=1, output=out, resume=str(path))
+    fields = read_fields(path)
+    assert fields["step"].tolist() == [0, 10, 20, 30]
+    assert len(fields["velocity"]) == 4

@@ -57,6 +57,25 @@ class GridWriter:
                 del g["solid"]
             g.create_dataset("solid", data=np.asarray(geometry.solid, np.uint8))
         self._shape: tuple[int, int] | None = None
+        if mode == "a":
+            self._drop_frames_after_checkpoint()
+
+    def _drop_frames_after_checkpoint(self) -> None:
+        """Resuming: frames past the last checkpoint are rewritten by the resumed run, so drop them (as H5MDWriter does)."""
+        from particlejax.core.io import _checkpoint_step  # noqa: PLC0415
+
+        f = self._fields
+        checkpoint = _checkpoint_step(self._file)
+        if checkpoint is not None and "step" in f:
+            steps = f["step"][()]
+            keep = int(np.searchsorted(steps, checkpoint, side="right"))
+            for name in f:
+                if f[name].shape[0] == steps.shape[0] and keep < steps.shape[0]:
+                    f[name].resize(keep, axis=0)
+        for name in f:
+            if f[name].ndim >= 3:
+                self._shape = tuple(f[name].shape[1:3])
+                break
 
     # --- runner output interface ----------------------------------------------
     def append_frames(self, steps: Any, times: Any, frames: Mapping[str, Any]) -> None:

@@ -46,15 +46,18 @@ GRID_REYNOLDS_LIMIT = {"bgk": 20.0, "trt": 30.0}
 
 
 def _check_tau(tau) -> None:
-    """tau > 1/2, i.e. positive viscosity nu = (tau - 1/2)/3 (eq. 43); traced values pass."""
-    try:
-        t = float(tau)
-    except Exception:  # traced: validated where it was concrete
+    """tau > 1/2, i.e. positive viscosity nu = (tau - 1/2)/3 (eq. 43), element-wise; traced values pass."""
+    if isinstance(tau, jax.core.Tracer):  # validated where it was concrete
         return
-    if not np.isfinite(t) or t <= 0.5:
+    t = np.asarray(tau, float)
+    bad = ~np.isfinite(t) | (t <= 0.5)
+    if np.any(bad):
+        tb = t[bad] if t.ndim else t
+        shown = f"{float(tb):g}" if tb.ndim == 0 else f"{tb.tolist()} ({int(bad.sum())} of {t.size} values)"
+        nu = (float(np.ravel(tb)[0]) - 0.5) / 3.0
         raise ParameterError(
-            f"tau must be in (0.5, inf): the lattice viscosity nu = (tau - 1/2)/3 must be positive; got tau = {t!r} "
-            f"(nu = {(t - 0.5) / 3.0:.3g}). Remedy: a larger tau means a larger dt at fixed dx for the same physical viscosity "
+            f"tau must be in (0.5, inf): the lattice viscosity nu = (tau - 1/2)/3 must be positive; got tau = {shown} "
+            f"(nu = {nu:.3g}). Remedy: a larger tau means a larger dt at fixed dx for the same physical viscosity "
             "(UnitConverter.from_viscosity), or a coarser lattice"
         )
 
@@ -255,6 +258,11 @@ def make_geometry(
     for name, side in (("velocity_side", velocity_side), ("pressure_side", pressure_side)):
         if side is not None and side not in SIDES:
             raise ParameterError(f"{name} must be None or one of {SIDES}; got {side!r}")
+        if side is not None and side in tuple(walls) + ((lid,) if lid else ()):
+            raise ParameterError(f"{name}={side!r} must be an open side, not one of the walls/lid {tuple(walls) + ((lid,) if lid else ())}: "
+                                 "a solid side carries no flow through it")
+    if velocity_side is not None and velocity_side == pressure_side:
+        raise ParameterError(f"velocity_side and pressure_side must be different sides; both are {velocity_side!r}")
     n_along = ny if velocity_side in ("left", "right") else nx
     prof = np.ones(n_along) if inlet_profile is None else np.asarray(inlet_profile, float)
     if prof.shape != (n_along,):
@@ -308,19 +316,55 @@ class State:
     def reallocated(self) -> "State":
         return self
 
+    health_checks = frozenset({"supersonic"})  # a pass/fail flag, not a quantity (see core.runner)
+
+    def check_params(self, params: Params) -> None:
+        """Refuse concrete params this state cannot run with (called by the runner before the first step)."""
+        _check_tau(params.tau)
+        dtype = jnp.dtype(self.f[0].dtype)
+        for field in ("tau", "body_force", "gravity", "wall_velocity", "inlet_velocity", "outlet_density", "magic", "sc_coupling", "sc_wall_density"):
+            value = getattr(params, field)
+            if not hasattr(value, "dtype") or getattr(value, "weak_type", False) or not jnp.issubdtype(value.dtype, jnp.floating):
+                continue  # Python numbers and weak types take the state's dtype
+            pd = jnp.dtype(jax.dtypes.canonicalize_dtype(value.dtype))
+            if pd != dtype:
+                raise ParameterError(f"params.{field} must have the state's dtype {dtype.name}; got {pd.name}: make the state "
+                                     "and the params in the same precision scope (or pass dtype= to both)")
+        geo = self.geometry
+        if geo.velocity_side is not None:
+            peak = float(np.max(np.abs(np.asarray(geo.inlet_profile, float)), initial=0.0))
+            vec = np.asarray(params.inlet_velocity, float).reshape(-1, 2) * peak
+            k = int(np.argmax(np.hypot(vec[:, 0], vec[:, 1])))
+            if np.hypot(*vec[k]) >= SOUND_SPEED:
+                _check_speed(f"inlet_velocity * max|inlet_profile| ({peak:.4g})", vec[k], None, params.collision)
+
     def health(self) -> dict[str, jax.Array]:
         """Finite checks for the runner.  A density <= 0 counts as a failure too
         (it is unphysical and precedes the NaN by a few steps): ``density`` holds
-        rho - 1 where rho > 0 and NaN elsewhere."""
+        rho - 1 where rho > 0 and NaN elsewhere.  ``supersonic`` is +inf when some
+        node has |u| >= c_s (or a NaN speed): the model does not hold there."""
         drho, jx, jy = L.moments(self.f)
         out = {"density": jnp.where(drho > -1.0, drho, jnp.nan), "momentum": jnp.stack([jx, jy])}
         if self.g is not None:
             drho2 = L.moments(self.g)[0]
             out["density_2"] = jnp.where(drho2 > -1.0, drho2, jnp.nan)
+        u = macroscopic(self)[1]
+        umax = jnp.max(jnp.hypot(u[..., 0], u[..., 1]))
+        out["supersonic"] = jnp.where(umax < SOUND_SPEED, 0.0, jnp.inf)
         return out
 
     def locate_nonfinite(self, quantity: str = "density") -> str:
         """Where the first bad node is, for the runner's blow-up message (called on the first bad state)."""
+        if quantity == "supersonic":
+            u = np.asarray(macroscopic(self)[1], float)
+            speed = np.hypot(u[..., 0], u[..., 1])
+            bad = ~(speed < SOUND_SPEED)
+            if not bad.any():
+                return ""
+            y, x = (int(i) for i in np.argwhere(bad)[0])
+            return (f"at lattice node (y={y}, x={x}) (first in row-major order), where |u| = {speed[y, x]:.4g} >= the lattice "
+                    f"sound speed c_s = 1/sqrt(3) = {SOUND_SPEED:.4f} (Ma = {speed[y, x] / SOUND_SPEED:.3g}): supersonic, "
+                    "outside the weakly compressible LBM; lower the driving (body force, lid or inlet speed) or dt")
         where = locate_nonfinite(self)
         if where is None:
             return ""
@@ -331,14 +375,16 @@ class State:
         return f"at lattice node (y={y}, x={x}) (first in row-major order), where the density is {rho:.4g}: {what}"
 
     def instability_hint(self, params: Params) -> str:
-        tau = float(params.tau)
+        tau = float(np.min(np.asarray(params.tau, float)))  # the smallest tau is the least stable
         nu = (tau - 0.5) / 3.0
         u = np.asarray(macroscopic(self)[1])
         speed = np.hypot(u[..., 0], u[..., 1])
         speed = speed[np.isfinite(speed)]
         umax = float(speed.max()) if speed.size else float("nan")
-        for name in ("wall_velocity", "inlet_velocity"):
-            umax = max(umax, float(np.hypot(*np.asarray(getattr(params, name), float))))
+        peak = float(np.max(np.abs(np.asarray(self.geometry.inlet_profile, float)), initial=1.0))
+        for name, scale in (("wall_velocity", 1.0), ("inlet_velocity", peak)):
+            v = np.asarray(getattr(params, name), float).reshape(-1, 2)
+            umax = max(umax, float(np.max(np.hypot(v[:, 0], v[:, 1]))) * scale)
         mach = umax * np.sqrt(3.0)
         grid_re = umax / nu if nu > 0 else float("inf")
         msg = (
@@ -417,7 +463,7 @@ def init(
         geometry=geometry,
         step_count=jnp.array(0, jnp.int32),
         time=jnp.array(0.0, dtype),
-        forcing=jnp.zeros(6, dtype).at[5].set(1.0),
+        forcing=jnp.zeros(6, dtype).at[5].set(1.0) if params is None else _forcing_of(params, dtype),
         shan_chen=shan_chen,
     )
 
@@ -491,6 +537,11 @@ def macroscopic(state: State, params: Params | None = None):
     solid = state.geometry.solid
     u = jnp.stack([jnp.where(solid, 0.0, ux), jnp.where(solid, 0.0, uy)], axis=-1)
     return rho_t if state.g is None else rho, u
+
+
+def _forcing_of(params: Params, dtype) -> jax.Array:
+    """The ``State.forcing`` record of ``params`` (what a step with them stores)."""
+    return jnp.concatenate([params.body_force, params.gravity, params.sc_coupling[None], jnp.reshape(params.sc_wall_density, (1,))]).astype(dtype)
 
 
 def _params_from_forcing(forcing) -> Params:
@@ -658,7 +709,7 @@ def _step_xla(state: State, params: Params) -> State:
         g=None if state.g is None else tuple(new_sets[1]),
         step_count=state.step_count + 1,
         time=state.time + 1.0,
-        forcing=jnp.concatenate([params.body_force, params.gravity, params.sc_coupling[None], jnp.reshape(params.sc_wall_density, (1,))]).astype(state.forcing.dtype),
+        forcing=_forcing_of(params, state.forcing.dtype),
     )
 
 
