@@ -288,3 +288,105 @@ def test_the_optimiser_step_compiles_once(method):
     assert res.iterations >= 2  # the second call of the step is the one that recompiled
     step = optimize._programs(loss, None, space, method, 0.05, 15)[0]  # calibrate's defaults: the cached programs
     assert step._cache_size() == 1
+
+
+def test_a_negative_loss_neither_stops_early_nor_defeats_the_patience_criterion():
+    space = spaces.ParameterSpace([spaces.Parameter("a", -10.0, 10.0)])
+    # a slope too gentle to count: each Adam step improves the loss by 5e-8, far below rtol * |loss| = 5e-6
+    loss = lambda v, shift: 1e-7 * v["a"] + shift  # noqa: E731  (one compiled program for both shifts)
+    runs = [optimize.calibrate(loss, space, {"a": 0.0}, method="adam", learning_rate=0.5, max_iterations=50,
+                               grad_tol=0.0, progress=False, loss_args=jnp.asarray(shift)) for shift in (5.0, -5.0)]
+    # loss_tol is off by default (it was 0: the shifted run stopped at once, "loss <= loss_tol (0)"), and the
+    # relative-improvement test uses |best loss| (with best * (1 - rtol) a negative best "improved" every step)
+    assert runs[0].iterations == runs[1].iterations < 50
+    assert all(r.reason[0].startswith("no relative improvement") and r.converged[0] for r in runs)
+    assert runs[1].values["a"] == runs[0].values["a"]
+
+
+def test_calibrate_checks_initial_and_history_path_before_optimising(tmp_path):
+    space = spaces.ParameterSpace([spaces.Parameter("k", 1.0, 10.0, "log")])
+    traced = []
+
+    def loss(v):
+        traced.append(1)
+        return jnp.log(v["k"] / 3.0) ** 2
+
+    with pytest.raises(ParameterError, match=r"initial is missing parameters \['k'\].*unknown keys: \['kk'\]"):
+        optimize.calibrate(loss, space, {"kk": 5.0}, progress=False)
+    with pytest.raises(ParameterError, match=r"history_path .*directory .*nowhere.* does not exist"):
+        optimize.calibrate(loss, space, {"k": 5.0}, progress=False, history_path=tmp_path / "nowhere" / "h.h5")
+    with pytest.raises(ParameterError, match=r"history_path .* is a directory"):
+        optimize.calibrate(loss, space, {"k": 5.0}, progress=False, history_path=tmp_path)
+    assert not traced  # refused before anything was computed
+
+
+def _toy_curve_model():
+    x = np.linspace(0.0, 1.0, 11)
+    space = spaces.ParameterSpace([spaces.Parameter("a", 0.1, 10.0, "log")])
+    return scenes.CurveModel("toy", space, x, "t", "s", {"y": "m"}, lambda v: {"y": v["a"] * jnp.asarray(x)},
+                             {"a": 2.0}, {"a": 1.0})
+
+
+def test_curve_and_weight_names_are_checked():
+    model = _toy_curve_model()
+    with pytest.raises(ParameterError, match=r"targets \['Y'\] are not curves of model 'toy' \(allowed: \['y'\]\)"):
+        optimize.calibrate_curves(model, {"Y": 2 * model.x}, progress=False)
+    with pytest.raises(ParameterError, match=r"weights \['yy'\] name no target curve \(allowed: \['y'\]\)"):
+        optimize.calibrate_curves(model, {"y": 2 * model.x}, weights={"yy": 0.0}, progress=False)
+    curve = targets.TargetCurve([0.0, 1.0, 2.0], [1.0, 1.0, 2.0])
+    with pytest.raises(ParameterError, match=r"weights \['b'\] name no target curve \(allowed: \['a'\]\)"):
+        losses.multi_curve_loss({"a": jnp.ones(3)}, {"a": curve}, {"b": 2.0})
+
+
+def test_curve_loss_refuses_to_extrapolate_a_concrete_simulated_x():
+    curve = targets.TargetCurve(np.array([0.0, 1.0, 2.0]), np.array([1.0, 1.0, 2.0]))
+    with pytest.raises(ParameterError, match=r"x_sim\) range \[0, 1\] must cover the target x range \[0, 2\]"):
+        losses.curve_loss(jnp.linspace(0, 1, 5), jnp.ones(5), curve)
+    with pytest.raises(ParameterError, match=r"x_sim\) must be increasing; it decreases at index 2"):
+        losses.curve_loss(jnp.array([0.0, 1.5, 1.0, 2.0]), jnp.ones(4), curve)
+    # float32 rounding of the end point is no extrapolation; traced x_sim is not checked
+    assert np.isfinite(float(targets.interpolate(np.float32([0.0, 0.1]), np.float32([0.0, 1.0]), [0.1])[0]))
+    traced = jax.jit(lambda xs: targets.interpolate(xs, jnp.ones(3), jnp.array([5.0])))(jnp.array([0.0, 1.0, 2.0]))
+    assert float(traced[0]) == 1.0
+
+
+@pytest.mark.parametrize("text, match", [
+    ("0,0.5\n0.1,0.4\n0.2,0.3\n", r"line 1: expected a header line"),
+    ("time [s],height [m],height [mm]\n0,0.5,500\n0.1,0.4,400\n", r"line 1: duplicate column names \['height'\]"),
+    ("# c\ntime [s],height [m]\n0,0.5\n0.1,0.4,9\n", r"line 4: row has 3 columns, header has 2"),
+    ("time [s]\n0\n1\n", r"line 1: needs an x column and at least one y column"),
+    ("time [s],height [m]\n0,0.5\n0.1,abc\n", r"line 3: non-numeric row"),
+])
+def test_bad_target_csv_files_name_the_file_and_line(tmp_path, text, match):
+    path = tmp_path / "t.csv"
+    path.write_text(text)
+    with pytest.raises(ParameterError, match=r"t\.csv, " + match):
+        targets.load_csv(path)
+
+
+def test_laplace_and_gauss_newton_handle_a_parameter_exactly_zero():
+    """theta (1 + delta) froze a parameter at 0 (zero Jacobian column, zero std error); the bound width steps it."""
+    with precision("float64"):
+        x = np.linspace(0.0, 1.0, 30)
+        y = 3.0 * x + 0.02 * np.sin(7.0 * x)
+        design = np.stack([x, np.ones_like(x)], 1)
+        ols_std = 0.05 * np.sqrt(np.diag(np.linalg.inv(design.T @ design)))
+        coef = np.linalg.lstsq(design, y, rcond=None)[0]
+        space = spaces.ParameterSpace([spaces.Parameter("a", -10.0, 10.0), spaces.Parameter("b", -1.0, 1.0)])
+        residual = lambda v: v["a"] * jnp.asarray(x) + v["b"] - jnp.asarray(y)  # noqa: E731
+        u = uncertainty.laplace(residual, space, {"a": 3.0, "b": 0.0}, sigma=0.05)
+        values, unc, _ = uncertainty.gauss_newton(residual, space, {"a": 3.0, "b": 0.0})
+    assert u.std_errors["a"] == pytest.approx(ols_std[0], rel=1e-8)
+    assert u.std_errors["b"] == pytest.approx(ols_std[1], rel=1e-8)
+    assert values["b"] == pytest.approx(coef[1], rel=1e-6) and values["a"] == pytest.approx(coef[0], rel=1e-8)
+
+
+def test_laplace_warns_when_parameters_are_not_identifiable():
+    x = np.linspace(0.0, 1.0, 20)
+    space = spaces.ParameterSpace([spaces.Parameter("a", 0.1, 10.0, "log"), spaces.Parameter("b", 0.1, 10.0, "log")])
+    with pytest.warns(RuntimeWarning, match=r"ill-conditioned .*not identifiable"):  # only a * b matters
+        uncertainty.laplace(lambda v: v["a"] * v["b"] * jnp.asarray(x) - 2.0 * jnp.asarray(x) - 0.01, space, {"a": 1.0, "b": 2.0})
+    with pytest.warns(RuntimeWarning, match="ill-conditioned"):  # b has no effect: unbounded, not exact
+        u = uncertainty.laplace(lambda v: v["a"] * jnp.asarray(x) - 2.0 * jnp.asarray(x) + 0.01 * jnp.cos(9 * jnp.asarray(x)),
+                                space, {"a": 2.0, "b": 2.0})
+    assert u.std_errors["b"] == math.inf and math.isfinite(u.std_errors["a"])

@@ -155,3 +155,89 @@ def test_toml_front_end_writes_results_and_rejects_bad_configs(tmp_path):
         sweep.main_from_toml(bad)
     with pytest.raises(ParameterError, match="does not exist"):
         sweep.main_from_toml(tmp_path / "none.toml")
+
+
+def _sum_fn(calls=None):
+    def fn(v):
+        if calls is not None:
+            calls.append(1)  # runs while JAX traces: the sweep got as far as evaluating
+        return {"s": v["a"] + v["b"]}
+    return fn
+
+
+AB = spaces.ParameterSpace([spaces.Parameter("a", 0.0, 1.0, "logit"), spaces.Parameter("b", 1.0, 100.0, "log")])
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(points={"a": [0.5, 1.5], "b": [2.0, 3.0]}), r"points: a must be in \[0, 1\]; got \[1.5\]"),
+    (dict(points={"a": [0.5], "b": [0.5]}), r"points: b must be in \[1, 100\]"),
+    (dict(points={"a": [0.5]}), r"exactly the parameters \['a', 'b'\]; missing \['b'\], unknown \[\]"),
+    (dict(points={"a": [0.5], "b": [2.0], "c": [1.0]}), r"missing \[\], unknown \['c'\]"),
+    (dict(points={"a": [0.5, 0.6], "b": [2.0]}), r"1-D arrays of equal length"),
+    (dict(devices=[]), r"devices must be a non-empty list"),
+])
+def test_sweep_refuses_bad_points_and_devices_before_evaluating(kwargs, match):
+    calls = []
+    with pytest.raises(ParameterError, match=match):
+        sweep.sweep(_sum_fn(calls), AB, "lhs", 2, plot=False, **kwargs)
+    assert not calls
+
+
+def test_sweep_runs_the_closed_range_and_checks_out_dir_first(tmp_path):
+    # the bounds themselves (a grid's end points, also of a logit parameter) are part of a sweep's range
+    res = sweep.sweep(_sum_fn(), AB, points={"a": [0.0, 1.0], "b": [1.0, 100.0]}, plot=False)
+    np.testing.assert_allclose(res.outputs["s"], [1.0, 101.0])
+    grid = sweep.sweep(_sum_fn(), AB, "grid", 2, plot=False)
+    np.testing.assert_allclose(np.unique(grid.params["a"]), [0.0, 1.0])
+    (tmp_path / "file").write_text("x")
+    calls = []
+    for bad, match in [(tmp_path / "file", "is an existing file"), (tmp_path / "file" / "sub", "is a file, not a directory")]:
+        with pytest.raises(ParameterError, match=f"out_dir .*{match}"):
+            sweep.sweep(_sum_fn(calls), AB, "lhs", 2, plot=False, out_dir=bad)
+    assert not calls
+
+
+def test_a_log_parameter_with_low_zero_cannot_be_sampled():
+    space = spaces.ParameterSpace([spaces.Parameter("k", 0.0, 10.0, "log")])  # used to be sampled linearly
+    with pytest.raises(ParameterError, match=r"k: sampling a log parameter \(log-uniform\) needs low > 0"):
+        sweep.design_points(space, "grid", 3)
+
+
+_GOOD = """model = "bouncing_sphere"
+[model_options]
+duration = 0.1
+[design]
+kind = "grid"
+n = 2
+[parameters.restitution]
+low = 0.5
+high = 0.9
+[output]
+dir = "{out}"
+"""
+
+
+@pytest.mark.parametrize("edit, match", [
+    (("low = 0.5", "low = 0.0"), r"\[parameters.restitution\] low = 0, high = 0.9 \(grid design\).*model 'bouncing_sphere'"
+                                 r".*restitution must be in \(0.05, 0.995\); got \[0"),
+    (("high = 0.9", "high = 1.5"), r"restitution must be in \(0.05, 0.995\); got \[1.5"),
+    (("n = 2", "n = 2\nkinnd = 1"), r"\[design\]: unknown keys \['kinnd'\] \(allowed: \['kind', 'n', 'chunk_size', 'seed'\]\)"),
+    (("[output]", "[output]\nplto = false"), r"\[output\]: unknown keys \['plto'\] \(allowed: \['dir', 'name', 'plot'\]\)"),
+    (("high = 0.9", "hihg = 0.9"), r"parameters.restitution: unknown keys \['hihg'\] \(allowed: \['low', 'high', 'transform', 'unit'\]\)"),
+    (("[design]", "[desing]"), r"unknown keys or tables \['desing'\] \(allowed: \['model', 'model_options', 'design'"),
+    (("n = 2", "n = 2\nchunk_size = 2.5"), r"\[design\] chunk_size must be an integer >= 1; got 2.5"),
+    (("n = 2", "n = 2\nseed = 1.9"), r"\[design\] seed must be an integer >= 0; got 1.9"),
+    (("duration = 0.1", "durration = 0.1"), r"\[model_options\]: unknown options \['durration'\] of model 'bouncing_sphere' \(allowed: \[.*'duration'"),
+    (("[parameters.restitution]\nlow = 0.5\nhigh = 0.9", "[parameters]\nrestitution = 0.5"),
+     r"parameters.restitution must be a table with keys \['low', 'high', 'transform', 'unit'\].*got 0.5"),
+    (("[design]", "[design"), r"is not valid TOML: .*line 4"),
+    (("dir = \"{out}\"", "dir = \"{file}\""), r"\[output\] dir .* is an existing file"),
+])
+def test_sweep_config_mistakes_are_parameter_errors_naming_the_file_and_key(tmp_path, edit, match):
+    (tmp_path / "existing").write_text("x")
+    text = _GOOD.replace(*edit).format(out=tmp_path / "out", file=tmp_path / "existing")
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(text)
+    with pytest.raises(ParameterError, match=r"sweep config .*s\.toml.*" + match):
+        sweep.main_from_toml(cfg)
+    assert not (tmp_path / "out").exists()  # refused before anything ran or was written

@@ -64,6 +64,9 @@ def multi_curve_loss(predictions: Mapping[str, jnp.ndarray], targets: Mapping[st
     missing = [k for k in targets if k not in predictions]
     if missing:
         raise ParameterError(f"predictions missing for target curves {missing}")
+    unknown = sorted(set(weights or {}) - set(targets))
+    if unknown:
+        raise ParameterError(f"weights {unknown} name no target curve (allowed: {sorted(targets)})")
     total = 0.0
     for name, tgt in targets.items():
         w = 1.0 if weights is None else float(weights.get(name, 1.0))

@@ -10,9 +10,9 @@ serves them all (one compilation, one program per iteration).
 Each iteration is one jitted call, so a tqdm bar can show the loss and the
 parameters, and early stopping is decided on the host:
 
-* ``loss <= loss_tol`` (absolute), or
+* ``loss <= loss_tol`` (absolute; off by default, ``loss_tol=None``: a loss may be negative), or
 * ``|grad_z| <= grad_tol``, or
-* no relative improvement larger than ``rtol`` in ``patience`` iterations.
+* no improvement larger than ``rtol * |best loss|`` in ``patience`` iterations.
 
 Converged starts are frozen (their updates masked) while the others continue.
 The history (loss, parameters, gradient norm, simulations per start) is kept
@@ -104,6 +104,10 @@ def parameter_table(names, calibrated, truth=None, initial=None, std_errors=None
 def _initial_matrix(space: ParameterSpace, initial) -> jax.Array:
     """Starting points as an unconstrained (S, P) matrix from a dict (scalars or (S,) arrays) or a list of dicts."""
     if isinstance(initial, Mapping):
+        missing = [k for k in space.names if k not in initial]
+        if missing:
+            unknown = sorted(set(initial) - set(space.names))
+            raise ParameterError(f"initial is missing parameters {missing} (space: {space.names}; unknown keys: {unknown})")
         z = space.inverse({k: np.asarray(initial[k], dtype=float) for k in space.names})
         return jnp.atleast_2d(z)
     if isinstance(initial, Sequence) and initial and isinstance(initial[0], Mapping):
@@ -195,7 +199,7 @@ def calibrate(
     method: str = "lbfgs",
     max_iterations: int = 100,
     learning_rate: float = 0.05,
-    loss_tol: float = 0.0,
+    loss_tol: float | None = None,
     grad_tol: float = 1e-7,
     rtol: float = 1e-6,
     patience: int = 5,
@@ -217,9 +221,10 @@ def calibrate(
         simulations on smooth losses) or "adam" (robust on noisy losses; ``learning_rate``
         is the step in the unconstrained z, i.e. ~relative for log parameters).
       max_iterations: iteration cap.
-      loss_tol, grad_tol, rtol, patience: early-stopping criteria (see module docstring).
+      loss_tol, grad_tol, rtol, patience: early-stopping criteria (see module docstring); ``loss_tol=None``
+        (default) never stops on the loss value.
       progress: tqdm bar with loss and parameters (default: when stderr is a TTY).
-      history_path: write the history to this HDF5 file at the end.
+      history_path: write the history to this HDF5 file at the end (its directory is checked up front).
       callback: called as ``callback(iteration, info)`` after each iteration on the host.
       loss_args: optional pytree of arrays passed as ``loss(values, loss_args)`` (traced, so
         changing it -- e.g. the weights of a horizon stage -- does not recompile).
@@ -236,6 +241,8 @@ def calibrate(
         raise ParameterError(f"learning_rate must be > 0; got {learning_rate}")
     if patience < 1:
         raise ParameterError(f"patience must be >= 1; got {patience}")
+    if history_path is not None:
+        check_output_file("history_path", history_path)
     z0 = _initial_matrix(space, initial)
     n_starts = z0.shape[0]
 
@@ -273,12 +280,13 @@ def calibrate(
             if not np.isfinite(value[s]):
                 done[s], reason[s] = True, f"loss is NaN/Inf: {NAN_CAUSE}"
                 continue
-            if value[s] <= loss_tol:
+            if loss_tol is not None and value[s] <= loss_tol:
                 done[s], reason[s] = True, f"loss <= loss_tol ({loss_tol:g})"
             elif gnorm[s] <= grad_tol:
                 done[s], reason[s] = True, f"|grad| <= grad_tol ({grad_tol:g})"
             else:
-                if value[s] < best[s] * (1 - rtol) or not np.isfinite(best[s]):
+                # best * (1 -/+ rtol): a relative improvement also when the best loss is negative
+                if value[s] < best[s] * (1 - rtol if best[s] >= 0 else 1 + rtol) or not np.isfinite(best[s]):
                     stall[s] = 0
                 else:
                     stall[s] += 1
@@ -352,6 +360,13 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
     if not stages or any(not 0 < s <= 1 for s in stages):
         raise ParameterError(f"stages must be fractions in (0, 1]; got {stages}")
     loss_fn = LOSSES[kind]
+    curve_names = sorted(model.units)
+    unknown = sorted(set(targets) - set(model.units))
+    if unknown:
+        raise ParameterError(f"targets {unknown} are not curves of model {model.name!r} (allowed: {curve_names})")
+    unknown = sorted(set(weights or {}) - set(targets))
+    if unknown:
+        raise ParameterError(f"weights {unknown} name no target curve (allowed: {sorted(targets)})")
     tgt = {k: jnp.asarray(v) for k, v in targets.items()}
     curve_w = {k: float((weights or {}).get(k, 1.0)) for k in tgt}
     x = np.asarray(model.x, dtype=float)
@@ -378,6 +393,18 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
     final = results[-1]
     final.evaluations = np.sum([r.evaluations for r in results], axis=0)
     return final, results
+
+
+def check_output_file(name: str, path) -> None:
+    """Raise :class:`ParameterError` unless ``path`` can be written as a file (before anything is computed)."""
+    path = os.path.abspath(os.fspath(path))
+    parent = os.path.dirname(path)
+    if os.path.isdir(path):
+        raise ParameterError(f"{name} {path!r} is a directory; expected a file path")
+    if not os.path.isdir(parent):
+        raise ParameterError(f"{name} {path!r}: directory {parent!r} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise ParameterError(f"{name} {path!r}: directory {parent!r} is not writable")
 
 
 def _bar(progress: bool | None, total: int):

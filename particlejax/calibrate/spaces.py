@@ -31,6 +31,7 @@ import numpy as np
 from particlejax.core import ParameterError
 
 TRANSFORMS = ("log", "logit", "log_logit", "linear")
+CONFIG_KEYS = ("low", "high", "transform", "unit")  # of a [parameters.<name>] table
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,24 +92,31 @@ class Parameter:
             return jnp.log(u) - jnp.log1p(-u)
         return x
 
-    def check(self, x) -> None:
-        """Raise :class:`ParameterError` unless ``x`` is inside the bounds (open for logit transforms)."""
+    def check(self, x, *, closed: bool = False) -> None:
+        """Raise :class:`ParameterError` unless ``x`` is inside the bounds (open for logit transforms).
+
+        ``closed=True``: the logit bounds themselves are accepted too (a sweep's range, whose grid
+        designs include the end points); ``low = 0`` of a ``log`` parameter stays excluded.
+        """
         try:
             arr = np.asarray(x, dtype=float)
         except Exception:  # tracer: cannot check
             return
-        open_bounds = self.transform in ("logit", "log_logit") or (self.transform == "log" and self.low == 0)
+        open_high = self.transform in ("logit", "log_logit") and not closed
+        open_bounds = open_high or (self.transform == "log" and self.low == 0)
         lo_ok = arr > self.low if open_bounds else arr >= self.low
-        hi_ok = arr < self.high if self.transform in ("logit", "log_logit") else arr <= self.high
+        hi_ok = arr < self.high if open_high else arr <= self.high
         if not np.all(np.isfinite(arr) & lo_ok & hi_ok):
             left = "(" if open_bounds else "["
-            right = ")" if self.transform in ("logit", "log_logit") else "]"
+            right = ")" if open_high else "]"
             bad = arr[~(np.isfinite(arr) & lo_ok & hi_ok)] if arr.ndim else arr
             raise ParameterError(f"{self.name} must be in {left}{self.low:g}, {self.high:g}{right}; got {np.ravel(bad)[:4]}")
 
     def from_unit(self, u):
         """Map ``u`` in [0, 1] to the physical range (log-uniform for log transforms)."""
         u = np.asarray(u, dtype=float)
+        if self.transform == "log" and self.low == 0:  # log-uniform sampling needs a positive lower bound
+            raise ParameterError(f"{self.name}: sampling a log parameter (log-uniform) needs low > 0; got low=0")
         if self.transform in ("log", "log_logit") and self.low > 0 and math.isfinite(self.high):
             return self.low * (self.high / self.low) ** u
         if not math.isfinite(self.high):
@@ -163,9 +171,13 @@ class ParameterSpace:
         self.to_vector(values)  # names check
         return jnp.stack([p.inverse(values[p.name]) for p in self.parameters], axis=-1)
 
-    def check(self, values: Mapping[str, float]) -> None:
+    def check(self, values: Mapping[str, float], *, closed: bool = False) -> None:
+        """Every parameter inside its bounds (``closed``: see :meth:`Parameter.check`)."""
+        missing = [n for n in self.names if n not in values]
+        if missing:
+            raise ParameterError(f"values for parameters {missing} are missing (space: {self.names})")
         for p in self.parameters:
-            p.check(values[p.name])
+            p.check(values[p.name], closed=closed)
 
     def point(self, values: Mapping[str, float], what: str = "values") -> dict[str, float]:
         """``values`` as floats, refused (naming ``what``) unless they give exactly this space's parameters,
@@ -192,7 +204,19 @@ class ParameterSpace:
         """Build from ``{name: {low=, high=, transform=, unit=}}`` (the TOML ``[parameters]`` table)."""
         params = []
         for name, spec in entries.items():
+            if not isinstance(spec, Mapping):
+                raise ParameterError(f"parameters.{name} must be a table with keys {list(CONFIG_KEYS)} "
+                                     f"([parameters.{name}] with low = ..., high = ...); got {spec!r}")
+            unknown = sorted(set(spec) - set(CONFIG_KEYS))
+            if unknown:
+                raise ParameterError(f"parameters.{name}: unknown keys {unknown} (allowed: {list(CONFIG_KEYS)})")
             if "low" not in spec or "high" not in spec:
                 raise ParameterError(f"parameter {name!r} needs 'low' and 'high' bounds; got keys {sorted(spec)}")
-            params.append(Parameter(name, float(spec["low"]), float(spec["high"]), spec.get("transform", "linear"), spec.get("unit", "")))
+            bounds = []
+            for key in ("low", "high"):
+                try:
+                    bounds.append(float(spec[key]))
+                except (TypeError, ValueError):
+                    raise ParameterError(f"parameters.{name}.{key} must be a number; got {spec[key]!r}") from None
+            params.append(Parameter(name, bounds[0], bounds[1], spec.get("transform", "linear"), spec.get("unit", "")))
         return ParameterSpace(params)

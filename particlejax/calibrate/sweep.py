@@ -46,7 +46,9 @@ def design_points(space: ParameterSpace, kind: str = "sobol", n: int | Sequence[
     ``grid``: ``n`` points per axis (an int, or one per parameter), M = prod(n);
     ``lhs``: Latin hypercube of ``n`` points (``scipy.stats.qmc.LatinHypercube``);
     ``sobol``: scrambled Sobol sequence of ``n`` points (a power of 2 is best balanced).
-    Log-transformed parameters are sampled uniformly in log space.
+    Log-transformed parameters are sampled uniformly in log space (a ``log`` parameter needs ``low > 0``).
+    Grid axes include both bounds, also of ``logit`` parameters: a sweep's range is the closed
+    ``[low, high]`` (the open logit bounds only restrict the optimiser's transform).
     """
     if kind not in DESIGNS:
         raise ParameterError(f"design must be one of {DESIGNS}; got {kind!r}")
@@ -124,14 +126,28 @@ def sweep(
         used instead of ``jax.vmap(fn)``; for DEM scenes ``CurveModel.batch_curves`` makes one
         neighbour-list decision per step for the whole chunk (see :mod:`particlejax.calibrate.batching`).
 
+    ``points`` (dict of equal-length arrays) must give exactly the parameters of ``space``, each inside
+    its closed range ``[low, high]``; ``out_dir`` is checked before anything is computed.
+
     Points whose outputs hold NaN/Inf (a run that blew up, or a scene whose fixed-capacity neighbour table
     overflowed) keep their rows in the result and the files; a ``RuntimeWarning`` says how many and where.
     """
     check_integer("chunk_size", chunk_size, 1)
-    pts = design_points(space, design, n, seed) if points is None else {k: np.asarray(points[k], float) for k in space.names}
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ParameterError("devices must be a non-empty list of jax devices (default: jax.devices()); got []")
+    if out_dir is not None:
+        check_out_dir(out_dir)
+    if points is None:
+        pts = design_points(space, design, n, seed)  # inside [low, high] by construction
+    else:
+        pts = _given_points(space, points)
+        try:
+            space.check(pts, closed=True)
+        except ParameterError as err:
+            raise ParameterError(f"points: {err} (the range of the sweep's space)") from None
     matrix = np.stack([pts[k] for k in space.names], -1).astype(np.asarray(jnp.zeros(())).dtype)
     m = matrix.shape[0]
-    devices = list(jax.devices() if devices is None else devices)
     n_dev = len(devices)
     chunk = int(math.ceil(min(chunk_size, max(m, 1)) / n_dev)) * n_dev
     batch_sharding, _ = _mesh(devices)
@@ -191,6 +207,31 @@ def sweep(
     if out_dir is not None and jax.process_index() == 0:
         write(res, out_dir, name, plot=plot)
     return res
+
+
+def _given_points(space: ParameterSpace, points: Mapping) -> dict[str, np.ndarray]:
+    missing, unknown = sorted(set(space.names) - set(points)), sorted(set(points) - set(space.names))
+    if missing or unknown:
+        raise ParameterError(f"points must give exactly the parameters {space.names}; missing {missing}, unknown {unknown}")
+    pts = {k: np.atleast_1d(np.asarray(points[k], float)) for k in space.names}
+    lengths = {k: v.shape for k, v in pts.items()}
+    if any(v.ndim != 1 for v in pts.values()) or len(set(lengths.values())) != 1:
+        raise ParameterError(f"points must be 1-D arrays of equal length; got shapes {lengths}")
+    return pts
+
+
+def check_out_dir(out_dir: str | os.PathLike, name: str = "out_dir") -> None:
+    """Raise :class:`ParameterError` unless ``out_dir`` is, or can be created as, a writable directory."""
+    path = os.path.abspath(os.fspath(out_dir))
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ParameterError(f"{name} {path!r} is an existing file, not a directory")
+    parent = path
+    while not os.path.exists(parent):  # the nearest existing ancestor must be a writable directory
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise ParameterError(f"{name} {path!r} cannot be created: {parent!r} is a file, not a directory")
+    if not os.access(parent, os.W_OK):
+        raise ParameterError(f"{name} {path!r}: {parent!r} is not writable")
 
 
 def write(result: SweepResult, out_dir: str | os.PathLike, name: str = "sweep", *, plot: bool = True,
@@ -271,31 +312,96 @@ def _model_fn(model, batched: bool = False):
     return fn
 
 
+CONFIG_TABLES = {  # allowed keys of each table of a sweep config (top level: these and "model")
+    "model_options": None,  # the scene's keyword arguments
+    "design": ("kind", "n", "chunk_size", "seed"),
+    "parameters": None,  # one [parameters.<name>] table per swept parameter
+    "output": ("dir", "name", "plot"),
+    "distributed": ("coordinator_address", "num_processes", "process_id"),
+}
+
+
+def _table(config: Mapping, key: str) -> dict:
+    """``config[key]`` as a dict (empty when absent), refused unless it is a table of the allowed keys."""
+    value = config.get(key, {})
+    if not isinstance(value, Mapping):
+        raise ParameterError(f"[{key}] must be a table; got {key} = {value!r}")
+    allowed = CONFIG_TABLES[key]
+    unknown = [] if allowed is None else sorted(set(value) - set(allowed))
+    if unknown:
+        raise ParameterError(f"[{key}]: unknown keys {unknown} (allowed: {list(allowed)})")
+    return dict(value)
+
+
+def check_config(config: Mapping) -> None:
+    """Refuse unknown top-level keys or tables of a sweep config, naming them and the allowed ones."""
+    allowed = ["model", *CONFIG_TABLES]
+    unknown = sorted(set(config) - set(allowed))
+    if unknown:
+        raise ParameterError(f"sweep config: unknown keys or tables {unknown} (allowed: {allowed})")
+
+
+def _scene_options(factory, model_name: str, options: Mapping) -> dict:
+    import inspect
+
+    params = inspect.signature(factory).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return dict(options)
+    allowed = [n for n, p in params.items() if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise ParameterError(f"[model_options]: unknown options {unknown} of model {model_name!r} (allowed: {allowed})")
+    return dict(options)
+
+
 def run_config(config: Mapping) -> tuple[SweepResult, dict[str, str]]:
-    """Run the sweep described by a parsed TOML config (see docs/calibration.md, "Sweeps")."""
+    """Run the sweep described by a parsed TOML config (see docs/calibration.md, "Sweeps").
+
+    Everything (keys, design, bounds against the model's, the output directory) is checked
+    before the sweep runs.
+    """
     from particlejax.calibrate import scenes
 
+    check_config(config)
     model_name = config.get("model")
     if model_name not in scenes.MODELS:
         raise ParameterError(f"model must be one of {sorted(scenes.MODELS)}; got {model_name!r}")
-    model = scenes.MODELS[model_name](**dict(config.get("model_options", {})))
-    if "parameters" not in config or not config["parameters"]:
+    options = _scene_options(scenes.MODELS[model_name], model_name, _table(config, "model_options"))
+    entries = _table(config, "parameters")
+    if not entries:
         raise ParameterError("the config needs a [parameters.<name>] table with low/high (and transform) per swept parameter")
-    space = ParameterSpace.from_config(config["parameters"])
+    space = ParameterSpace.from_config(entries)
+    d = _table(config, "design")
+    kind = d.get("kind", "sobol")
+    n = d.get("n", 64)
+    chunk_size, seed = d.get("chunk_size", 64), d.get("seed", 0)
+    check_integer("[design] chunk_size", chunk_size, 1)
+    check_integer("[design] seed", seed, 0)
+    out = _table(config, "output")
+    out_dir = out.get("dir", "sweep_output")
+    name = out.get("name", model_name)
+    plot = out.get("plot", True)
+    if not isinstance(out_dir, str) or not isinstance(name, str) or not name:
+        raise ParameterError(f"[output] dir and name must be non-empty strings; got dir={out_dir!r}, name={name!r}")
+    if not isinstance(plot, bool):
+        raise ParameterError(f"[output] plot must be true or false; got {plot!r}")
+    check_out_dir(out_dir, "[output] dir")
+    pts = design_points(space, kind, n, seed)
+    model = scenes.MODELS[model_name](**options)
     unknown = [k for k in space.names if k not in model.space.names]
     if unknown:
         raise ParameterError(f"parameters {unknown} are not parameters of model {model_name!r} (allowed: {model.space.names})")
-    d = dict(config.get("design", {}))
-    kind = d.get("kind", "sobol")
-    n = d.get("n", 64)
-    out = dict(config.get("output", {}))
-    out_dir = out.get("dir", "sweep_output")
-    name = out.get("name", model_name)
-    result = sweep(_model_fn(model), space, kind, n, chunk_size=int(d.get("chunk_size", 64)), seed=int(d.get("seed", 0)),
+    for p in space.parameters:
+        try:
+            model.space[p.name].check(pts[p.name])
+        except ParameterError as err:
+            raise ParameterError(f"[parameters.{p.name}] low = {p.low:g}, high = {p.high:g} ({kind} design): "
+                                 f"the points leave the bounds of model {model_name!r}: {err}") from None
+    result = sweep(_model_fn(model), space, kind, n, chunk_size=chunk_size, seed=seed,
                    out_dir=None, name=name, plot=False, batch_fn=_model_fn(model, batched=True))
     paths = {}
     if jax.process_index() == 0:
-        paths = write(result, out_dir, name, plot=bool(out.get("plot", True)), x=model.x)
+        paths = write(result, out_dir, name, plot=plot, x=model.x)
     return result, paths
 
 
@@ -307,12 +413,24 @@ def main_from_toml(path: str | os.PathLike) -> int:
     if not os.path.exists(path):
         raise ParameterError(f"sweep config {path!r} does not exist")
     with open(path, "rb") as fh:
-        config = tomllib.load(fh)
-    dist = config.get("distributed")
-    if dist:
-        jax.distributed.initialize(coordinator_address=dist["coordinator_address"], num_processes=int(dist["num_processes"]),
-                                   process_id=int(dist["process_id"]))
-    result, paths = run_config(config)
+        try:
+            config = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as err:
+            raise ParameterError(f"sweep config {path!r} is not valid TOML: {err}") from None
+    try:
+        check_config(config)
+        dist = _table(config, "distributed")
+        if dist:
+            missing = [k for k in CONFIG_TABLES["distributed"] if k not in dist]
+            if missing:
+                raise ParameterError(f"[distributed] needs {list(CONFIG_TABLES['distributed'])}; missing {missing}")
+            check_integer("[distributed] num_processes", dist["num_processes"], 1)
+            check_integer("[distributed] process_id", dist["process_id"], 0)
+            jax.distributed.initialize(coordinator_address=dist["coordinator_address"],
+                                       num_processes=int(dist["num_processes"]), process_id=int(dist["process_id"]))
+        result, paths = run_config(config)
+    except ParameterError as err:  # the file in front of the key
+        raise ParameterError(f"sweep config {path!r}: {err}") from None
     if jax.process_index() == 0:
         print(f"swept {result.n_points} points ({result.design}) of {list(result.params)} on {result.n_devices} device(s), "
               f"{result.n_processes} process(es), chunks of {result.chunk_size}")

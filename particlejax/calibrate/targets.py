@@ -19,6 +19,7 @@ import os
 import re
 from collections.abc import Mapping, Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -86,11 +87,32 @@ class TargetCurve:
 def interpolate(x_sim, y_sim, x_target):
     """Simulated curve ``(x_sim, y_sim)`` evaluated at ``x_target`` (differentiable, ``jnp.interp``).
 
-    ``x_sim`` must be increasing.  Use this to put the simulation's output onto
+    ``x_sim`` must be increasing and cover ``x_target`` (checked when ``x_sim`` is concrete, not
+    under ``jit``/``grad`` tracing: a :class:`ParameterError` instead of a flat extrapolation).  Use this to put the simulation's output onto
     the target's abscissae (gradients flow through ``y_sim`` and, for
     simulated abscissae such as a measured strain, through ``x_sim``).
     """
+    _check_abscissae(x_sim, x_target)
     return jnp.interp(jnp.asarray(x_target), x_sim, y_sim)
+
+
+def _check_abscissae(x_sim, x_target) -> None:
+    """Concrete ``x_sim`` must be non-decreasing and cover ``x_target`` (jnp.interp would extrapolate flat)."""
+    if isinstance(x_sim, jax.core.Tracer) or isinstance(x_target, jax.core.Tracer):
+        return
+    xs, xt = np.ravel(np.asarray(x_sim)), np.ravel(np.asarray(x_target, dtype=float))
+    if xs.size == 0 or xt.size == 0:
+        return
+    if np.any(np.diff(xs) < 0):
+        i = int(np.argmax(np.diff(xs) < 0))
+        raise ParameterError(f"simulated x (x_sim) must be increasing; it decreases at index {i + 1} "
+                             f"({xs[i]:g} -> {xs[i + 1]:g})")
+    # rounding slack of x_sim's precision (a float32 simulation of the target's float64 abscissae)
+    eps = np.finfo(xs.dtype).eps if np.issubdtype(xs.dtype, np.floating) else np.finfo(float).eps
+    slack = 4 * eps * max(abs(float(xs[0])), abs(float(xs[-1])), float(xs[-1] - xs[0]))
+    if xt.min() < xs[0] - slack or xt.max() > xs[-1] + slack:
+        raise ParameterError(f"simulated x (x_sim) range [{xs[0]:g}, {xs[-1]:g}] must cover the target x range "
+                             f"[{xt.min():g}, {xt.max():g}] (no extrapolation)")
 
 
 def _parse_header(cell: str) -> tuple[str, str]:
@@ -100,31 +122,52 @@ def _parse_header(cell: str) -> tuple[str, str]:
     return m.group("name").strip(), (m.group("unit") or "").strip()
 
 
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
+
+
 def _read(path: str | os.PathLike):
     path = os.fspath(path)
     if not os.path.exists(path):
         raise ParameterError(f"target file {path!r} does not exist")
     comments, rows, header = [], [], None
     with open(path) as fh:
-        for line in fh:
+        for lineno, line in enumerate(fh, start=1):
             s = line.strip()
             if not s:
                 continue
             if s.startswith("#"):
                 comments.append(s.lstrip("#").strip())
                 continue
+            cells = s.split(",")
             if header is None:
-                header = [_parse_header(c) for c in s.split(",")]
+                if all(_is_number(c) for c in cells):
+                    raise ParameterError(f"{path}, line {lineno}: expected a header line 'x [unit],y [unit]' before "
+                                         f"the data; got the numbers {s!r}")
+                header = [_parse_header(c) for c in cells]
+                names = [n for n, _ in header]
+                if len(header) < 2:
+                    raise ParameterError(f"{path}, line {lineno}: needs an x column and at least one y column; "
+                                         f"got the header {s!r}")
+                if "" in names:
+                    raise ParameterError(f"{path}, line {lineno}: header column {names.index('') + 1} has no name")
+                dup = sorted({n for n in names if names.count(n) > 1})
+                if dup:
+                    raise ParameterError(f"{path}, line {lineno}: duplicate column names {dup} in the header")
                 continue
+            if len(cells) != len(header):
+                raise ParameterError(f"{path}, line {lineno}: row has {len(cells)} columns, header has {len(header)}")
             try:
-                rows.append([float(c) for c in s.split(",")])
+                rows.append([float(c) for c in cells])
             except ValueError as exc:
-                raise ParameterError(f"{path}: non-numeric row {s!r}") from exc
+                raise ParameterError(f"{path}, line {lineno}: non-numeric row {s!r}") from exc
     if header is None or not rows:
         raise ParameterError(f"{path}: needs a header line 'x [unit],y [unit]' and at least two data rows")
     data = np.asarray(rows, dtype=float)
-    if data.shape[1] != len(header):
-        raise ParameterError(f"{path}: rows have {data.shape[1]} columns, header has {len(header)}")
     return header, data, tuple(comments)
 
 

@@ -8,8 +8,11 @@ parameters, the Laplace approximation of the posterior around the optimum
 
 with ``sigma^2`` estimated as ``|r|^2 / (m - p)`` when not given.  ``J`` is
 computed with ``jax.jacfwd`` (forward mode: p JVPs, cheap for a handful of
-parameters) on the relative perturbation ``theta = theta* (1 + delta)``, which
-keeps ``J^T J`` well conditioned when parameters differ by orders of magnitude.
+parameters) on the relative perturbation ``theta = theta* + delta * scale`` with ``scale = theta*``
+(``theta* (1 + delta)``), which keeps ``J^T J`` well conditioned when parameters differ by orders of
+magnitude; a parameter exactly 0 uses its bound width (or 1 for unbounded) as ``scale`` instead.
+An ill-conditioned ``J^T J`` (condition number > 1e12: a parameter without effect, or two that only
+act together) gives a ``RuntimeWarning``; a parameter with no effect at all gets an infinite standard error.
 ``method="hessian"`` uses the full Hessian of ``0.5 |r|^2`` (``jax.hessian``) instead.
 
 This is a *local* statement: it is meaningful when the loss is smooth near the
@@ -19,6 +22,8 @@ optimum (see docs/calibration.md for when DEM losses are).
 from __future__ import annotations
 
 import dataclasses
+import math
+import warnings
 from collections.abc import Callable, Mapping
 
 import jax
@@ -27,6 +32,15 @@ import numpy as np
 
 from particlejax.calibrate.spaces import ParameterSpace
 from particlejax.core import ParameterError
+
+ILL_CONDITIONED = 1e12
+
+
+def perturbation_scale(space: ParameterSpace, theta) -> np.ndarray:
+    """Scale of the perturbation ``theta + delta * scale``: ``theta`` itself, or at 0 the bound width (else 1)."""
+    theta = np.asarray(theta, dtype=float)
+    fallback = np.array([p.high - p.low if math.isfinite(p.high - p.low) else 1.0 for p in space.parameters])
+    return np.where(theta != 0, theta, np.broadcast_to(fallback, theta.shape))
 
 
 @dataclasses.dataclass
@@ -68,26 +82,30 @@ def laplace(residual_fn: Callable[[Mapping[str, jax.Array]], jax.Array], space: 
         raise ParameterError(f"method must be 'gauss_newton' or 'hessian'; got {method!r}")
     theta = jnp.asarray(space.to_vector(values), dtype=jnp.result_type(float))
     names = space.names
+    scale_np = perturbation_scale(space, np.asarray(theta))
+    scale = jnp.asarray(scale_np, dtype=theta.dtype)
 
     def r_of_delta(delta):
-        return jnp.ravel(residual_fn(space.to_dict(theta * (1.0 + delta))))
+        return jnp.ravel(residual_fn(space.to_dict(theta + delta * scale)))
 
     delta0 = jnp.zeros_like(theta)
     r = np.asarray(jax.jit(r_of_delta)(delta0))
     if method == "gauss_newton":
         jac = np.asarray(jax.jit(jax.jacfwd(r_of_delta))(delta0), dtype=float)
-        return laplace_from_jacobian(names, np.asarray(theta, dtype=float), r, jac, sigma=sigma)
+        return laplace_from_jacobian(names, np.asarray(theta, dtype=float), r, jac, sigma=sigma, scale=scale_np)
     h = np.asarray(jax.jit(jax.hessian(lambda d: 0.5 * jnp.sum(r_of_delta(d) ** 2)))(delta0), dtype=float)
-    return laplace_from_jacobian(names, np.asarray(theta, dtype=float), r, None, sigma=sigma, hessian=h)
+    return laplace_from_jacobian(names, np.asarray(theta, dtype=float), r, None, sigma=sigma, hessian=h, scale=scale_np)
 
 
-def laplace_from_jacobian(names, theta, residual, jacobian_rel, *, sigma: float | None = None, hessian=None) -> Uncertainty:
+def laplace_from_jacobian(names, theta, residual, jacobian_rel, *, sigma: float | None = None, hessian=None,
+                          scale=None) -> Uncertainty:
     """:func:`laplace` from a residual vector and its Jacobian already computed at the optimum.
 
     ``jacobian_rel[m, p] = d r_m / d delta_p`` for ``theta = theta* (1 + delta)``, i.e. the
     Jacobian in ``z = log theta`` for log parameters (what
     :func:`particlejax.calibrate.least_squares.levenberg_marquardt` returns for log-transformed
     parameters).  ``hessian`` (of ``0.5 |r|^2`` in delta) replaces ``J^T J`` when given.
+    ``scale`` (default ``theta``): the Jacobian is for ``theta* + delta * scale`` instead.
     """
     names = list(names)
     theta = np.asarray(theta, dtype=float)
@@ -107,9 +125,15 @@ def laplace_from_jacobian(names, theta, residual, jacobian_rel, *, sigma: float 
     else:
         h = np.asarray(hessian, dtype=float)
     cond = float(np.linalg.cond(h)) if np.all(np.isfinite(h)) else float("inf")
+    if not cond <= ILL_CONDITIONED:
+        warnings.warn(f"Laplace uncertainty: J^T J is singular or ill-conditioned (condition number {cond:.3g} > "
+                      f"{ILL_CONDITIONED:g}): some parameters {names} are not identifiable from these residuals; "
+                      f"their standard errors and correlations are unreliable", RuntimeWarning, stacklevel=2)
     cov_rel = sigma2 * np.linalg.pinv(h)
-    cov = cov_rel * np.outer(theta, theta)
+    s = theta if scale is None else np.asarray(scale, dtype=float)
+    cov = cov_rel * np.outer(s, s)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    std = np.where(np.diag(h) == 0, np.inf, std)  # no effect at all: unbounded, not "exact"
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(std, std)
     return Uncertainty(
@@ -152,9 +176,9 @@ def gauss_newton(residual, space, values, *, iterations: int = 6, tol: float = 0
     """
     if iterations < 0:
         raise ParameterError(f"iterations must be >= 0; got {iterations}")
-    def r_and_j(theta):
+    def r_and_j(theta, scale):
         def r_of(delta):
-            r = jnp.ravel(residual(space.to_dict(theta * (1.0 + delta))))
+            r = jnp.ravel(residual(space.to_dict(theta + delta * scale)))
             return r, r
 
         return jax.jacfwd(r_of, has_aux=True)(jnp.zeros_like(theta))
@@ -163,10 +187,11 @@ def gauss_newton(residual, space, values, *, iterations: int = 6, tol: float = 0
     theta = np.asarray(space.to_vector(values), dtype=float)
 
     def evaluate(t):
-        jac, r = program(jnp.asarray(t, jnp.result_type(float)))
-        return np.asarray(r, float), np.asarray(jac, float)
+        s = perturbation_scale(space, t)
+        jac, r = program(jnp.asarray(t, jnp.result_type(float)), jnp.asarray(s, jnp.result_type(float)))
+        return np.asarray(r, float), np.asarray(jac, float), s
 
-    r, jac = evaluate(theta)
+    r, jac, scale = evaluate(theta)
     history = []
     for _ in range(iterations):
         m, p = jac.shape
@@ -179,18 +204,18 @@ def gauss_newton(residual, space, values, *, iterations: int = 6, tol: float = 0
             break
         base = float(np.sum(r**2))
         for _ in range(6):
-            trial = theta * (1.0 + step)
+            trial = np.where(theta != 0, theta * (1.0 + step), theta + step * scale)
             try:
                 space.check(space.to_dict(trial))
-                r_t, jac_t = evaluate(trial)
+                r_t, jac_t, scale_t = evaluate(trial)
                 ok = float(np.sum(r_t**2)) < base
             except ParameterError:
                 ok = False
             if ok:
-                theta, r, jac = trial, r_t, jac_t
+                theta, r, jac, scale = trial, r_t, jac_t, scale_t
                 break
             step = 0.5 * step
         else:
             break
-    unc = laplace_from_jacobian(space.names, theta, r, jac)
+    unc = laplace_from_jacobian(space.names, theta, r, jac, scale=scale)
     return {n: float(v) for n, v in zip(space.names, theta)}, unc, history
