@@ -393,3 +393,34 @@ def test_malformed_scenes_are_refused_naming_the_argument():
     with pytest.raises(ParameterError, match="r_max must be > r_min"):
         radii_lognormal(10, 0.1, 0.2, r_min=0.3, r_max=0.1)
     assert np.all(radii_lognormal(50, 0.1, 0.2, r_min=0.08, r_max=0.12) >= 0.08)
+
+
+def test_the_tangential_mode_bounds_the_critical_step():
+    """k_s = k_n with rotation: the contact slip oscillates sqrt(3.5) = 1.87x faster than the overlap (inverse mass
+    1/m* + R^2/I* = 3.5/m*), so it sets the critical step.  At 0.499 of the normal-mode limit (accepted before) a
+    pair rolling on a floor gained 11x its speed (vx 0.079 m/s instead of 5/7 x 0.01); that dt is now refused, and at
+    0.499 of the new limit the pair rolls at 5/7 of its start speed (rolling without slip, to 1 %)."""
+    k, beta, radius, rho = 1e4, 0.3, 0.1, 1000.0
+    params = dem.LinearContact.create(k, shear_stiffness=k, normal_damping=beta, shear_damping=beta, friction=1.0,
+                                      gravity=(0.0, 0.0, -9.81))
+    floor = dem.make_walls([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])
+    position = [[0.0, 0.0, 0.99 * radius], [0.5, 0.0, 0.99 * radius]]
+    kw = dict(density=rho, walls=floor, velocity=[[0.01, 0.0, 0.0], [0.01, 0.0, 0.0]])
+    probe = dem.init(position, radius, params, dt=1e-6, **kw)
+    m_star = 0.5 * float(probe.mass[0])
+
+    def limit(omega, zeta):
+        return 2.0 * (math.sqrt(1.0 + zeta**2) - zeta) / omega
+
+    normal = limit(math.sqrt(k / m_star), beta)
+    tangential = limit(math.sqrt(3.5 * k / m_star), beta * math.sqrt(3.5))
+    crit = float(dem.critical_time_step(probe, params))
+    assert abs(crit / tangential - 1) < 1e-5 and tangential < 0.5 * normal
+    with pytest.raises(ParameterError, match="at or above the critical time step"):
+        dem.init(position, radius, params, dt=0.499 * normal, **kw)
+    state = dem.init(position, radius, params, dt=0.499 * crit, **kw)
+    final = run(dem.step, state, params, 500, save_every=500).state
+    np.testing.assert_allclose(np.asarray(final.velocity)[:, 0], 5.0 / 7.0 * 0.01, rtol=1e-2)
+    # k_s = 2/7 k_n (3.5 k_s = k_n): the two modes coincide, and the normal one is the limit as before
+    matched = dataclasses.replace(params, shear_stiffness=jnp.asarray(2.0 / 7.0 * k), shear_damping=jnp.asarray(beta / math.sqrt(3.5)))
+    assert abs(float(dem.critical_time_step(probe, matched)) / normal - 1) < 1e-5

@@ -7,7 +7,11 @@ for dt < 2 (sqrt(1 + zeta^2) - zeta) / omega.  The pair bound (m* = m_min / 2)
 is the smaller one, so it is taken whenever two or more particles move -- walls
 or not; the wall bound (m* = m_min) only when a single particle moves.
 A particle squeezed by several contacts oscillates faster (up to sqrt(Z)):
-the runner's NaN check catches that, and the message points here.
+the runner's NaN check catches that, and the message points here.  With
+friction the tangential mode is bounded the same way: the slip of the contact
+point feels the inverse mass 1/m* + R^2/I*, so omega_t = sqrt(f k_s / m*) and
+zeta_t = beta_s sqrt(f), f = 3.5 (spheres), 3 (discs), 1 without rotation; the
+smaller of the two limits is returned.
 
 Hertz contact: stiffness grows with overlap, so we use the Rayleigh-wave time
 step dt_R = pi R_min sqrt(rho / G) / (0.1631 nu + 0.8766) that DEM codes
@@ -46,13 +50,16 @@ def _contact_critical_time_step(state, params: ContactParams):
         # Two moving particles touching: m* = m/2 (the faster oscillator, walls or not).
         # One moving particle (on walls or fixed particles only): m* = m.
         effective = jnp.where(jnp.sum(moving) >= 2, 0.5 * m_min, m_min)
-        k = params.normal_stiffness
-        omega = jnp.sqrt(k / effective)
-        if state.config.damping == "ratio":
-            zeta = params.normal_damping
-        else:
-            zeta = params.normal_damping * effective / (2.0 * jnp.sqrt(effective * k))
-        return 2.0 * (jnp.sqrt(1.0 + zeta**2) - zeta) / omega
+        normal = _oscillator_limit(params.normal_stiffness, params.normal_damping, effective, 1.0, state.config.damping)
+        if not state.config.friction:  # no shear spring
+            return normal
+        # The tangential mode: the contact point's slip delta_t obeys m* d2(delta_t)/dt2 = -f (k_s delta_t + c_s
+        # d(delta_t)/dt), where rotation adds R^2 m / I to the inverse mass: f = 1 + 1/0.4 = 3.5 (spheres), 1 + 1/0.5 = 3
+        # (discs), 1 without rotation.  With k_s = k_n it is sqrt(3.5) = 1.87 times faster than the normal mode (seen: a
+        # rolling pair at 0.5 of the normal limit gained 11x its speed); k_s = 2/7 k_n makes the two equal in 3D.
+        factor = 1.0 if not state.config.rotation else (3.5 if state.config.dim == 3 else 3.0)
+        tangential = _oscillator_limit(params.shear_stiffness, params.shear_damping, effective, factor, state.config.damping)
+        return jnp.minimum(normal, tangential)
     if isinstance(params, HertzMindlin):
         volume_factor = 4.0 / 3.0 * jnp.pi if state.config.dim == 3 else jnp.pi
         density = state.mass / (volume_factor * state.radius ** state.config.dim)
@@ -61,6 +68,17 @@ def _contact_critical_time_step(state, params: ContactParams):
         nu = params.poisson_ratio
         return jnp.pi * r_min * jnp.sqrt(rho / params.shear_modulus) / (0.1631 * nu + 0.8766)
     raise TypeError(f"unknown contact parameters {type(params).__name__}")
+
+
+def _oscillator_limit(stiffness, damping, effective_mass, factor, mode):
+    """Leapfrog limit ``2 (sqrt(1 + zeta^2) - zeta) / omega`` of ``m* x'' = -factor (k x + c x')``, with ``c = 2 beta
+    sqrt(m* k)`` (``mode="ratio"``) or ``m* gamma`` (per unit mass); infinite for ``k = 0``."""
+    omega = jnp.sqrt(factor * stiffness / effective_mass)
+    if mode == "ratio":
+        zeta = damping * jnp.sqrt(factor)
+    else:
+        zeta = factor * damping / (2.0 * jnp.where(omega > 0, omega, 1.0))
+    return jnp.where(omega > 0, 2.0 * (jnp.sqrt(1.0 + zeta**2) - zeta) / jnp.where(omega > 0, omega, 1.0), jnp.inf)
 
 
 def clump_critical_time_step(state, params, density=None) -> float:
