@@ -193,6 +193,9 @@ def test_bad_input_names_the_parameter(tmp_path):
             w.append_frames([1], [0.1], {"position": np.zeros((1, 4, 2))})
         with pytest.raises(ParameterError, match="increasing step"):
             w.append_frames([0], [0.0], {"position": np.zeros((1, 3, 2))})
+    with H5MDWriter(tmp_path / "f.h5", dimension=3, xdmf=False) as w:  # 2D positions in a 3D box were written
+        with pytest.raises(ParameterError, match=r"'position'\] has 2 components per particle, but the file's box has dimension 3"):
+            w.append_frames([0], [0.0], {"position": np.zeros((1, 3, 2))})
 
 
 # --------------------------------------------------------------------------- incremental writes

@@ -242,6 +242,9 @@ class H5MDWriter:
                 raise ParameterError(
                     f"frames[{key!r}] has shape {arr.shape}: per-particle quantities need (F, N, ...); name scalars 'observables/{key}'"
                 )
+            if key in ("position", "velocity", "force") and arr.ndim == 3 and arr.shape[2] != self.dimension:
+                raise ParameterError(f"frames[{key!r}] has {arr.shape[2]} components per particle, but the file's box has "
+                                     f"dimension {self.dimension}: make the writer with dimension={arr.shape[2]}")
             values[key] = arr
         if _BOX_EDGES in frames:
             values[_BOX_EDGES] = np.asarray(frames[_BOX_EDGES], dtype=np.float64)
