@@ -157,6 +157,19 @@ def test_run_rechecks_tau_and_param_dtype():
     assert "tau = 0.6" in state.instability_hint(lbm.make_params(np.array([0.6, 0.9])))
 
 
+@pytest.mark.parametrize("kw, match", [
+    (dict(wall_velocity=(0.1, 0.0)), r"params.wall_velocity = \[0.1, 0.0\] but the state has no moving wall nodes"),
+    (dict(inlet_velocity=(0.05, 0.0)), r"params.inlet_velocity = .* no velocity inlet"),
+    (dict(sc_coupling=-5.0), r"params.sc_coupling = -5 but the state has no Shan-Chen forcing"),
+])
+def test_a_parameter_with_nothing_to_act_on_is_refused(kw, match):
+    """A lid speed without moving nodes, an inflow without an inlet, a Shan-Chen coupling without Shan-Chen: each
+    ran silently with no flow at all (max |u| = 0)."""
+    state = lbm.init(lbm.make_geometry((8, 8), walls=("bottom", "top")))
+    with pytest.raises(ParameterError, match=match):
+        lbm.run(state, lbm.make_params(0.8, **kw), 10, save_every=10)
+
+
 def test_supersonic_flow_is_stopped_naming_the_node():
     """A body force driving a periodic flow past c_s: the health check stops the run."""
     state = lbm.init(lbm.make_geometry((32, 32)))  # the shear layer's lattice and chunks: its compiled run is reused

@@ -331,6 +331,14 @@ class State:
                 raise ParameterError(f"params.{field} must have the state's dtype {dtype.name}; got {pd.name}: make the state "
                                      "and the params in the same precision scope (or pass dtype= to both)")
         geo = self.geometry
+        # a nonzero parameter that this geometry / state gives nothing to act on (it would be silently ignored)
+        for field, used, where in (("wall_velocity", geo.has_moving, "no moving wall nodes (make_geometry(lid=...) or moving=...)"),
+                                   ("inlet_velocity", geo.velocity_side is not None, "no velocity inlet (make_geometry(velocity_side=...))"),
+                                   ("sc_coupling", self.shan_chen != "none", "no Shan-Chen forcing (lbm.init(..., shan_chen=...))")):
+            value = np.asarray(getattr(params, field), float)
+            if not used and np.any(value != 0):
+                shown = f"{value.item():.6g}" if value.size == 1 else str(np.round(value, 6).tolist())
+                raise ParameterError(f"params.{field} = {shown} but the state has {where}: it would be ignored")
         if geo.velocity_side is not None:
             peak = float(np.max(np.abs(np.asarray(geo.inlet_profile, float)), initial=0.0))
             vec = np.asarray(params.inlet_velocity, float).reshape(-1, 2) * peak
