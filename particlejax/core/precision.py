@@ -8,6 +8,7 @@ Arrays must be *created* inside the block to be float64.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from collections.abc import Iterator
 
 import jax
@@ -42,6 +43,19 @@ def require_scope(dtype, what: str, remedy: str) -> None:
     """
     if jnp.dtype(dtype) == jnp.float64 and jax.dtypes.canonicalize_dtype(jnp.float64) != jnp.float64:
         raise ParameterError(f"precision must be 'float64' while {what} is used: {remedy}")
+
+
+def require_param_dtypes(params, dtype, remedy: str) -> None:
+    """Refuse a float field of the dataclass ``params`` whose dtype is not the state's ``dtype`` (the step's scan
+    carry would change type).  Python numbers and weakly typed arrays take the state's dtype and pass."""
+    dtype = jnp.dtype(dtype)
+    for name in [f.name for f in dataclasses.fields(params)]:
+        value = getattr(params, name)
+        if not hasattr(value, "dtype") or getattr(value, "weak_type", False) or not jnp.issubdtype(value.dtype, jnp.floating):
+            continue
+        got = jnp.dtype(jax.dtypes.canonicalize_dtype(value.dtype))
+        if got != dtype:
+            raise ParameterError(f"params.{name} must have the state's dtype {dtype.name}; got {got.name}: {remedy}")
 
 
 def safe_sqrt(x: jax.Array, mask: jax.Array | None = None) -> jax.Array:

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import ParameterError, check_range, pytree_dataclass, replace, static_field
-from particlejax.core.precision import require_scope
+from particlejax.core.precision import require_param_dtypes, require_scope
 from particlejax.lbm import lattice as L
 
 SIDES = ("left", "right", "bottom", "top")
@@ -321,15 +321,8 @@ class State:
     def check_params(self, params: Params) -> None:
         """Refuse concrete params this state cannot run with (called by the runner before the first step)."""
         _check_tau(params.tau)
-        dtype = jnp.dtype(self.f[0].dtype)
-        for field in ("tau", "body_force", "gravity", "wall_velocity", "inlet_velocity", "outlet_density", "magic", "sc_coupling", "sc_wall_density"):
-            value = getattr(params, field)
-            if not hasattr(value, "dtype") or getattr(value, "weak_type", False) or not jnp.issubdtype(value.dtype, jnp.floating):
-                continue  # Python numbers and weak types take the state's dtype
-            pd = jnp.dtype(jax.dtypes.canonicalize_dtype(value.dtype))
-            if pd != dtype:
-                raise ParameterError(f"params.{field} must have the state's dtype {dtype.name}; got {pd.name}: make the state "
-                                     "and the params in the same precision scope (or pass dtype= to both)")
+        require_param_dtypes(params, self.f[0].dtype, "make the state and the params in the same precision scope "
+                                                     "(or pass dtype= to both)")
         geo = self.geometry
         # a nonzero parameter that this geometry / state gives nothing to act on (it would be silently ignored)
         for field, used, where in (("wall_velocity", geo.has_moving, "no moving wall nodes (make_geometry(lid=...) or moving=...)"),

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import pytree_dataclass, static_field, replace
-from particlejax.core.precision import require_scope, safe_sqrt
+from particlejax.core.precision import require_param_dtypes, require_scope, safe_sqrt
 from particlejax.sph.kernels import Kernel
 
 DENSITY_MODES = ("summation", "continuity")
@@ -284,20 +284,8 @@ def check_precision(state: "State", params: "Params | None" = None) -> None:
                   "this state was built inside `with particlejax.core.precision(\"float64\")` but is stepped (or "
                   "framed) outside it, where JAX would truncate it to float32; step it inside the same scope")
     if params is not None:
-        for field in dataclasses.fields(params):
-            name = field.name
-            value = getattr(params, name)
-            # a Python number or weakly typed array takes the state's dtype
-            if not hasattr(value, "dtype") or getattr(value, "weak_type", False) or not jnp.issubdtype(value.dtype, jnp.floating):
-                continue
-            pd = jnp.dtype(jax.dtypes.canonicalize_dtype(value.dtype))
-            if pd != dtype:
-                from particlejax.core import ParameterError
-
-                raise ParameterError(
-                    f"params.{name} must have the state's dtype {dtype.name}; got {pd.name}: build the scene and "
-                    "its parameters in the same precision scope (Scene.build returns both)"
-                )
+        require_param_dtypes(params, dtype, "build the scene and its parameters in the same precision scope "
+                                            "(Scene.build returns both)")
 
 
 def wall_distance(state: "State"):
