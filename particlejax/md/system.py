@@ -287,7 +287,11 @@ def _volume(state):
 
 
 def _species_counts(state):
-    return jnp.zeros(state.n_species, state.position.dtype).at[state.species].add(1.0)
+    return _counts(state.species, state.n_species, state.position.dtype)
+
+
+def _counts(species, n_species: int, dtype):
+    return jnp.zeros(n_species, dtype).at[species].add(1.0)
 
 
 def pressure(state, params: MDParams | None = None):
@@ -500,8 +504,7 @@ _forces_energy_virial_jit = jax.jit(forces_energy_virial, static_argnums=5)
 
 @jax.jit(static_argnums=(1, 3))
 def _tail_jit(terms, cutoff, species, n_species, box):
-    counts = jnp.zeros(n_species, box.dtype).at[species].add(1.0)
-    return tail_corrections(terms, cutoff, counts, jnp.prod(box))
+    return tail_corrections(terms, cutoff, _counts(species, n_species, box.dtype), jnp.prod(box))
 
 
 @jax.jit
