@@ -326,6 +326,10 @@ def test_all_particles_fixed_follow_their_prescribed_motion():
     velocity = [[0.1, 0.0, 0.0], [-0.1, 0.0, 0.0], [0.0, 0.0, 0.2]]
     state = dem.init(position, 0.5, params, dt=0.05, velocity=velocity, fixed=[True, True, True])
     assert math.isinf(float(dem.critical_time_step(state, params)))
+    # traceable (a select, not a Python branch on the masses): the scenes' per-point checks jit it over params
+    assert math.isinf(float(jax.jit(dem.critical_time_step)(state, params)))
+    moving = dataclasses.replace(state, fixed=jnp.array([False, True, True]))
+    assert float(jax.jit(dem.critical_time_step)(moving, params)) == float(dem.critical_time_step(moving, params)) < 1.0
     final, _ = _trajectory(state, params, 100)
     np.testing.assert_allclose(np.asarray(final.position), np.asarray(position) + np.asarray(velocity) * 5.0, atol=1e-5)
     np.testing.assert_array_equal(np.asarray(final.velocity), np.asarray(state.velocity))

@@ -43,9 +43,13 @@ def critical_time_step(state, params):
 def _contact_critical_time_step(state, params: ContactParams):
     moving = ~state.fixed
     mass = jnp.where(moving, state.mass, jnp.inf)
-    m_min = jnp.min(mass)
-    if not jnp.isfinite(m_min):  # every particle fixed: nothing to integrate
-        return jnp.asarray(jnp.inf)
+    # every particle fixed: nothing to integrate, no limit (a select, not a branch: traceable under jit/vmap)
+    all_fixed = ~jnp.any(moving)
+    m_min = jnp.where(all_fixed, 1.0, jnp.min(mass))
+    return jnp.where(all_fixed, jnp.inf, _moving_limit(state, params, moving, m_min))
+
+
+def _moving_limit(state, params: ContactParams, moving, m_min):
     if isinstance(params, LinearContact):
         # Two moving particles touching: m* = m/2 (the faster oscillator, walls or not).
         # One moving particle (on walls or fixed particles only): m* = m.
