@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from particlejax import dem
 from particlejax.calibrate import losses, optimize, scenes, spaces, targets, uncertainty
 from particlejax.core import ParameterError
 from particlejax.core.precision import precision
@@ -390,3 +391,88 @@ def test_laplace_warns_when_parameters_are_not_identifiable():
         u = uncertainty.laplace(lambda v: v["a"] * jnp.asarray(x) - 2.0 * jnp.asarray(x) + 0.01 * jnp.cos(9 * jnp.asarray(x)),
                                 space, {"a": 2.0, "b": 2.0})
     assert u.std_errors["b"] == math.inf and math.isfinite(u.std_errors["a"])
+
+
+def _two_minima(v):
+    # minima at k = 2 and k = 8 (the deeper one, tilted by -0.01 log k), the barrier between them at k = 4
+    u = jnp.log(v["k"])
+    return (u - math.log(2.0)) ** 2 * (u - math.log(8.0)) ** 2 - 0.01 * u
+
+
+def test_a_result_outside_the_bounds_is_flagged_and_not_taken_as_best():
+    # a log parameter is kept positive by its transform, not below its high bound: the start beyond the barrier
+    # runs to k ~ 8, outside [1, 6].  It used to read "converged" and, having the lower loss, be the result.
+    space = spaces.ParameterSpace([spaces.Parameter("k", 1.0, 6.0, "log")])
+    adam = dict(method="adam", learning_rate=0.02, max_iterations=300, progress=False)  # small steps: no jump over the barrier
+    res = optimize.calibrate(_two_minima, space, {"k": np.array([1.5, 5.0])}, **adam)
+    k = res.start_values["k"]
+    assert 1.5 < k[0] < 3.0 and k[1] > 7.0 and res.start_loss[1] < res.start_loss[0]
+    assert list(res.valid) == [True, False] and list(res.converged) == [True, False]
+    assert "not valid: k must be in [1, 6]" in res.reason[1]
+    assert res.values["k"] == k[0] and res.loss == res.start_loss[0]  # the best valid start
+    with pytest.warns(RuntimeWarning, match="no start ended at a valid parameter set"):
+        alone = optimize.calibrate(_two_minima, space, {"k": 5.0}, **adam)
+    assert not alone.valid[0] and not alone.converged[0]
+
+
+def test_a_model_check_refuses_the_start_and_flags_the_result():
+    space = spaces.ParameterSpace([spaces.Parameter("k", 0.0, math.inf, "log")])
+
+    def check(values):
+        if values["k"] > 6.0:
+            raise ParameterError(f"k = {values['k']:.3g} is unstable (allowed: k <= 6)")
+
+    adam = dict(method="adam", learning_rate=0.02, max_iterations=300, progress=False)
+    with pytest.raises(ParameterError, match=r"initial: k = 7 is unstable"):
+        optimize.calibrate(_two_minima, space, {"k": 7.0}, check=check, **adam)
+    with pytest.warns(RuntimeWarning, match="no start ended at a valid parameter set"):
+        res = optimize.calibrate(_two_minima, space, {"k": 5.0}, check=check, **adam)
+    assert "not valid: k = 8" in res.reason[0] and not res.converged[0]
+
+
+def test_the_dem_scenes_refuse_points_their_time_step_cannot_run():
+    # bouncing sphere: one sphere on a wall (m* = m), so dem.init's rule dt <= 0.5 * 2 (sqrt(1 + b^2) - b) / sqrt(k / m)
+    # gives k_max = m (sqrt(1 + b^2) - b)^2 / dt^2 for the damping ratio b of the restitution
+    model = scenes.bouncing_sphere(duration=0.1, save_every=20)
+    dt, mass = model.setup["dt"], float(model.setup["state"].mass[0])
+    beta = float(scenes.restitution_to_damping_ratio(0.3))
+    k_max = mass * (math.sqrt(1 + beta**2) - beta) ** 2 / dt**2
+    model.check_values({"restitution": 0.3, "normal_stiffness": 0.99 * k_max})
+    with pytest.raises(ParameterError, match=r"1 of 2 parameter points would run unstable.*lower normal_stiffness"):
+        model.check_values({"restitution": [0.3, 0.3], "normal_stiffness": [0.99 * k_max, 1.01 * k_max]})
+    for factor, ok in ((0.99, True), (1.01, False)):  # the same limit as dem.init's
+        contact = scenes.params_for(model, {"restitution": 0.3, "normal_stiffness": factor * k_max})
+        state = model.setup["state"]
+        build = lambda: dem.init(np.asarray(state.position), 0.1, contact, dt=dt, density=1000.0, walls=state.walls)  # noqa: E731
+        if ok:
+            build()
+        else:
+            with pytest.raises(ParameterError, match="critical time step"):
+                build()
+    model.check_values({"restitution": 0.9})  # normal_stiffness: the truth
+    with pytest.raises(ParameterError, match="restitution must be in"):
+        model.check_values({"restitution": 1.2})
+    with pytest.raises(ParameterError, match=r"\['friction'\] are not parameters of model 'bouncing_sphere'"):
+        model.check_values({"friction": 0.3})
+    # calibrate_curves passes the check on: a start above the limit is refused before any simulation
+    with pytest.raises(ParameterError, match="initial: bouncing_sphere: 1 of 1 parameter points would run unstable"):
+        optimize.calibrate_curves(model, {"height": np.zeros(model.x.size)},
+                                  {"restitution": 0.3, "normal_stiffness": 2 * k_max}, progress=False)
+
+
+def test_the_compression_scene_checks_each_points_time_step_with_its_damping():
+    model = scenes.compression(n_side=3, load_time=0.2, n_points=20)  # the packing is cached from the tests above
+    model.check_values(model.truth)
+    state, dt = model.setup["state"], model.setup["dt"]
+    limit = lambda values: 0.5 * float(dem.critical_time_step(state, scenes.params_for(model, values)))  # noqa: E731
+    k_max = model.truth["normal_stiffness"] * (limit(model.truth) / dt) ** 2  # dt_crit ~ 1 / sqrt(k)
+    for factor, ok in ((0.99, True), (1.01, False)):
+        point = dict(model.truth, normal_stiffness=factor * k_max)
+        if ok:
+            model.check_values(point)
+        else:
+            with pytest.raises(ParameterError, match="compression: 1 of 1 parameter points would run unstable"):
+                model.check_values(point)
+    # per point, not per bound: more damping lowers the limit (2 (sqrt(1 + b^2) - b): 1.49 at b = 0.3, 0.89 at 0.9)
+    with pytest.raises(ParameterError, match="normal_damping = 0.9"):
+        model.check_values(dict(model.truth, normal_stiffness=0.99 * k_max, normal_damping=0.9))

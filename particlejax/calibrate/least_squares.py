@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.calibrate.optimize import NAN_CAUSE, CalibrationResult
+from particlejax.calibrate.optimize import NAN_CAUSE, CalibrationResult, _warn_invalid, check_results
 from particlejax.calibrate.spaces import ParameterSpace
 from particlejax.core import ParameterError
 
@@ -60,6 +60,7 @@ def levenberg_marquardt(
     max_step: float = 1.0,
     damping: float = 1e-3,
     callback: Callable[[int, dict], None] | None = None,
+    check: Callable[[Mapping[str, float]], None] | None = None,
 ):
     """Minimise ``|residual_fn(values)|^2`` from ``initial``; returns ``(CalibrationResult, r, J_z)`` at the optimum.
 
@@ -71,12 +72,18 @@ def levenberg_marquardt(
       max_step: largest |dz| per step (trust region in z: 1 = a factor e for a log parameter).
       damping: initial Marquardt lambda (scaled by diag J^T J); x10 on a rejected step, /10 on an accepted one.
     The history holds one row per Jacobian evaluation (``evaluations`` counts them: each is one forward
-    simulation with P tangents).
+    simulation with P tangents).  ``check``: as in :func:`particlejax.calibrate.optimize.calibrate` (the start
+    must pass it; a result that fails it, or leaves the space's bounds, is flagged in ``valid``).
     """
     if max_iterations < 1:
         raise ParameterError(f"max_iterations must be >= 1; got {max_iterations}")
     if not max_step > 0:
         raise ParameterError(f"max_step must be > 0; got {max_step}")
+    if check is not None:
+        try:
+            check({k: float(initial[k]) for k in space.names})
+        except ParameterError as err:
+            raise ParameterError(f"initial: {err}") from None
     both = residual_and_jacobian(residual_fn, space)
     z = np.asarray(space.inverse({k: float(initial[k]) for k in space.names}), dtype=float)
     dtype = jnp.result_type(float)
@@ -136,10 +143,12 @@ def levenberg_marquardt(
                "grad_norm": np.asarray(hist["grad_norm"])[:, None], "evaluations": np.arange(1, n + 1)[:, None]}
     values = {k: float(v) for k, v in zip(space.names, params[-1])}
     evaluations = it + 1  # the start point plus one evaluation per (accepted or rejected) trial
+    converged, reasons = np.array([not reason.startswith(("max_iter", "residual is NaN"))]), [reason]
+    valid = check_results(space, check, params[-1:], converged, reasons)
     result = CalibrationResult(
         values=values, loss=loss, start_values={k: np.array([v]) for k, v in values.items()}, start_loss=np.array([loss]),
         history=history, evaluations=np.array([evaluations]), iterations=it,
-        converged=np.array([not reason.startswith(("max_iter", "residual is NaN"))]), reason=[reason],
-        names=space.names, method="levenberg_marquardt",
+        converged=converged, reason=reasons, names=space.names, method="levenberg_marquardt", valid=valid,
     )
+    _warn_invalid(result)
     return result, r, j

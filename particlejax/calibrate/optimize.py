@@ -15,6 +15,11 @@ parameters, and early stopping is decided on the host:
 * no improvement larger than ``rtol * |best loss|`` in ``patience`` iterations.
 
 Converged starts are frozen (their updates masked) while the others continue.
+At the end every start's result is checked on the host against the space's
+bounds (``log`` and ``linear`` transforms do not keep the optimiser below
+``high``) and an optional model ``check`` (e.g. a DEM scene's stable time
+step): a result that fails is not ``converged``, its ``reason`` says why, and
+the best result is taken among the starts that pass.
 The history (loss, parameters, gradient norm, simulations per start) is kept
 and can be written to HDF5 (:func:`save_history`) and plotted (:func:`plot_history`).
 """
@@ -52,6 +57,8 @@ class CalibrationResult:
         ``params`` (I, S, P) physical, ``grad_norm`` (I, S), ``evaluations`` (I, S) cumulative.
       evaluations: loss+gradient evaluations (simulations) used per start (S,), including line-search trials.
       iterations: iterations run; ``converged`` (S,) bool; ``reason`` per start.
+      valid: (S,) bool, the start's result is inside the space's closed bounds and passes the
+        model's ``check``; a start that is not valid is not ``converged`` either.
     """
 
     values: dict[str, float]
@@ -65,6 +72,7 @@ class CalibrationResult:
     reason: list[str]
     names: list[str]
     method: str
+    valid: np.ndarray | None = None
 
     def table(self, truth: Mapping[str, float] | None = None, initial: Mapping[str, float] | None = None,
               std_errors: Mapping[str, float] | None = None, units: Mapping[str, str] | None = None) -> str:
@@ -99,6 +107,38 @@ def parameter_table(names, calibrated, truth=None, initial=None, std_errors=None
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
     fmt = lambda cols: "  ".join(c.ljust(w) for c, w in zip(cols, widths))  # noqa: E731
     return "\n".join([fmt(header), fmt(["-" * w for w in widths])] + [fmt(r) for r in rows])
+
+
+def check_results(space: ParameterSpace, check, params: np.ndarray, converged: np.ndarray, reason: list[str]) -> np.ndarray:
+    """Flag the starts whose final values ``params`` (S, P) leave the space's closed bounds or fail ``check``.
+
+    Such a start is marked not converged and its reason says which value failed; returns ``valid`` (S,).
+    """
+    valid = np.ones(len(reason), bool)
+    for s in range(len(reason)):
+        values = {n: float(params[s, i]) for i, n in enumerate(space.names)}
+        try:
+            space.check(values, closed=True)
+            if check is not None:
+                check(values)
+        except ParameterError as err:
+            valid[s], converged[s] = False, False
+            reason[s] = f"{reason[s]}; but the result is not valid: {err}"
+    return valid
+
+
+def _best_start(final_loss: np.ndarray, valid: np.ndarray) -> int:
+    """Index of the lowest finite loss among the valid starts (among all when none is valid)."""
+    pool = valid if np.any(valid & np.isfinite(final_loss)) else np.ones_like(valid)
+    return int(np.nanargmin(np.where(np.isfinite(final_loss) & pool, final_loss, np.inf)))
+
+
+def _warn_invalid(result: CalibrationResult) -> None:
+    import warnings
+
+    if not np.any(result.valid):
+        warnings.warn(f"calibrate: no start ended at a valid parameter set ({result.reason[0]}); widen the space's "
+                      f"bounds only if the values are physical, else start elsewhere", RuntimeWarning, stacklevel=3)
 
 
 def _initial_matrix(space: ParameterSpace, initial) -> jax.Array:
@@ -209,6 +249,7 @@ def calibrate(
     callback: Callable[[int, dict], None] | None = None,
     loss_args=None,
     batch_loss: Callable | None = None,
+    check: Callable[[Mapping[str, float]], None] | None = None,
 ) -> CalibrationResult:
     """Minimise ``loss(values)`` over ``space`` from one or several starting points.
 
@@ -233,6 +274,10 @@ def calibrate(
         ``jax.vmap(loss)`` (:func:`particlejax.calibrate.batching.batch_aware`); for DEM scenes
         it keeps one neighbour-list decision per step for all starts (Adam and L-BFGS, line-search
         trials included).
+      check: optional host-side check of one concrete parameter set (a dict of floats) that raises
+        :class:`ParameterError` when the model cannot run it (``CurveModel.check_values``: a DEM
+        scene's stable time step).  The starting points must pass it; a final result that fails it
+        (or leaves the space's bounds) is flagged (see ``CalibrationResult.valid``).
     """
     if method not in METHODS:
         raise ParameterError(f"method must be one of {METHODS}; got {method!r}")
@@ -245,6 +290,13 @@ def calibrate(
         check_output_file("history_path", history_path)
     z0 = _initial_matrix(space, initial)
     n_starts = z0.shape[0]
+    if check is not None:
+        for s, z_start in enumerate(np.asarray(z0)):
+            values = {p.name: float(p.forward(z_start[i])) for i, p in enumerate(space.parameters)}
+            try:
+                check(values)
+            except ParameterError as err:
+                raise ParameterError(f"initial{f' (start {s})' if n_starts > 1 else ''}: {err}") from None
 
     args = None if loss_args is None else jax.tree_util.tree_map(jnp.asarray, loss_args)
 
@@ -320,7 +372,9 @@ def calibrate(
     hist["grad_norm"].append(np.full(n_starts, np.nan))
     hist["evaluations"].append(evaluations.copy())
     history = {k: np.stack(v) for k, v in hist.items()}
-    b = int(np.nanargmin(np.where(np.isfinite(final_loss), final_loss, np.inf)))
+    converged = np.array([r.startswith(("loss <=", "|grad|", "no relative")) for r in reason])  # not "loss is NaN"
+    valid = check_results(space, check, final_params, converged, reason)
+    b = _best_start(final_loss, valid)
     result = CalibrationResult(
         values={n: float(final_params[b, i]) for i, n in enumerate(space.names)},
         loss=float(final_loss[b]),
@@ -329,11 +383,13 @@ def calibrate(
         history=history,
         evaluations=evaluations,
         iterations=it,
-        converged=np.array([r.startswith(("loss <=", "|grad|", "no relative")) for r in reason]),  # not "loss is NaN"
+        converged=converged,
         reason=reason,
         names=space.names,
         method=method,
+        valid=valid,
     )
+    _warn_invalid(result)
     if history_path is not None:
         save_history(history_path, result)
     return result
@@ -381,6 +437,8 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
 
     if getattr(model, "batch_curves", None) is not None:
         kwargs.setdefault("batch_loss", batch_loss)
+    if getattr(model, "check", None) is not None:
+        kwargs.setdefault("check", model.check_values)
 
     start = dict(model.initial if initial is None else initial)
     results = []
@@ -389,7 +447,13 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
         res = calibrate(loss, model.space, start, method=method, max_iterations=max_iterations, loss_tol=loss_tol,
                         progress=progress, loss_args=window, **kwargs)
         results.append(res)
-        start = res.start_values if len(res.start_loss) > 1 else res.values
+        # the next stage starts from this one's results; a start whose result is not valid (see
+        # CalibrationResult.valid) starts again from where it started, which its check passed
+        if len(res.start_loss) > 1:
+            start = {k: np.where(res.valid, res.start_values[k], np.broadcast_to(np.asarray(start[k], float), res.valid.shape))
+                     for k in model.space.names}
+        elif res.valid[0]:
+            start = res.values
     final = results[-1]
     final.evaluations = np.sum([r.evaluations for r in results], axis=0)
     return final, results
@@ -434,6 +498,9 @@ def save_history(path: str | os.PathLike, result: CalibrationResult, extra: Mapp
         r.attrs["iterations"] = result.iterations
         r.create_dataset("evaluations", data=result.evaluations)
         r.create_dataset("start_loss", data=result.start_loss)
+        r.create_dataset("converged", data=np.asarray(result.converged, bool))
+        if result.valid is not None:
+            r.create_dataset("valid", data=np.asarray(result.valid, bool))
         for k, v in (extra or {}).items():
             f.create_dataset(k, data=np.asarray(v))
 

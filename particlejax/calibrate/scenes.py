@@ -57,6 +57,25 @@ class CurveModel:
     # program with one neighbour-list decision per step (particlejax.calibrate.batching);
     # use it instead of jax.vmap(curves), whose per-member rebuild branch becomes a select.
     batch_curves: Callable[[Mapping[str, jax.Array]], dict[str, jax.Array]] | None = None
+    # host-side check of concrete values {name: (M,)} (every parameter of the space) that raises
+    # ParameterError for points the scene cannot run; use check_values, which also fills in and checks names
+    check: Callable[[Mapping[str, np.ndarray]], None] | None = None
+
+    def check_values(self, values: Mapping[str, float]) -> None:
+        """Refuse concrete parameter values (scalars, or equal-length arrays over points) that this scene
+        cannot simulate: outside the space's closed bounds, or failing the scene's ``check`` (the DEM
+        scenes: a stable time step, see :func:`_stable_time_step_check`).  A parameter of the space that
+        is not given takes its ``truth`` value, as in a sweep of some of the parameters."""
+        unknown = sorted(set(values) - set(self.space.names))
+        if unknown:
+            raise ParameterError(f"{unknown} are not parameters of model {self.name!r} (allowed: {self.space.names})")
+        given = {k: np.atleast_1d(np.asarray(v, dtype=float)) for k, v in values.items()}
+        shape = np.broadcast_shapes(*(v.shape for v in given.values())) if given else (1,)
+        full = {k: np.broadcast_to(given[k] if k in given else np.asarray(float(self.truth[k])), shape)
+                for k in self.space.names}
+        self.space.check(full, closed=True)
+        if self.check is not None:
+            self.check(full)
 
     def curves_batched(self, values: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
         """``batch_curves`` when the scene has it, else ``jax.vmap(curves)``."""
@@ -73,6 +92,34 @@ def restitution_to_damping_ratio(e):
 
 def damping_ratio_to_restitution(beta):
     return jnp.exp(-math.pi * beta / jnp.sqrt(1.0 - beta**2))
+
+
+def _stable_time_step_check(scene: str, state, contact, dt: float):
+    """A ``CurveModel.check`` refusing points whose contact makes the scene's ``dt`` unstable.
+
+    The rule of :func:`particlejax.dem.init.check_time_step`: a linear contact needs
+    ``dt <= LINEAR_DT_FRACTION * dem.critical_time_step`` (the damping of the point included).
+    Inside a sweep or an optimiser the points are traced, so ``dem.run`` cannot see them; an
+    unstable point would give finite nonsense (k_n = 1e9 in the bouncing sphere: a height of 7 m).
+    """
+    from particlejax.dem.init import LINEAR_DT_FRACTION
+
+    limits = jax.jit(jax.vmap(lambda values: dem.critical_time_step(state, contact(values))))
+
+    def check(values):
+        crit = np.asarray(limits({k: jnp.asarray(v) for k, v in values.items()}), dtype=float)
+        allowed = LINEAR_DT_FRACTION * crit
+        bad = ~(dt <= allowed)
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            point = ", ".join(f"{k} = {float(v[i]):.4g}" for k, v in values.items())
+            raise ParameterError(
+                f"{scene}: {int(bad.sum())} of {bad.size} parameter points would run unstable, the first at {point}: "
+                f"the scene's dt = {dt:g} s exceeds {LINEAR_DT_FRACTION} x its critical time step there "
+                f"({LINEAR_DT_FRACTION} x {crit[i]:.4g} = {allowed[i]:.4g} s, dem.critical_time_step; allowed: "
+                f"dt <= that); lower normal_stiffness, or build the scene with a smaller dt")
+
+    return check
 
 
 def _linear(template: dem.LinearContact, **values) -> dem.LinearContact:
@@ -123,7 +170,8 @@ def bouncing_sphere(*, duration: float = 1.0, dt: float = 5e-4, save_every: int 
 
     return CurveModel("bouncing_sphere", space, x, "time", "s", {"height": "m"}, curves, truth, initial,
                       {"n_steps": n_steps, "dt": dt, "save_every": save_every, "radius": radius, "density": density,
-                       "drop_height": drop_height, "state": state, "template": template}, batch_curves)
+                       "drop_height": drop_height, "state": state, "template": template}, batch_curves,
+                      _stable_time_step_check("bouncing_sphere", state, contact, dt))
 
 
 # ---------------------------------------------------------------------------- compression test
@@ -362,7 +410,8 @@ def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: 
                       {"n_steps": n_load + n_unload, "dt": dt, "save_every": save_every, "n_side": n_side,
                        "n_packings": n_packings, "width": width, "height": height, "wall_speed": speed,
                        "strain": travel / height, "state": ensemble, "template": ref, "shear_ratio": shear_ratio,
-                       "seed": seed, "n_load": n_load, "n_unload": n_unload}, batch_curves)
+                       "seed": seed, "n_load": n_load, "n_unload": n_unload}, batch_curves,
+                      _stable_time_step_check("compression", ensemble, contact, dt))
 
 
 def params_for(model: CurveModel, values: Mapping[str, float]) -> dem.LinearContact:

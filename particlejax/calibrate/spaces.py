@@ -14,6 +14,9 @@ unconstrained real ``z`` (what the optimiser moves) to the physical value ``x``:
 
 So an unconstrained optimiser (Adam, L-BFGS) never produces an invalid value:
 ``exp`` is positive and the logistic maps the whole real line into the bounds.
+The bounds of ``log`` (above) and ``linear`` parameters are not enforced by the
+transform: the optimisers check each result against them and flag one that left
+them (``CalibrationResult.valid``).
 Designs for sweeps sample the unit cube and map it through :meth:`ParameterSpace.from_unit`
 (uniform in ``log x`` for the log transforms).
 """
