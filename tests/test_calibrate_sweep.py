@@ -55,7 +55,8 @@ def _model():
 def test_chunked_vmapped_sweep_equals_a_python_loop(tmp_path):
     model = _model()
     fn = sweep._model_fn(model)
-    res = sweep.sweep(fn, SPACE, "lhs", 7, chunk_size=3, seed=1, out_dir=tmp_path, name="s")  # 7 = 3 + 3 + 1 (padded)
+    res = sweep.sweep(fn, SPACE, "lhs", 7, chunk_size=3, seed=1, out_dir=tmp_path, name="s",  # 7 = 3 + 3 + 1 (padded)
+                      units=sweep._model_units(model))
     assert res.outputs["height"].shape == (7, model.x.size)
     single = jax.jit(fn)
     for i in (0, 4, 6):
@@ -63,8 +64,12 @@ def test_chunked_vmapped_sweep_equals_a_python_loop(tmp_path):
         np.testing.assert_allclose(res.outputs["height_final"][i], np.asarray(ref["height_final"]), rtol=1e-5)
     loaded = sweep.load(tmp_path / "s.h5")
     np.testing.assert_array_equal(loaded.outputs["height"], res.outputs["height"])
+    # units: the parameters' (restitution has none) and the outputs', in the target CSV's "name [unit]" form
+    assert res.units == {"normal_stiffness": "N/m", "height": "m", "height_max": "m", "height_final": "m", "height_mean": "m"}
+    assert loaded.units == res.units
     header = (tmp_path / "s.csv").read_text().splitlines()[0].split(",")
-    assert header[:2] == SPACE.names and "height_final" in header
+    assert header[:2] == ["restitution", "normal_stiffness [N/m]"]
+    assert sorted(header[2:]) == ["height_final [m]", "height_max [m]", "height_mean [m]"]
     assert (tmp_path / "s.png").exists()
 
 
@@ -148,7 +153,11 @@ def test_toml_front_end_writes_results_and_rejects_bad_configs(tmp_path):
     """))
     assert sweep.main_from_toml(cfg) == 0
     rows = (tmp_path / "out" / "g.csv").read_text().splitlines()
-    assert len(rows) == 3 and rows[0].startswith("restitution,")
+    assert len(rows) == 3 and rows[0] == "restitution,height_final [m],height_max [m],height_mean [m]"
+    import h5py
+
+    with h5py.File(tmp_path / "out" / "g.h5") as f:  # the model's units, also of its time axis
+        assert f["outputs/height"].attrs["unit"] == "m" and f["x"].attrs["unit"] == "s"
     bad = tmp_path / "bad.toml"
     bad.write_text('model = "bouncing_sphere"\n[parameters.viscosity]\nlow = 1\nhigh = 2\n')
     with pytest.raises(ParameterError, match="viscosity"):
@@ -232,6 +241,12 @@ dir = "{out}"
      r"parameters.restitution must be a table with keys \['low', 'high', 'transform', 'unit'\].*got 0.5"),
     (("[design]", "[design"), r"is not valid TOML: .*line 4"),
     (("dir = \"{out}\"", "dir = \"{file}\""), r"\[output\] dir .* is an existing file"),
+    # a stiffness the scene's dt cannot run (it gave finite nonsense: a height of 7 m at k_n = 1e9)
+    (("high = 0.9", "high = 0.9\n[parameters.normal_stiffness]\nlow = 1e4\nhigh = 1e9\ntransform = \"log\""),
+     r"points of the grid design: bouncing_sphere: 2 of 4 parameter points would run unstable, the first "
+     r"at restitution = 0.5, normal_stiffness = 1e\+09: the scene's dt = 0.0005 s exceeds 0.5 x its critical time step"),
+    (("high = 0.9", "high = 0.9\nunit = \"kN/m\""), r"\[parameters.restitution\] unit = 'kN/m', but model 'bouncing_sphere' "
+                                                  r"takes restitution in 'no unit'"),
 ])
 def test_sweep_config_mistakes_are_parameter_errors_naming_the_file_and_key(tmp_path, edit, match):
     (tmp_path / "existing").write_text("x")

@@ -81,6 +81,7 @@ class SweepResult:
     n_devices: int
     n_processes: int
     chunk_size: int
+    units: dict[str, str] = dataclasses.field(default_factory=dict)  # of parameters and outputs, by name ("" or absent: none)
 
     @property
     def n_points(self) -> int:
@@ -112,6 +113,8 @@ def sweep(
     progress: bool | None = None,
     plot: bool = True,
     batch_fn: Callable[[Mapping[str, jax.Array]], Mapping[str, jax.Array] | jax.Array] | None = None,
+    check: Callable[[Mapping[str, np.ndarray]], None] | None = None,
+    units: Mapping[str, str] | None = None,
 ) -> SweepResult:
     """Evaluate ``fn`` over a design of ``space`` (see the module docstring).
 
@@ -125,6 +128,13 @@ def sweep(
       batch_fn: optional batched form of ``fn`` (dict of (B,) arrays -> outputs with a leading B axis),
         used instead of ``jax.vmap(fn)``; for DEM scenes ``CurveModel.batch_curves`` makes one
         neighbour-list decision per step for the whole chunk (see :mod:`particlejax.calibrate.batching`).
+      check: optional host-side check of all the points (dict of (M,) arrays) before anything is
+        computed, raising :class:`ParameterError`; for a scene, ``check=model.check_values`` refuses
+        points it cannot run (a DEM scene's unstable time step), which inside the vmapped program
+        would give finite nonsense.
+      units: units of the outputs by name; with the parameters' units (``Parameter.unit``) they go to
+        ``SweepResult.units``, the HDF5 datasets' ``unit`` attributes and the CSV header (``name [unit]``,
+        the format of :mod:`particlejax.calibrate.targets`).
 
     ``points`` (dict of equal-length arrays) must give exactly the parameters of ``space``, each inside
     its closed range ``[low, high]``; ``out_dir`` is checked before anything is computed.
@@ -146,6 +156,11 @@ def sweep(
             space.check(pts, closed=True)
         except ParameterError as err:
             raise ParameterError(f"points: {err} (the range of the sweep's space)") from None
+    if check is not None:
+        try:
+            check(pts)
+        except ParameterError as err:
+            raise ParameterError(f"points of the {design if points is None else 'given'} design: {err}") from None
     matrix = np.stack([pts[k] for k in space.names], -1).astype(np.asarray(jnp.zeros(())).dtype)
     m = matrix.shape[0]
     n_dev = len(devices)
@@ -194,8 +209,10 @@ def sweep(
             bar.update(used)
     if bar is not None:
         bar.close()
+    all_units = {p.name: p.unit for p in space.parameters if p.unit}
+    all_units.update({k: str(u) for k, u in (units or {}).items() if u and k in outputs})
     res = SweepResult(pts, {k: np.concatenate(v) for k, v in outputs.items()}, design if points is None else "points",
-                      n_dev, jax.process_count(), chunk)
+                      n_dev, jax.process_count(), chunk, all_units)
     bad = np.zeros(m, bool)
     for v in res.outputs.values():
         if np.issubdtype(v.dtype, np.inexact):
@@ -235,27 +252,32 @@ def check_out_dir(out_dir: str | os.PathLike, name: str = "out_dir") -> None:
 
 
 def write(result: SweepResult, out_dir: str | os.PathLike, name: str = "sweep", *, plot: bool = True,
-          x: np.ndarray | None = None) -> dict[str, str]:
-    """HDF5 (everything), CSV (parameters + scalar outputs) and PNG (scalar outputs vs parameters)."""
+          x: np.ndarray | None = None, x_unit: str = "") -> dict[str, str]:
+    """HDF5 (everything), CSV (parameters + scalar outputs) and PNG (scalar outputs vs parameters).
+
+    Units (``result.units``) are the datasets' ``unit`` attributes and ``[unit]`` in the CSV header.
+    """
     import h5py
 
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     paths = {"h5": os.path.join(out_dir, f"{name}.h5"), "csv": os.path.join(out_dir, f"{name}.csv")}
     with h5py.File(paths["h5"], "w") as f:
-        g = f.create_group("parameters")
-        for k, v in result.params.items():
-            g.create_dataset(k, data=v)
-        o = f.create_group("outputs")
-        for k, v in result.outputs.items():
-            o.create_dataset(k, data=v)
+        for group, arrays in (("parameters", result.params), ("outputs", result.outputs)):
+            g = f.create_group(group)
+            for k, v in arrays.items():
+                g.create_dataset(k, data=v)
+                if result.units.get(k):
+                    g[k].attrs["unit"] = result.units[k]
         if x is not None:
             f.create_dataset("x", data=np.asarray(x))
+            if x_unit:
+                f["x"].attrs["unit"] = x_unit
         f.attrs.update(design=result.design, n_devices=result.n_devices, n_processes=result.n_processes, chunk_size=result.chunk_size)
     scalars = result.scalar_outputs()
     cols = list(result.params) + list(scalars)
     with open(paths["csv"], "w") as fh:
-        fh.write(",".join(cols) + "\n")
+        fh.write(",".join(f"{c} [{result.units[c]}]" if result.units.get(c) else c for c in cols) + "\n")
         for i in range(result.n_points):
             fh.write(",".join(f"{v:.9g}" for v in [result.params[c][i] for c in result.params] + [scalars[c][i] for c in scalars]) + "\n")
     if plot and scalars:
@@ -270,8 +292,8 @@ def write(result: SweepResult, out_dir: str | os.PathLike, name: str = "sweep", 
             for j, p in enumerate(names):
                 ax = axes[i][j]
                 ax.scatter(result.params[p], values, s=8)
-                ax.set_xlabel(p)
-                ax.set_ylabel(out_name)
+                ax.set_xlabel(f"{p} [{result.units[p]}]" if result.units.get(p) else p)
+                ax.set_ylabel(f"{out_name} [{result.units[out_name]}]" if result.units.get(out_name) else out_name)
         fig.tight_layout()
         paths["png"] = os.path.join(out_dir, f"{name}.png")
         fig.savefig(paths["png"], dpi=100)
@@ -283,12 +305,19 @@ def load(path: str | os.PathLike) -> SweepResult:
     import h5py
 
     with h5py.File(os.fspath(path), "r") as f:
+        units = {k: str(v.attrs["unit"]) for group in ("parameters", "outputs") for k, v in f[group].items() if "unit" in v.attrs}
         return SweepResult({k: np.asarray(v) for k, v in f["parameters"].items()},
                            {k: np.asarray(v) for k, v in f["outputs"].items()},
-                           str(f.attrs["design"]), int(f.attrs["n_devices"]), int(f.attrs["n_processes"]), int(f.attrs["chunk_size"]))
+                           str(f.attrs["design"]), int(f.attrs["n_devices"]), int(f.attrs["n_processes"]), int(f.attrs["chunk_size"]),
+                           units)
 
 
 # ---------------------------------------------------------------------------- TOML front end
+def _model_units(model) -> dict[str, str]:
+    """Units of :func:`_model_fn`'s outputs: each curve's, also of its max / final / mean."""
+    return {f"{k}{suffix}": u for k, u in model.units.items() for suffix in ("", "_max", "_final", "_mean") if u}
+
+
 def _model_fn(model, batched: bool = False):
     """Sweep function of a scene: full curves plus max / final / mean of each (scalars go to the CSV).
 
@@ -391,6 +420,11 @@ def run_config(config: Mapping) -> tuple[SweepResult, dict[str, str]]:
     unknown = [k for k in space.names if k not in model.space.names]
     if unknown:
         raise ParameterError(f"parameters {unknown} are not parameters of model {model_name!r} (allowed: {model.space.names})")
+    for p in space.parameters:  # values are in the model's units: a config's unit can only repeat it
+        if p.unit and p.unit != model.space[p.name].unit:
+            raise ParameterError(f"[parameters.{p.name}] unit = {p.unit!r}, but model {model_name!r} takes {p.name} in "
+                                 f"{model.space[p.name].unit or 'no unit'!r}; give the bounds in that unit (or leave unit out)")
+    space = ParameterSpace([dataclasses.replace(p, unit=model.space[p.name].unit) for p in space.parameters])
     for p in space.parameters:
         try:
             model.space[p.name].check(pts[p.name])
@@ -398,10 +432,11 @@ def run_config(config: Mapping) -> tuple[SweepResult, dict[str, str]]:
             raise ParameterError(f"[parameters.{p.name}] low = {p.low:g}, high = {p.high:g} ({kind} design): "
                                  f"the points leave the bounds of model {model_name!r}: {err}") from None
     result = sweep(_model_fn(model), space, kind, n, chunk_size=chunk_size, seed=seed,
-                   out_dir=None, name=name, plot=False, batch_fn=_model_fn(model, batched=True))
+                   out_dir=None, name=name, plot=False, batch_fn=_model_fn(model, batched=True), check=model.check_values,
+                   units=_model_units(model))
     paths = {}
     if jax.process_index() == 0:
-        paths = write(result, out_dir, name, plot=plot, x=model.x)
+        paths = write(result, out_dir, name, plot=plot, x=model.x, x_unit=model.x_unit)
     return result, paths
 
 
