@@ -76,6 +76,11 @@ class TargetCurve:
     def resample(self, x_new) -> np.ndarray:
         """Target values at ``x_new`` (linear interpolation; ``x_new`` must lie in the target's range)."""
         x_new = np.asarray(x_new, dtype=float)
+        if x_new.size == 0:  # (min/max of nothing: numpy's raw ValueError)
+            raise ParameterError(
+                f"x_new must hold at least one point inside the target's x range [{self.x[0]:g}, {self.x[-1]:g}]; "
+                f"got shape {x_new.shape}"
+            )
         if x_new.min() < self.x[0] - 1e-12 * abs(self.x[0]) or x_new.max() > self.x[-1] + 1e-12 * abs(self.x[-1]):
             raise ParameterError(
                 f"resampling points must lie in the target's x range [{self.x[0]:g}, {self.x[-1]:g}]; "
@@ -98,10 +103,12 @@ def interpolate(x_sim, y_sim, x_target):
 
 def _check_abscissae(x_sim, x_target) -> None:
     """Concrete ``x_sim`` must be non-decreasing and cover ``x_target`` (jnp.interp would extrapolate flat)."""
+    if np.size(x_sim) == 0:  # shapes are static: checked under tracing too
+        raise ParameterError(f"simulated x (x_sim) must be non-empty; got shape {tuple(np.shape(x_sim))}")
     if isinstance(x_sim, jax.core.Tracer) or isinstance(x_target, jax.core.Tracer):
         return
     xs, xt = np.ravel(np.asarray(x_sim)), np.ravel(np.asarray(x_target, dtype=float))
-    if xs.size == 0 or xt.size == 0:
+    if xt.size == 0:
         return
     if np.any(np.diff(xs) < 0):
         i = int(np.argmax(np.diff(xs) < 0))
@@ -134,8 +141,11 @@ def _read(path: str | os.PathLike):
     path = os.fspath(path)
     if not os.path.exists(path):
         raise ParameterError(f"target file {path!r} does not exist")
+    if os.path.isdir(path):
+        raise ParameterError(f"target file {path!r} is a directory, not a CSV file")
     comments, rows, header = [], [], None
-    with open(path) as fh:
+    # utf-8-sig: drops the byte-order mark Excel writes before the header (it would stick to the first name)
+    with open(path, encoding="utf-8-sig") as fh:
         for lineno, line in enumerate(fh, start=1):
             s = line.strip()
             if not s:
@@ -201,7 +211,7 @@ def save_csv(path: str | os.PathLike, x, columns: Mapping[str, np.ndarray], *, x
         if c.shape != x.shape:
             raise ParameterError(f"column {name!r} has shape {c.shape}, x has {x.shape}")
     cell = lambda n, u: f"{n} [{u}]" if u else n  # noqa: E731
-    with open(os.fspath(path), "w") as fh:
+    with open(os.fspath(path), "w", encoding="utf-8") as fh:  # plain UTF-8, no BOM
         for line in comments:
             fh.write(f"# {line}\n")
         fh.write(",".join([cell(x_name, x_unit)] + [cell(n, units.get(n, "")) for n in columns]) + "\n")
