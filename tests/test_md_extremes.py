@@ -138,3 +138,23 @@ def test_kT_together_with_velocity_is_refused():
     params = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(2.5, "truncate"))
     with pytest.raises(ParameterError, match="velocity or kT, not both"):  # kT would be ignored
         md.init(POS108, BOX108, params, kT=5.0, velocity=np.zeros((N108, 3)), skin=None)
+
+
+def test_tail_correction_with_a_species_matrix_larger_than_n_species():
+    # (2, 2) epsilon/sigma (S >= n_species is allowed) for a one-species system: species 1 has no particles,
+    # so the tail is that of the [0, 0] entry alone, the same as with scalar epsilon/sigma.
+    pos, box = md.fcc_lattice(2, 0.45)  # 32 atoms, box 4.14 >= 2 rc
+    cut = md.Cutoff(2.0, "truncate", tail_correction=True)
+    sig, eps = md.lorentz_berthelot([1.0, 1.2], [1.0, 0.5])
+    matrix = md.MDParams.create(md.LennardJones.create(eps, sig), dt=0.005, cutoff=cut)
+    scalar = md.MDParams.create(md.LennardJones.create(1.0, 1.0), dt=0.005, cutoff=cut)
+    states = {}
+    for name, params in (("matrix", matrix), ("scalar", scalar)):
+        state = md.init(pos, box, params, kT=1.0, n_species=1, skin=None)
+        states[name] = run(md.step, state, params, 4, save_every=4, progress=False).state
+    m, s = states["matrix"], states["scalar"]
+    assert float(s.tail_energy) < 0.0  # the tail is there
+    assert float(m.tail_energy) == pytest.approx(float(s.tail_energy), rel=1e-6)
+    assert float(m.tail_pressure) == pytest.approx(float(s.tail_pressure), rel=1e-6)
+    assert float(md.potential_energy(m, matrix)) == pytest.approx(float(md.potential_energy(s, scalar)), rel=1e-6)
+    assert float(md.pressure(m, matrix)) == pytest.approx(float(md.pressure(s, scalar)), rel=1e-6)

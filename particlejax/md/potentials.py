@@ -293,17 +293,26 @@ def tail_corrections(terms, cutoff: Cutoff, species_counts, volume):
     if not cutoff.tail_correction:
         return zero, zero
     counts = jnp.asarray(species_counts, dtype=zero.dtype)
+    n = counts.shape[0]
     nn = counts[:, None] * counts[None, :]
     energy, pressure = zero, zero
     for term in terms:
         if not hasattr(term, "tail_integrals"):
             continue
         e_int, v_int = term.tail_integrals(cutoff.r_cut)
-        e_int = jnp.broadcast_to(e_int, nn.shape)
-        v_int = jnp.broadcast_to(v_int, nn.shape)
+        # An (S, S) species matrix may be larger than n_species (md.init allows S >= n_species): species
+        # beyond the counts have no particles, so only the leading (n, n) block contributes.
+        e_int = jnp.broadcast_to(_leading_block(e_int, n), nn.shape)
+        v_int = jnp.broadcast_to(_leading_block(v_int, n), nn.shape)
         energy = energy + 2.0 * jnp.pi / volume * jnp.sum(nn * e_int)
         pressure = pressure - 2.0 * jnp.pi / (3.0 * volume**2) * jnp.sum(nn * v_int)
     return energy, pressure
+
+
+def _leading_block(a, n: int):
+    """The leading (n, n) block of a 2-D (S, S) matrix with S >= n ((1, 1) and scalars pass unchanged and broadcast)."""
+    a = jnp.asarray(a)
+    return a[:n, :n] if a.ndim == 2 else a
 
 
 def mie_minimum(n, m, sigma=1.0):
