@@ -256,3 +256,36 @@ def test_sweep_config_mistakes_are_parameter_errors_naming_the_file_and_key(tmp_
     with pytest.raises(ParameterError, match=r"sweep config .*s\.toml.*" + match):
         sweep.main_from_toml(cfg)
     assert not (tmp_path / "out").exists()  # refused before anything ran or was written
+
+
+def test_an_interrupted_sweep_keeps_the_chunks_it_finished(tmp_path, monkeypatch, capsys):
+    import h5py
+
+    points = {"a": np.linspace(0.1, 0.7, 7), "b": np.geomspace(2.0, 50.0, 7)}
+    real, calls = jax.make_array_from_callback, []
+
+    def interrupted_on_the_third_chunk(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # Ctrl-C while the third chunk is being placed on the devices
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(jax, "make_array_from_callback", interrupted_on_the_third_chunk)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.sweep(_sum_fn(), AB, points=points, chunk_size=2, out_dir=tmp_path, name="cut", plot=False)
+    assert "stopped after 4 of 7 points" in capsys.readouterr().err
+    with h5py.File(tmp_path / "cut.h5") as f:  # written before this change only at the end: nothing was kept
+        assert not f.attrs["complete"] and f.attrs["points_done"] == 4 and f.attrs["points_total"] == 7
+        np.testing.assert_allclose(f["parameters/a"][:], points["a"][:4], rtol=1e-6)
+        np.testing.assert_allclose(f["outputs/s"][:], points["a"][:4] + points["b"][:4], rtol=1e-6)
+    rows = (tmp_path / "cut.csv").read_text().splitlines()
+    assert rows[0] == "a,b,s" and len(rows) == 5
+    np.testing.assert_allclose([float(r.split(",")[2]) for r in rows[1:]], points["a"][:4] + points["b"][:4], rtol=1e-6)
+    monkeypatch.undo()
+    full = sweep.sweep(_sum_fn(), AB, points=points, chunk_size=2, out_dir=tmp_path, name="cut", plot=False)
+    assert set(full.files) == {"h5", "csv"}
+    loaded = sweep.load(tmp_path / "cut.h5")
+    np.testing.assert_allclose(loaded.outputs["s"], points["a"] + points["b"], rtol=1e-6)
+    with h5py.File(tmp_path / "cut.h5") as f:
+        assert f.attrs["complete"] and f.attrs["points_done"] == 7
+    assert len((tmp_path / "cut.csv").read_text().splitlines()) == 8

@@ -16,7 +16,11 @@ gathered with ``multihost_utils.process_allgather``.  Process 0 writes the files
 
 Outputs: ``<out_dir>/<name>.h5`` (parameters and every output array),
 ``<name>.csv`` (parameters and scalar outputs, one row per point) and
-``<name>.png`` (each scalar output against each parameter).
+``<name>.png`` (each scalar output against each parameter).  The HDF5 and CSV
+files grow chunk by chunk as the sweep runs (flushed after each), so a sweep
+that is interrupted (Ctrl-C, a killed job) keeps the points it finished; the
+HDF5 attribute ``complete`` is false until the last chunk is in, and
+``points_done`` counts the rows.
 """
 
 from __future__ import annotations
@@ -82,6 +86,7 @@ class SweepResult:
     n_processes: int
     chunk_size: int
     units: dict[str, str] = dataclasses.field(default_factory=dict)  # of parameters and outputs, by name ("" or absent: none)
+    files: dict[str, str] = dataclasses.field(default_factory=dict)  # what sweep(out_dir=...) wrote: {"h5", "csv", "png"}: path
 
     @property
     def n_points(self) -> int:
@@ -115,6 +120,8 @@ def sweep(
     batch_fn: Callable[[Mapping[str, jax.Array]], Mapping[str, jax.Array] | jax.Array] | None = None,
     check: Callable[[Mapping[str, np.ndarray]], None] | None = None,
     units: Mapping[str, str] | None = None,
+    x: np.ndarray | None = None,
+    x_unit: str = "",
 ) -> SweepResult:
     """Evaluate ``fn`` over a design of ``space`` (see the module docstring).
 
@@ -135,6 +142,7 @@ def sweep(
       units: units of the outputs by name; with the parameters' units (``Parameter.unit``) they go to
         ``SweepResult.units``, the HDF5 datasets' ``unit`` attributes and the CSV header (``name [unit]``,
         the format of :mod:`particlejax.calibrate.targets`).
+      x, x_unit: the abscissa of curve outputs (a scene's ``model.x``), written to the HDF5 as ``x``.
 
     ``points`` (dict of equal-length arrays) must give exactly the parameters of ``space``, each inside
     its closed range ``[low, high]``; ``out_dir`` is checked before anything is computed.
@@ -192,27 +200,48 @@ def sweep(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=m, unit="pt", desc=name, dynamic_ncols=True)
-    for start in range(0, m, chunk):
-        block = matrix[start:start + chunk]
-        used = block.shape[0]
-        if used < chunk:  # pad with the last point: same compiled program
-            block = np.concatenate([block, np.repeat(block[-1:], chunk - used, axis=0)])
-        arr = jax.make_array_from_callback(block.shape, batch_sharding, lambda idx, b=block: b[idx])
-        result = compiled(arr)
-        if multi:
-            from jax.experimental import multihost_utils
+    param_units = {p.name: p.unit for p in space.parameters if p.unit}
+    design_name = design if points is None else "points"
 
-            result = multihost_utils.process_allgather(result, tiled=True)
-        for k, v in result.items():
-            outputs.setdefault(k, []).append(np.asarray(v)[:used])
+    def result_of(arrays, lo, hi):  # points lo..hi-1 and their outputs
+        all_units = dict(param_units)
+        all_units.update({k: str(u) for k, u in (units or {}).items() if u and k in arrays})
+        return SweepResult({k: v[lo:hi] for k, v in pts.items()}, arrays, design_name, n_dev, jax.process_count(), chunk,
+                           all_units)
+
+    partial = _PartialFiles(out_dir, name, m) if out_dir is not None and jax.process_index() == 0 else None
+    done = 0
+    try:
+        for start in range(0, m, chunk):
+            block = matrix[start:start + chunk]
+            used = block.shape[0]
+            if used < chunk:  # pad with the last point: same compiled program
+                block = np.concatenate([block, np.repeat(block[-1:], chunk - used, axis=0)])
+            arr = jax.make_array_from_callback(block.shape, batch_sharding, lambda idx, b=block: b[idx])
+            result = compiled(arr)
+            if multi:
+                from jax.experimental import multihost_utils
+
+                result = multihost_utils.process_allgather(result, tiled=True)
+            rows = {k: np.asarray(v)[:used] for k, v in result.items()}
+            for k, v in rows.items():
+                outputs.setdefault(k, []).append(v)
+            if partial is not None:
+                partial.append(result_of(rows, start, start + used))
+            done = start + used
+            if bar is not None:
+                bar.update(used)
+    except BaseException:
+        if partial is not None and done < m:
+            print(f"sweep {name!r} stopped after {done} of {m} points; those are in {partial.paths['h5']} "
+                  f"(attribute complete = False) and {partial.paths['csv']}", file=sys.stderr)
+        raise
+    finally:
         if bar is not None:
-            bar.update(used)
-    if bar is not None:
-        bar.close()
-    all_units = {p.name: p.unit for p in space.parameters if p.unit}
-    all_units.update({k: str(u) for k, u in (units or {}).items() if u and k in outputs})
-    res = SweepResult(pts, {k: np.concatenate(v) for k, v in outputs.items()}, design if points is None else "points",
-                      n_dev, jax.process_count(), chunk, all_units)
+            bar.close()
+        if partial is not None:
+            partial.close()
+    res = result_of({k: np.concatenate(v) for k, v in outputs.items()}, 0, m)
     bad = np.zeros(m, bool)
     for v in res.outputs.values():
         if np.issubdtype(v.dtype, np.inexact):
@@ -222,8 +251,62 @@ def sweep(
         warnings.warn(f"sweep {name!r}: {int(bad.sum())} of {m} points gave NaN/Inf outputs (the first at {first}): "
                       f"{NAN_CAUSE}", RuntimeWarning, stacklevel=2)
     if out_dir is not None and jax.process_index() == 0:
-        write(res, out_dir, name, plot=plot)
+        res.files = write(res, out_dir, name, plot=plot, x=x, x_unit=x_unit)
     return res
+
+
+class _PartialFiles:
+    """The HDF5 and CSV files of a running sweep, grown by each chunk and flushed (see the module docstring);
+    :func:`write` replaces them with the complete files at the end."""
+
+    def __init__(self, out_dir, name: str, total: int):
+        out_dir = os.fspath(out_dir)
+        os.makedirs(out_dir, exist_ok=True)
+        self.paths = {"h5": os.path.join(out_dir, f"{name}.h5"), "csv": os.path.join(out_dir, f"{name}.csv")}
+        self.total, self.done = total, 0
+        self.h5 = self.csv = None
+
+    def append(self, block: SweepResult) -> None:
+        import h5py
+
+        if self.h5 is None:
+            self.h5 = h5py.File(self.paths["h5"], "w")
+            self.h5.attrs.update(design=block.design, n_devices=block.n_devices, n_processes=block.n_processes,
+                                 chunk_size=block.chunk_size, complete=False, points_done=0, points_total=self.total)
+            for group, arrays in (("parameters", block.params), ("outputs", block.outputs)):
+                g = self.h5.create_group(group)
+                for k, v in arrays.items():
+                    g.create_dataset(k, shape=(0,) + v.shape[1:], maxshape=(None,) + v.shape[1:], dtype=v.dtype, chunks=True)
+                    if block.units.get(k):
+                        g[k].attrs["unit"] = block.units[k]
+            self.csv = open(self.paths["csv"], "w", encoding="utf-8")
+            self.csv.write(_csv_header(block))
+        n = block.n_points
+        for group, arrays in (("parameters", block.params), ("outputs", block.outputs)):
+            for k, v in arrays.items():
+                ds = self.h5[group][k]
+                ds.resize(self.done + n, axis=0)
+                ds[self.done:] = v
+        self.done += n
+        self.h5.attrs["points_done"] = self.done
+        self.h5.flush()
+        self.csv.write(_csv_rows(block))
+        self.csv.flush()
+
+    def close(self) -> None:
+        for f in (self.h5, self.csv):
+            if f is not None:
+                f.close()
+
+
+def _csv_header(result: SweepResult) -> str:
+    cols = list(result.params) + list(result.scalar_outputs())
+    return ",".join(f"{c} [{result.units[c]}]" if result.units.get(c) else c for c in cols) + "\n"
+
+
+def _csv_rows(result: SweepResult) -> str:
+    columns = list(result.params.values()) + list(result.scalar_outputs().values())
+    return "".join(",".join(f"{c[i]:.9g}" for c in columns) + "\n" for i in range(result.n_points))
 
 
 def _given_points(space: ParameterSpace, points: Mapping) -> dict[str, np.ndarray]:
@@ -273,13 +356,12 @@ def write(result: SweepResult, out_dir: str | os.PathLike, name: str = "sweep", 
             f.create_dataset("x", data=np.asarray(x))
             if x_unit:
                 f["x"].attrs["unit"] = x_unit
-        f.attrs.update(design=result.design, n_devices=result.n_devices, n_processes=result.n_processes, chunk_size=result.chunk_size)
+        f.attrs.update(design=result.design, n_devices=result.n_devices, n_processes=result.n_processes, chunk_size=result.chunk_size,
+                       complete=True, points_done=result.n_points, points_total=result.n_points)
     scalars = result.scalar_outputs()
-    cols = list(result.params) + list(scalars)
-    with open(paths["csv"], "w") as fh:
-        fh.write(",".join(f"{c} [{result.units[c]}]" if result.units.get(c) else c for c in cols) + "\n")
-        for i in range(result.n_points):
-            fh.write(",".join(f"{v:.9g}" for v in [result.params[c][i] for c in result.params] + [scalars[c][i] for c in scalars]) + "\n")
+    with open(paths["csv"], "w", encoding="utf-8") as fh:
+        fh.write(_csv_header(result))
+        fh.write(_csv_rows(result))
     if plot and scalars:
         import matplotlib
 
@@ -432,12 +514,9 @@ def run_config(config: Mapping) -> tuple[SweepResult, dict[str, str]]:
             raise ParameterError(f"[parameters.{p.name}] low = {p.low:g}, high = {p.high:g} ({kind} design): "
                                  f"the points leave the bounds of model {model_name!r}: {err}") from None
     result = sweep(_model_fn(model), space, kind, n, chunk_size=chunk_size, seed=seed,
-                   out_dir=None, name=name, plot=False, batch_fn=_model_fn(model, batched=True), check=model.check_values,
-                   units=_model_units(model))
-    paths = {}
-    if jax.process_index() == 0:
-        paths = write(result, out_dir, name, plot=plot, x=model.x, x_unit=model.x_unit)
-    return result, paths
+                   out_dir=out_dir, name=name, plot=plot, batch_fn=_model_fn(model, batched=True), check=model.check_values,
+                   units=_model_units(model), x=model.x, x_unit=model.x_unit)
+    return result, result.files
 
 
 def main_from_toml(path: str | os.PathLike) -> int:
