@@ -374,6 +374,32 @@ def test_run_refuses_physics_the_state_was_built_without():
     assert int(run(dem.step, state, plain, 10, save_every=10).state.step_count) == 10
 
 
+def test_run_checks_the_time_step_against_its_own_parameters():
+    """dem.init checks dt against the parameters it is given; a run with stiffer ones could be unstable (a sphere
+    dropped on a floor at 2.2x the critical step bounced to 14 m), so run checks again, unless the state was
+    built with allow_unstable_dt=True."""
+    soft = dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0, -9.81))
+    floor = dem.make_walls([[0, 0, 0]], [[0, 0, 1]])
+    state = dem.init([[0.0, 0.0, 0.6]], 0.5, soft, dt=2e-3, walls=floor)
+    fraction = 2e-3 / float(dem.critical_time_step(state, soft))  # 0.14 of the critical step
+    stiffer = lambda f: dataclasses.replace(soft, normal_stiffness=jnp.asarray(1e4 * (f / fraction) ** 2))  # noqa: E731
+    with pytest.raises(ParameterError, match=r"with the parameters of this run: dt = 0.002 is at or above the critical time step"):
+        run(dem.step, state, stiffer(2.2), 10, save_every=10)  # dt = 2.2 x the critical step of these parameters
+    with pytest.raises(ParameterError, match=r"with the parameters of this run: dt = 0.002 is 0.60 of the critical time step"):
+        run(dem.step, state, stiffer(0.6), 10, save_every=10)  # stable, but above 0.5 of critical (a linear contact)
+    run(dem.step, state, stiffer(0.45), 10, save_every=10)
+    # allowed at init: not checked at run either (the extremes tests below run unstable steps on purpose)
+    allowed = dem.init([[0.0, 0.0, 0.6]], 0.5, soft, dt=2e-3, walls=floor, allow_unstable_dt=True)
+    assert allowed.allow_unstable_dt and not state.allow_unstable_dt
+    # and what the check prevents: no NaN, but the contact creates energy and the sphere dropped from 0.6
+    # bounces to ~14 m (at 0.6 of critical, to 0.80 m)
+    heights = np.asarray(run(dem.step, allowed, stiffer(2.2), 1000, save_every=10).frames["position"])[:, 0, 2]
+    assert heights.max() > 5.0
+    # under jax.grad / vmap the parameters are traced and run cannot look at them (the calibration scenes check
+    # their points on the host instead: CurveModel.check_values)
+    assert int(run(dem.step, state, soft, 10, save_every=10).state.step_count) == 10
+
+
 def test_malformed_scenes_are_refused_naming_the_argument():
     params = dem.LinearContact.create(normal_stiffness=1e4)
     two = [[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]]

@@ -261,7 +261,7 @@ def bond_contacts(state: DEMState, params, *, gap: float = 0.0, pairs=None, allo
     bonds = make_bonds(i, j, dist, dim)
     if state.angular_velocity is None:
         raise ParameterError("bonds need rotation=True in dem.init (bonds carry moments)")
-    out = dataclasses.replace(state, bonds=bonds)
+    out = dataclasses.replace(state, bonds=bonds, allow_unstable_dt=bool(allow_unstable_dt))
     from particlejax.dem.init import check_time_step
 
     check_time_step(out, params, allow_unstable_dt)

@@ -325,7 +325,7 @@ def init(
         mesh_mod.check_initial_overlap(mesh_walls, position, radius, max_initial_overlap)
         state = dataclasses.replace(state, meshes=mesh_walls)
     check_time_step(state, full_params, allow_unstable_dt)
-    return state
+    return dataclasses.replace(state, allow_unstable_dt=bool(allow_unstable_dt))  # runs check it again unless allowed
 
 
 def fixed_masks(fixed, n: int, dim: int):

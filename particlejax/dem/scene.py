@@ -307,7 +307,7 @@ def scene_from_dict(data: dict) -> Scene:
             if not 0 < fraction < 1:
                 raise SceneError(f"scene.dt_fraction must be in (0, 1); got {fraction}")
             dt = fraction * float(dem.critical_time_step(state, params))
-            state = dataclasses.replace(state, dt=jnp.asarray(dt, dtype=state.dt.dtype))
+            state = dataclasses.replace(state, dt=jnp.asarray(dt, dtype=state.dt.dtype), allow_unstable_dt=False)
             # the same refusals as an explicit dt (e.g. above 0.5 of critical for linear contacts)
             dem.check_time_step(state, params)
     except SceneError:

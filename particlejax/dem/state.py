@@ -149,6 +149,9 @@ class DEMState:
     # (N, dim) bool, per-axis kinematics (None: none): a True component keeps its velocity, the others are
     # integrated; such a particle is not in ``fixed`` (it moves) and rotates freely.  ``dem.init(fixed=(N, dim))``.
     fixed_axes: jax.Array | None = None
+    # dem.init(allow_unstable_dt=True): the time step was not checked, so check_params does not check it
+    # against a run's parameters either (static: it changes no traced array)
+    allow_unstable_dt: bool = static_field(False)
 
     # -- runner protocol -------------------------------------------------
     def frame(self) -> dict[str, jax.Array]:
@@ -231,7 +234,10 @@ class DEMState:
     def check_params(self, params: Any) -> None:
         """Refuse concrete contact parameters that this state would silently ignore (runner hook): a friction,
         local damping or rolling resistance the state was built without traces nothing, so a run (or a
-        sweep's gradient) would not see it.  Other parameter pytrees (a custom step's) pass."""
+        sweep's gradient) would not see it.  The time step is checked against these parameters as dem.init checks
+        it (:func:`particlejax.dem.init.check_time_step`) unless the state was built with ``allow_unstable_dt``:
+        parameters stiffer than those of dem.init could make ``dt`` unstable.  Other parameter pytrees (a custom
+        step's) pass."""
         from particlejax.core import ParameterError
         from particlejax.dem.params import DEMParams, HertzMindlin, LinearContact, split, validate
 
@@ -256,6 +262,13 @@ class DEMState:
         if rolling is not None and not config.rolling:
             raise ParameterError("the parameters carry rolling resistance, but the state keeps no rolling history, so it "
                                  f"would be ignored; build the state by {built} (DEMParams with rolling=...)")
+        if not self.allow_unstable_dt:
+            from particlejax.dem.init import check_time_step
+
+            try:
+                check_time_step(self, params)
+            except ParameterError as err:
+                raise ParameterError(f"with the parameters of this run: {err}") from None
 
     def instability_hint(self, params: Any) -> str:
         from particlejax.dem.timestep import critical_time_step
