@@ -127,3 +127,17 @@ def test_bad_inputs_raise():
             fluids.sph_channel(**{name: 0.0})
     with pytest.raises(ParameterError, match=r"nodes must be an integer >= 4; got 16.0"):
         fluids.lbm_channel(nodes=16.0)
+
+
+def test_sph_profiles_at_a_step_cut_by_the_viscous_limit_are_refused_or_nan():
+    # the step takes min(dt, limits): above nu = 0.125 h^2 / dt the viscous limit cut it, so the 16 steps ended
+    # before t = 0.05 and the profiles were compared at the wrong time (plausible but wrong numbers)
+    model = fluids.sph_channel(particles_across=8, times=(0.05,))
+    h, dt = model.setup["state"].config.h, model.setup["dt"]
+    nu_max = 0.125 * h**2 / dt
+    curves = jax.jit(model.curves)
+    assert all(np.all(np.isfinite(np.asarray(c))) for c in curves({"viscosity": 0.9 * nu_max}).values())
+    assert all(np.all(np.isnan(np.asarray(c))) for c in curves({"viscosity": 1.5 * nu_max}).values())
+    model.check_values({"viscosity": 0.9 * nu_max})
+    with pytest.raises(ParameterError, match=r"sph_channel: viscosity = .* would cut the time step below dt"):
+        model.check_values({"viscosity": 1.5 * nu_max})

@@ -73,7 +73,7 @@ def _save_steps(times, dt: float) -> tuple[list[int], list[float]]:
 
 
 def _profiles_at(step_fn, state, steps: list[int], observe):
-    """``observe(state)`` after each of ``steps`` (increasing step numbers).
+    """``observe(state)`` (an array or a pytree of arrays) after each of ``steps`` (increasing step numbers).
 
     One ``lax.scan`` over segments of ``gcd(steps)`` steps (one compiled loop body whatever
     the number of save times; unrolling a loop per save time multiplied the compile time),
@@ -88,7 +88,7 @@ def _profiles_at(step_fn, state, steps: list[int], observe):
 
     final, obs = jax.lax.scan(body, state, None, length=n_seg)
     pick = np.asarray(steps) // seg - 1
-    return final, obs[pick]
+    return final, jax.tree_util.tree_map(lambda o: o[pick], obs)
 
 
 # ---------------------------------------------------------------------------------------------- LBM
@@ -225,10 +225,27 @@ def sph_channel(
         # (a change far below float32 resolution of the profiles).
         state = replace(state, velocity=state.velocity.at[:nf, 0].add(jnp.asarray(1e-9 * v_max, dtype)))
         avg = jnp.asarray(one_hot, dtype)
-        final, profiles = _profiles_at(lambda s: sph.step(s, params), state, steps, lambda s: avg @ s.velocity[:nf, 0])
+        final, (profiles, reached) = _profiles_at(lambda s: sph.step(s, params), state, steps,
+                                                  lambda s: (avg @ s.velocity[:nf, 0], s.time))
         # a neighbour table that overflowed (sticky flag) dropped neighbours: NaN, not plausible wrong profiles
         profiles = jnp.where(final.overflowed(), jnp.nan, profiles)
+        # the step takes min(dt, CFL, force, viscous limits): where a limit cut it (a viscosity above the
+        # viscous limit, a fast flow at a low one) the saves fall before their times -- NaN, not profiles at
+        # the wrong times (float32 time sums drift ~1e-5 relative over these runs)
+        late = jnp.abs(reached - jnp.asarray(step_times, dtype)) > 1e-3 * jnp.asarray(step_times, dtype)
+        profiles = jnp.where(late[:, None], jnp.nan, profiles)
         return {name: profiles[i] for i, name in enumerate(names)}
+
+    step_times = np.asarray(steps, float) * dt
+    viscous_max = cfg.viscous_factor * cfg.h**2 / dt  # the viscosity whose viscous limit is dt
+
+    def check(values):
+        nu = np.asarray(values["viscosity"], float)
+        if np.any(nu > viscous_max):
+            raise ParameterError(
+                f"sph_channel: viscosity = {float(nu[np.argmax(nu > viscous_max)]):.4g} m^2/s would cut the time step "
+                f"below dt = {dt:.4g} s (viscous limit {cfg.viscous_factor} h^2 / nu) and put the profiles at the wrong "
+                f"times; allowed: viscosity <= {viscous_max:.4g} m^2/s here (a lower dt_fraction allows more)")
 
     truth = {"viscosity": float(viscosity)}
     space = ParameterSpace([Parameter("viscosity", 0.0, math.inf, "log", "m^2/s")])
@@ -236,4 +253,4 @@ def sph_channel(
     return CurveModel("sph_channel", space, y, "y", "m", {n: "m/s" for n in names}, curves, truth, start,
                       setup={"dt": dt, "steps": steps, "times": snapped, "width": width, "force": float(force),
                              "particles_across": particles_across, "dx": dx, "n_particles": cfg.n_total,
-                             "state": state0, "params": params0})
+                             "state": state0, "params": params0}, check=check)

@@ -91,7 +91,8 @@ def recover_profiles(model, max_iterations: int = 20):
         c = model.curves(values)
         return jnp.concatenate([(c[k] - target[k]) / scale for k in target])
 
-    result, r, jac = levenberg_marquardt(residual, model.space, model.initial, max_iterations=max_iterations)
+    result, r, jac = levenberg_marquardt(residual, model.space, model.initial, max_iterations=max_iterations,
+                                         check=model.check_values)
     return result, r, jac, target
 
 
