@@ -237,11 +237,27 @@ def test_compression_loss_gradient_matches_finite_differences():
             assert float(grad[name]) == pytest.approx(fd, rel=1e-3), name
 
 
-def test_compression_curves_are_nan_when_the_neighbour_table_overflowed(monkeypatch):
+def _check_the_compression_time_step(model):
+    """The compression scene checks each point's time step with its own damping (CurveModel.check_values).
+
+    Called from the overflow test below, which builds the same scene (a second build costs ~15 s)."""
+    model.check_values(model.truth)
+    state, dt = model.setup["state"], model.setup["dt"]
+    limit = lambda values: 0.5 * float(dem.critical_time_step(state, scenes.params_for(model, values)))  # noqa: E731
+    k_max = model.truth["normal_stiffness"] * (limit(model.truth) / dt) ** 2  # dt_crit ~ 1 / sqrt(k)
+    model.check_values(dict(model.truth, normal_stiffness=0.99 * k_max))
+    with pytest.raises(ParameterError, match="compression: 1 of 1 parameter points would run unstable"):
+        model.check_values(dict(model.truth, normal_stiffness=1.01 * k_max))
+    # per point, not per bound: more damping lowers the limit (2 (sqrt(1 + b^2) - b): 1.49 at b = 0.3, 0.89 at 0.9)
+    with pytest.raises(ParameterError, match="normal_damping = 0.9"):
+        model.check_values(dict(model.truth, normal_stiffness=0.99 * k_max, normal_damping=0.9))
+
+
+def test_compression_checks_each_points_time_step_and_gives_nan_curves_after_an_overflow(monkeypatch):
     # A 2D jammed sample never outgrows its table at these sizes (a disc has at most ~8 listed partners), so
     # the overflow is injected: every test state starts with the sticky flag set, as after a step that overflowed.
     kw = dict(n_side=3, load_time=0.2, n_points=20)
-    scenes.compression(**kw)  # prepares (and caches) the packing with the real dem.init
+    _check_the_compression_time_step(scenes.compression(**kw))  # prepares (and caches) the packing with the real dem.init
     real_init = scenes.dem.init
     monkeypatch.setattr(scenes.dem, "init", lambda *a, **k: dataclasses.replace(real_init(*a, **k), overflow=jnp.array(True)))
     model = scenes.compression(**kw, capacity_multiplier=2.0)
@@ -458,21 +474,3 @@ def test_the_dem_scenes_refuse_points_their_time_step_cannot_run():
     with pytest.raises(ParameterError, match="initial: bouncing_sphere: 1 of 1 parameter points would run unstable"):
         optimize.calibrate_curves(model, {"height": np.zeros(model.x.size)},
                                   {"restitution": 0.3, "normal_stiffness": 2 * k_max}, progress=False)
-
-
-def test_the_compression_scene_checks_each_points_time_step_with_its_damping():
-    model = scenes.compression(n_side=3, load_time=0.2, n_points=20)  # the packing is cached from the tests above
-    model.check_values(model.truth)
-    state, dt = model.setup["state"], model.setup["dt"]
-    limit = lambda values: 0.5 * float(dem.critical_time_step(state, scenes.params_for(model, values)))  # noqa: E731
-    k_max = model.truth["normal_stiffness"] * (limit(model.truth) / dt) ** 2  # dt_crit ~ 1 / sqrt(k)
-    for factor, ok in ((0.99, True), (1.01, False)):
-        point = dict(model.truth, normal_stiffness=factor * k_max)
-        if ok:
-            model.check_values(point)
-        else:
-            with pytest.raises(ParameterError, match="compression: 1 of 1 parameter points would run unstable"):
-                model.check_values(point)
-    # per point, not per bound: more damping lowers the limit (2 (sqrt(1 + b^2) - b): 1.49 at b = 0.3, 0.89 at 0.9)
-    with pytest.raises(ParameterError, match="normal_damping = 0.9"):
-        model.check_values(dict(model.truth, normal_stiffness=0.99 * k_max, normal_damping=0.9))

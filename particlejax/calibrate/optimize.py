@@ -41,8 +41,10 @@ from particlejax.core import ParameterError, check_integer
 
 METHODS = ("adam", "lbfgs")
 # what a NaN/Inf loss or output means, in the messages of the optimisers and the sweep
-NAN_CAUSE = ("the simulation blew up (check dt against the stiffest parameters) or a scene's fixed-capacity "
-             "neighbour table overflowed (scenes.compression: raise capacity_multiplier)")
+NAN_CAUSE = ("the simulation blew up (check dt against the stiffest parameters), a scene's fixed-capacity "
+             "neighbour table overflowed (scenes.compression: raise capacity_multiplier), or an SPH scene's step "
+             "was shortened by its CFL or viscous limit, which puts the curves at the wrong times "
+             "(fluids.sph_channel: a lower dt_fraction)")
 
 
 @dataclasses.dataclass
@@ -136,7 +138,7 @@ def _best_start(final_loss: np.ndarray, valid: np.ndarray) -> int:
 def _warn_invalid(result: CalibrationResult) -> None:
     import warnings
 
-    if not np.any(result.valid):
+    if result.valid is not None and not np.any(result.valid):
         warnings.warn(f"calibrate: no start ended at a valid parameter set ({result.reason[0]}); widen the space's "
                       f"bounds only if the values are physical, else start elsewhere", RuntimeWarning, stacklevel=3)
 
