@@ -64,3 +64,13 @@ def test_interpolate_refuses_an_empty_simulated_x_naming_x_sim():
     # no target points: nothing to interpolate, an empty result (not an error)
     out = targets.interpolate(jnp.array([0.0, 1.0]), jnp.array([0.0, 1.0]), empty)
     assert out.shape == (0,)
+
+
+def test_a_non_utf8_file_and_nan_resampling_points_are_refused(tmp_path):
+    latin1 = tmp_path / "latin1.csv"
+    latin1.write_bytes("temperature [\u00b0C],y\n0,1\n1,2\n".encode("latin-1"))  # a spreadsheet's default export
+    with pytest.raises(ParameterError, match=r"latin1.csv' is not UTF-8 text .* save it as UTF-8"):
+        targets.load_csv(latin1)  # was a raw UnicodeDecodeError
+    curve = targets.TargetCurve([0.0, 1.0, 2.0], [0.0, 1.0, 4.0])
+    with pytest.raises(ParameterError, match=r"x_new must be finite; got \[nan\]"):
+        curve.resample([0.5, np.nan])  # NaN passed the range check and came back as NaN

@@ -81,6 +81,8 @@ class TargetCurve:
                 f"x_new must hold at least one point inside the target's x range [{self.x[0]:g}, {self.x[-1]:g}]; "
                 f"got shape {x_new.shape}"
             )
+        if not np.all(np.isfinite(x_new)):  # NaN passes the range test below and comes back as NaN
+            raise ParameterError(f"x_new must be finite; got {np.ravel(x_new)[~np.isfinite(np.ravel(x_new))][:4]}")
         if x_new.min() < self.x[0] - 1e-12 * abs(self.x[0]) or x_new.max() > self.x[-1] + 1e-12 * abs(self.x[-1]):
             raise ParameterError(
                 f"resampling points must lie in the target's x range [{self.x[0]:g}, {self.x[-1]:g}]; "
@@ -143,6 +145,14 @@ def _read(path: str | os.PathLike):
         raise ParameterError(f"target file {path!r} does not exist")
     if os.path.isdir(path):
         raise ParameterError(f"target file {path!r} is a directory, not a CSV file")
+    try:
+        return _parse(path)
+    except UnicodeDecodeError as err:
+        raise ParameterError(f"target file {path!r} is not UTF-8 text ({err.reason} at byte {err.start}); save it as "
+                             f"UTF-8 (a spreadsheet's 'CSV UTF-8'), or convert it, e.g. iconv -f latin1 -t utf-8") from None
+
+
+def _parse(path: str):
     comments, rows, header = [], [], None
     # utf-8-sig: drops the byte-order mark Excel writes before the header (it would stick to the first name)
     with open(path, encoding="utf-8-sig") as fh:
