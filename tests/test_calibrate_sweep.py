@@ -262,6 +262,8 @@ def test_an_interrupted_sweep_keeps_the_chunks_it_finished(tmp_path, monkeypatch
     import h5py
 
     points = {"a": np.linspace(0.1, 0.7, 7), "b": np.geomspace(2.0, 50.0, 7)}
+    earlier = sweep.sweep(_sum_fn(), AB, points={"a": [0.5], "b": [2.0]}, out_dir=tmp_path, name="cut", plot=False)
+    assert set(earlier.files) == {"h5", "csv"}
     real, calls = jax.make_array_from_callback, []
 
     def interrupted_on_the_third_chunk(*args, **kwargs):
@@ -274,18 +276,21 @@ def test_an_interrupted_sweep_keeps_the_chunks_it_finished(tmp_path, monkeypatch
     with pytest.raises(KeyboardInterrupt):
         sweep.sweep(_sum_fn(), AB, points=points, chunk_size=2, out_dir=tmp_path, name="cut", plot=False)
     assert "stopped after 4 of 7 points" in capsys.readouterr().err
-    with h5py.File(tmp_path / "cut.h5") as f:  # written before this change only at the end: nothing was kept
+    # written before this change only at the end: nothing was kept.  Now the finished chunks are in the
+    # partial files, and the earlier run's files are untouched
+    with h5py.File(tmp_path / "cut.partial.h5") as f:
         assert not f.attrs["complete"] and f.attrs["points_done"] == 4 and f.attrs["points_total"] == 7
         np.testing.assert_allclose(f["parameters/a"][:], points["a"][:4], rtol=1e-6)
         np.testing.assert_allclose(f["outputs/s"][:], points["a"][:4] + points["b"][:4], rtol=1e-6)
-    rows = (tmp_path / "cut.csv").read_text().splitlines()
+    rows = (tmp_path / "cut.partial.csv").read_text().splitlines()
     assert rows[0] == "a,b,s" and len(rows) == 5
     np.testing.assert_allclose([float(r.split(",")[2]) for r in rows[1:]], points["a"][:4] + points["b"][:4], rtol=1e-6)
+    np.testing.assert_allclose(sweep.load(tmp_path / "cut.h5").outputs["s"], [2.5], rtol=1e-6)
     monkeypatch.undo()
     full = sweep.sweep(_sum_fn(), AB, points=points, chunk_size=2, out_dir=tmp_path, name="cut", plot=False)
     assert set(full.files) == {"h5", "csv"}
-    loaded = sweep.load(tmp_path / "cut.h5")
-    np.testing.assert_allclose(loaded.outputs["s"], points["a"] + points["b"], rtol=1e-6)
+    np.testing.assert_allclose(sweep.load(tmp_path / "cut.h5").outputs["s"], points["a"] + points["b"], rtol=1e-6)
     with h5py.File(tmp_path / "cut.h5") as f:
         assert f.attrs["complete"] and f.attrs["points_done"] == 7
     assert len((tmp_path / "cut.csv").read_text().splitlines()) == 8
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.csv", "cut.h5"]  # the partial files are gone

@@ -16,11 +16,12 @@ gathered with ``multihost_utils.process_allgather``.  Process 0 writes the files
 
 Outputs: ``<out_dir>/<name>.h5`` (parameters and every output array),
 ``<name>.csv`` (parameters and scalar outputs, one row per point) and
-``<name>.png`` (each scalar output against each parameter).  The HDF5 and CSV
-files grow chunk by chunk as the sweep runs (flushed after each), so a sweep
-that is interrupted (Ctrl-C, a killed job) keeps the points it finished; the
-HDF5 attribute ``complete`` is false until the last chunk is in, and
-``points_done`` counts the rows.
+``<name>.png`` (each scalar output against each parameter).  While the sweep
+runs, ``<name>.partial.h5`` and ``<name>.partial.csv`` grow chunk by chunk
+(flushed after each; HDF5 attributes ``complete = False``, ``points_done`` of
+``points_total``), so a sweep that is interrupted (Ctrl-C, a killed job) keeps
+the points it finished, and the files of an earlier run of the same name are
+untouched.  At the end the complete files are written and the partial ones removed.
 """
 
 from __future__ import annotations
@@ -209,7 +210,7 @@ def sweep(
         return SweepResult({k: v[lo:hi] for k, v in pts.items()}, arrays, design_name, n_dev, jax.process_count(), chunk,
                            all_units)
 
-    partial = _PartialFiles(out_dir, name, m) if out_dir is not None and jax.process_index() == 0 else None
+    partial = _PartialFiles(out_dir, name, m, x, x_unit) if out_dir is not None and jax.process_index() == 0 else None
     done = 0
     try:
         for start in range(0, m, chunk):
@@ -232,7 +233,7 @@ def sweep(
             if bar is not None:
                 bar.update(used)
     except BaseException:
-        if partial is not None and done < m:
+        if partial is not None and 0 < done < m:
             print(f"sweep {name!r} stopped after {done} of {m} points; those are in {partial.paths['h5']} "
                   f"(attribute complete = False) and {partial.paths['csv']}", file=sys.stderr)
         raise
@@ -252,18 +253,19 @@ def sweep(
                       f"{NAN_CAUSE}", RuntimeWarning, stacklevel=2)
     if out_dir is not None and jax.process_index() == 0:
         res.files = write(res, out_dir, name, plot=plot, x=x, x_unit=x_unit)
+        partial.remove()
     return res
 
 
 class _PartialFiles:
-    """The HDF5 and CSV files of a running sweep, grown by each chunk and flushed (see the module docstring);
-    :func:`write` replaces them with the complete files at the end."""
+    """``<name>.partial.h5`` and ``.partial.csv`` of a running sweep, grown by each chunk and flushed (see the
+    module docstring); removed once :func:`write` has written the complete files."""
 
-    def __init__(self, out_dir, name: str, total: int):
+    def __init__(self, out_dir, name: str, total: int, x=None, x_unit: str = ""):
         out_dir = os.fspath(out_dir)
         os.makedirs(out_dir, exist_ok=True)
-        self.paths = {"h5": os.path.join(out_dir, f"{name}.h5"), "csv": os.path.join(out_dir, f"{name}.csv")}
-        self.total, self.done = total, 0
+        self.paths = {"h5": os.path.join(out_dir, f"{name}.partial.h5"), "csv": os.path.join(out_dir, f"{name}.partial.csv")}
+        self.total, self.done, self.x, self.x_unit = total, 0, x, x_unit
         self.h5 = self.csv = None
 
     def append(self, block: SweepResult) -> None:
@@ -279,6 +281,10 @@ class _PartialFiles:
                     g.create_dataset(k, shape=(0,) + v.shape[1:], maxshape=(None,) + v.shape[1:], dtype=v.dtype, chunks=True)
                     if block.units.get(k):
                         g[k].attrs["unit"] = block.units[k]
+            if self.x is not None:
+                self.h5.create_dataset("x", data=np.asarray(self.x))
+                if self.x_unit:
+                    self.h5["x"].attrs["unit"] = self.x_unit
             self.csv = open(self.paths["csv"], "w", encoding="utf-8")
             self.csv.write(_csv_header(block))
         n = block.n_points
@@ -297,6 +303,11 @@ class _PartialFiles:
         for f in (self.h5, self.csv):
             if f is not None:
                 f.close()
+
+    def remove(self) -> None:
+        for path in self.paths.values():
+            if os.path.exists(path):
+                os.remove(path)
 
 
 def _csv_header(result: SweepResult) -> str:
