@@ -21,7 +21,8 @@ runs, ``<name>.partial.h5`` and ``<name>.partial.csv`` grow chunk by chunk
 (flushed after each; HDF5 attributes ``complete = False``, ``points_done`` of
 ``points_total``), so a sweep that is interrupted (Ctrl-C, a killed job) keeps
 the points it finished, and the files of an earlier run of the same name are
-untouched.  At the end the complete files are written and the partial ones removed.
+untouched.  At the end they are marked complete and renamed to ``<name>.h5`` and
+``<name>.csv`` (:func:`write` goes the same way, in one append).
 """
 
 from __future__ import annotations
@@ -210,7 +211,7 @@ def sweep(
         return SweepResult({k: v[lo:hi] for k, v in pts.items()}, arrays, design_name, n_dev, jax.process_count(), chunk,
                            all_units)
 
-    partial = _PartialFiles(out_dir, name, m, x, x_unit) if out_dir is not None and jax.process_index() == 0 else None
+    files = _SweepFiles(out_dir, name, m, x, x_unit) if out_dir is not None and jax.process_index() == 0 else None
     done = 0
     try:
         for start in range(0, m, chunk):
@@ -227,21 +228,21 @@ def sweep(
             rows = {k: np.asarray(v)[:used] for k, v in result.items()}
             for k, v in rows.items():
                 outputs.setdefault(k, []).append(v)
-            if partial is not None:
-                partial.append(result_of(rows, start, start + used))
+            if files is not None:
+                files.append(result_of(rows, start, start + used))
             done = start + used
             if bar is not None:
                 bar.update(used)
     except BaseException:
-        if partial is not None and 0 < done < m:
-            print(f"sweep {name!r} stopped after {done} of {m} points; those are in {partial.paths['h5']} "
-                  f"(attribute complete = False) and {partial.paths['csv']}", file=sys.stderr)
+        if files is not None:
+            files.close()  # what was appended stays, flushed, under the partial names
+            if 0 < done < m:
+                print(f"sweep {name!r} stopped after {done} of {m} points; those are in {files.paths['h5']} "
+                      f"(attribute complete = False) and {files.paths['csv']}", file=sys.stderr)
         raise
     finally:
         if bar is not None:
             bar.close()
-        if partial is not None:
-            partial.close()
     res = result_of({k: np.concatenate(v) for k, v in outputs.items()}, 0, m)
     bad = np.zeros(m, bool)
     for v in res.outputs.values():
@@ -251,20 +252,20 @@ def sweep(
         first = {k: float(pts[k][np.argmax(bad)]) for k in space.names}
         warnings.warn(f"sweep {name!r}: {int(bad.sum())} of {m} points gave NaN/Inf outputs (the first at {first}): "
                       f"{NAN_CAUSE}", RuntimeWarning, stacklevel=2)
-    if out_dir is not None and jax.process_index() == 0:
-        res.files = write(res, out_dir, name, plot=plot, x=x, x_unit=x_unit)
-        partial.remove()
+    if files is not None:
+        res.files = files.finish(res, plot)
     return res
 
 
-class _PartialFiles:
-    """``<name>.partial.h5`` and ``.partial.csv`` of a running sweep, grown by each chunk and flushed (see the
-    module docstring); removed once :func:`write` has written the complete files."""
+class _SweepFiles:
+    """The HDF5 and CSV files of a sweep: ``<name>.partial.h5`` / ``.partial.csv`` grow by each
+    :meth:`append` and are flushed (see the module docstring); :meth:`finish` marks them complete and
+    renames them to ``<name>.h5`` / ``<name>.csv`` (and draws the PNG)."""
 
     def __init__(self, out_dir, name: str, total: int, x=None, x_unit: str = ""):
-        out_dir = os.fspath(out_dir)
-        os.makedirs(out_dir, exist_ok=True)
-        self.paths = {"h5": os.path.join(out_dir, f"{name}.partial.h5"), "csv": os.path.join(out_dir, f"{name}.partial.csv")}
+        self.out_dir, self.name = os.fspath(out_dir), name
+        os.makedirs(self.out_dir, exist_ok=True)
+        self.paths = {kind: os.path.join(self.out_dir, f"{name}.partial.{kind}") for kind in ("h5", "csv")}
         self.total, self.done, self.x, self.x_unit = total, 0, x, x_unit
         self.h5 = self.csv = None
 
@@ -286,7 +287,8 @@ class _PartialFiles:
                 if self.x_unit:
                     self.h5["x"].attrs["unit"] = self.x_unit
             self.csv = open(self.paths["csv"], "w", encoding="utf-8")
-            self.csv.write(_csv_header(block))
+            cols = list(block.params) + list(block.scalar_outputs())
+            self.csv.write(",".join(_label(c, block.units) for c in cols) + "\n")
         n = block.n_points
         for group, arrays in (("parameters", block.params), ("outputs", block.outputs)):
             for k, v in arrays.items():
@@ -296,28 +298,33 @@ class _PartialFiles:
         self.done += n
         self.h5.attrs["points_done"] = self.done
         self.h5.flush()
-        self.csv.write(_csv_rows(block))
+        columns = list(block.params.values()) + list(block.scalar_outputs().values())
+        self.csv.write("".join(",".join(f"{c[i]:.9g}" for c in columns) + "\n" for i in range(n)))
         self.csv.flush()
 
     def close(self) -> None:
         for f in (self.h5, self.csv):
             if f is not None:
                 f.close()
+        self.h5 = self.csv = None
 
-    def remove(self) -> None:
-        for path in self.paths.values():
-            if os.path.exists(path):
-                os.remove(path)
+    def finish(self, result: SweepResult, plot: bool) -> dict[str, str]:
+        """Mark the files complete, rename them to their final names and draw ``result``'s PNG; returns the paths."""
+        self.h5.attrs["complete"] = True
+        self.close()
+        paths = {}
+        for kind, partial in self.paths.items():
+            paths[kind] = os.path.join(self.out_dir, f"{self.name}.{kind}")
+            os.replace(partial, paths[kind])
+        if plot and result.scalar_outputs():
+            paths["png"] = os.path.join(self.out_dir, f"{self.name}.png")
+            _plot(result, paths["png"])
+        return paths
 
 
-def _csv_header(result: SweepResult) -> str:
-    cols = list(result.params) + list(result.scalar_outputs())
-    return ",".join(f"{c} [{result.units[c]}]" if result.units.get(c) else c for c in cols) + "\n"
-
-
-def _csv_rows(result: SweepResult) -> str:
-    columns = list(result.params.values()) + list(result.scalar_outputs().values())
-    return "".join(",".join(f"{c[i]:.9g}" for c in columns) + "\n" for i in range(result.n_points))
+def _label(name: str, units: Mapping[str, str]) -> str:
+    """``name [unit]`` (the targets' CSV header form), or ``name`` without a unit."""
+    return f"{name} [{units[name]}]" if units.get(name) else name
 
 
 def _given_points(space: ParameterSpace, points: Mapping) -> dict[str, np.ndarray]:
@@ -350,48 +357,32 @@ def write(result: SweepResult, out_dir: str | os.PathLike, name: str = "sweep", 
     """HDF5 (everything), CSV (parameters + scalar outputs) and PNG (scalar outputs vs parameters).
 
     Units (``result.units``) are the datasets' ``unit`` attributes and ``[unit]`` in the CSV header.
+    The files are those of a sweep (:class:`_SweepFiles`), written in one append.
     """
-    import h5py
+    files = _SweepFiles(out_dir, name, result.n_points, x, x_unit)
+    files.append(result)
+    return files.finish(result, plot)
 
-    out_dir = os.fspath(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
-    paths = {"h5": os.path.join(out_dir, f"{name}.h5"), "csv": os.path.join(out_dir, f"{name}.csv")}
-    with h5py.File(paths["h5"], "w") as f:
-        for group, arrays in (("parameters", result.params), ("outputs", result.outputs)):
-            g = f.create_group(group)
-            for k, v in arrays.items():
-                g.create_dataset(k, data=v)
-                if result.units.get(k):
-                    g[k].attrs["unit"] = result.units[k]
-        if x is not None:
-            f.create_dataset("x", data=np.asarray(x))
-            if x_unit:
-                f["x"].attrs["unit"] = x_unit
-        f.attrs.update(design=result.design, n_devices=result.n_devices, n_processes=result.n_processes, chunk_size=result.chunk_size,
-                       complete=True, points_done=result.n_points, points_total=result.n_points)
+
+def _plot(result: SweepResult, path: str) -> None:
+    """Each scalar output against each parameter, one panel per pair."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     scalars = result.scalar_outputs()
-    with open(paths["csv"], "w", encoding="utf-8") as fh:
-        fh.write(_csv_header(result))
-        fh.write(_csv_rows(result))
-    if plot and scalars:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        names = list(result.params)
-        fig, axes = plt.subplots(len(scalars), len(names), figsize=(3.2 * len(names), 2.6 * len(scalars)), squeeze=False)
-        for i, (out_name, values) in enumerate(scalars.items()):
-            for j, p in enumerate(names):
-                ax = axes[i][j]
-                ax.scatter(result.params[p], values, s=8)
-                ax.set_xlabel(f"{p} [{result.units[p]}]" if result.units.get(p) else p)
-                ax.set_ylabel(f"{out_name} [{result.units[out_name]}]" if result.units.get(out_name) else out_name)
-        fig.tight_layout()
-        paths["png"] = os.path.join(out_dir, f"{name}.png")
-        fig.savefig(paths["png"], dpi=100)
-        plt.close(fig)
-    return paths
+    names = list(result.params)
+    fig, axes = plt.subplots(len(scalars), len(names), figsize=(3.2 * len(names), 2.6 * len(scalars)), squeeze=False)
+    for i, (out_name, values) in enumerate(scalars.items()):
+        for j, p in enumerate(names):
+            ax = axes[i][j]
+            ax.scatter(result.params[p], values, s=8)
+            ax.set_xlabel(_label(p, result.units))
+            ax.set_ylabel(_label(out_name, result.units))
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def load(path: str | os.PathLike) -> SweepResult:
