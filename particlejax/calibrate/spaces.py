@@ -156,10 +156,14 @@ class ParameterSpace:
                 return p
         raise KeyError(name)
 
-    def to_vector(self, values: Mapping[str, float]) -> np.ndarray:
+    def _require(self, values: Mapping[str, float]) -> None:
+        """Refuse ``values`` that lack a parameter of the space."""
         missing = [n for n in self.names if n not in values]
         if missing:
             raise ParameterError(f"values for parameters {missing} are missing (space: {self.names})")
+
+    def to_vector(self, values: Mapping[str, float]) -> np.ndarray:
+        self._require(values)
         return np.stack([np.asarray(values[n], dtype=float) for n in self.names], axis=-1)
 
     def to_dict(self, vector) -> dict[str, jax.Array]:
@@ -171,14 +175,12 @@ class ParameterSpace:
 
     def inverse(self, values: Mapping[str, float]) -> jax.Array:
         """Dict of physical values (scalars or equal-shape arrays) -> unconstrained ``z[..., P]``."""
-        self.to_vector(values)  # names check
+        self._require(values)
         return jnp.stack([p.inverse(values[p.name]) for p in self.parameters], axis=-1)
 
     def check(self, values: Mapping[str, float], *, closed: bool = False) -> None:
         """Every parameter inside its bounds (``closed``: see :meth:`Parameter.check`)."""
-        missing = [n for n in self.names if n not in values]
-        if missing:
-            raise ParameterError(f"values for parameters {missing} are missing (space: {self.names})")
+        self._require(values)
         for p in self.parameters:
             p.check(values[p.name], closed=closed)
 
