@@ -56,6 +56,13 @@ def curve_loss(x_sim, y_sim, target: TargetCurve, kind: str = "mse"):
     return LOSSES[kind](prediction, target.y, target.weight)
 
 
+def check_weights(weights: Mapping[str, float] | None, targets: Mapping) -> None:
+    """Refuse curve weights that name no target curve (a misspelt name would silently weigh nothing)."""
+    unknown = sorted(set(weights or {}) - set(targets))
+    if unknown:
+        raise ParameterError(f"weights {unknown} name no target curve (allowed: {sorted(targets)})")
+
+
 def multi_curve_loss(predictions: Mapping[str, jnp.ndarray], targets: Mapping[str, TargetCurve],
                      weights: Mapping[str, float] | None = None, kind: str = "relative"):
     """``sum_c w_c loss(pred_c, target_c)`` over curves given *at the targets' x* (default: relative MSE)."""
@@ -64,9 +71,7 @@ def multi_curve_loss(predictions: Mapping[str, jnp.ndarray], targets: Mapping[st
     missing = [k for k in targets if k not in predictions]
     if missing:
         raise ParameterError(f"predictions missing for target curves {missing}")
-    unknown = sorted(set(weights or {}) - set(targets))
-    if unknown:
-        raise ParameterError(f"weights {unknown} name no target curve (allowed: {sorted(targets)})")
+    check_weights(weights, targets)
     total = 0.0
     for name, tgt in targets.items():
         w = 1.0 if weights is None else float(weights.get(name, 1.0))

@@ -410,7 +410,7 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
     window removes them.  Returns ``(result, stage_results)``; ``result.evaluations``
     is the total over the stages.
     """
-    from particlejax.calibrate.losses import LOSSES
+    from particlejax.calibrate.losses import LOSSES, check_weights
 
     if kind not in LOSSES:
         raise ParameterError(f"kind must be one of {sorted(LOSSES)}; got {kind!r}")
@@ -422,9 +422,7 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
     unknown = sorted(set(targets) - set(model.units))
     if unknown:
         raise ParameterError(f"targets {unknown} are not curves of model {model.name!r} (allowed: {curve_names})")
-    unknown = sorted(set(weights or {}) - set(targets))
-    if unknown:
-        raise ParameterError(f"weights {unknown} name no target curve (allowed: {sorted(targets)})")
+    check_weights(weights, targets)
     tgt = {k: jnp.asarray(v) for k, v in targets.items()}
     curve_w = {k: float((weights or {}).get(k, 1.0)) for k in tgt}
     x = np.asarray(model.x, dtype=float)
