@@ -230,6 +230,20 @@ def run(
     frames: dict[str, list[np.ndarray]] = {}
     steps_list: list[np.ndarray] = []
     times_list: list[np.ndarray] = []
+
+    def store(steps_arr, times_arr, data, checkpoint=None):
+        """A chunk's frames to ``output`` (with ``checkpoint`` as the resume point, if given; flushed) and,
+        with ``keep_frames``, to the result."""
+        if output is not None:
+            output.append_frames(steps_arr, times_arr, data)
+            if checkpoint is not None:
+                output.write_checkpoint(checkpoint)
+            output.flush()
+        if keep_frames:
+            _collect(frames, data)
+            steps_list.append(steps_arr)
+            times_list.append(times_arr)
+
     if keep_frames and resume is None:
         _collect(frames, _stack_one(state.frame()))
         steps_list.append(np.array([done]))
@@ -271,15 +285,8 @@ def run(
             # blow-up late in a chunk does not lose up to frames_per_chunk - 1 good frames; a replay that did not
             # find the bad step ("unknown") keeps none
             good = steps_arr < at if quantity != "unknown" else np.zeros(len(steps_arr), bool)
-            if good.any():
-                kept = {k: v[good] for k, v in host.items()}
-                if output is not None:
-                    output.append_frames(steps_arr[good], times_arr[good], kept)
-                    output.flush()  # no checkpoint: the last one (the chunk's start) stays the resume point
-                if keep_frames:
-                    _collect(frames, kept)
-                    steps_list.append(steps_arr[good])
-                    times_list.append(times_arr[good])
+            if good.any():  # no checkpoint: the last one (the chunk's start) stays the resume point
+                store(steps_arr[good], times_arr[good], {k: v[good] for k, v in host.items()})
             error = SimulationError(
                 f"{quantity} {what} at step {at}{where} (the chunk started at time {float(start.time):.6g}). "
                 f"{start.instability_hint(params)}"
@@ -288,14 +295,7 @@ def run(
             raise error
         if compile_time == 0.0:
             compile_time = elapsed
-        if output is not None:
-            output.append_frames(steps_arr, times_arr, host)
-            output.write_checkpoint(state)
-            output.flush()
-        if keep_frames:
-            _collect(frames, host)
-            steps_list.append(steps_arr)
-            times_list.append(times_arr)
+        store(steps_arr, times_arr, host, checkpoint=state)
         done += n_frames * save_every
         if bar is not None:
             bar.update(n_frames * save_every)
