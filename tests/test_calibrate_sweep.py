@@ -144,16 +144,20 @@ def test_toml_front_end_writes_results_and_rejects_bad_configs(tmp_path):
         chunk_size = 4
         [parameters.restitution]
         low = 0.5
-        high = 0.9
+        high = 0.995
         transform = "logit"
         [output]
         dir = "{tmp_path / 'out'}"
         name = "g"
         plot = false
     """))
+    # high = the model's own (open, logit) bound: a grid runs its end points, as sweep(check=model.check_values)
+    # does (the front end used to check the drawn points against the open bounds and refused 0.995)
     assert sweep.main_from_toml(cfg) == 0
     rows = (tmp_path / "out" / "g.csv").read_text().splitlines()
     assert len(rows) == 3 and rows[0] == "restitution,height_final [m],height_max [m],height_mean [m]"
+    assert [float(r.split(",")[0]) for r in rows[1:]] == pytest.approx([0.5, 0.995])
+    assert all(np.isfinite(float(v)) for r in rows[1:] for v in r.split(","))
     import h5py
 
     with h5py.File(tmp_path / "out" / "g.h5") as f:  # the model's units, also of its time axis
@@ -164,6 +168,23 @@ def test_toml_front_end_writes_results_and_rejects_bad_configs(tmp_path):
         sweep.main_from_toml(bad)
     with pytest.raises(ParameterError, match="does not exist"):
         sweep.main_from_toml(tmp_path / "none.toml")
+
+
+@pytest.mark.parametrize("parameters, match", [
+    ([spaces.Parameter("friction", 0.1, 0.5, "logit")], r"\['friction'\] are not parameters of model 'bouncing_sphere'"),
+    ([spaces.Parameter("restitution", 0.5, 1.5, "logit")],
+     r"space parameter 'restitution': low = 0.5, high = 1.5 leaves the range of model 'bouncing_sphere': "
+     r"restitution must be in \[0.05, 0.995\]; got \[1.5\]"),
+    ([spaces.Parameter("normal_stiffness", 5.0, 100.0, "log", "kN/m")],
+     r"space parameter 'normal_stiffness': unit = 'kN/m', but model 'bouncing_sphere' takes normal_stiffness in 'N/m'"),
+    ([spaces.Parameter("normal_stiffness", 1e4, 1e9, "log", "N/m")],
+     r"points of the grid design: bouncing_sphere: 1 of 2 parameter points would run unstable"),
+])
+def test_sweep_model_checks_the_space_and_points_against_the_scene_before_running(tmp_path, parameters, match):
+    # the Python form of the TOML front end: a bare sweep(model.curves, ...) checks none of these
+    with pytest.raises(ParameterError, match=match):
+        sweep.sweep_model(_model(), spaces.ParameterSpace(parameters), "grid", 2, out_dir=tmp_path / "out", plot=False)
+    assert not (tmp_path / "out").exists()
 
 
 def _sum_fn(calls=None):
@@ -227,9 +248,13 @@ dir = "{out}"
 
 
 @pytest.mark.parametrize("edit, match", [
-    (("low = 0.5", "low = 0.0"), r"\[parameters.restitution\] low = 0, high = 0.9 \(grid design\).*model 'bouncing_sphere'"
-                                 r".*restitution must be in \(0.05, 0.995\); got \[0"),
-    (("high = 0.9", "high = 1.5"), r"restitution must be in \(0.05, 0.995\); got \[1.5"),
+    (("low = 0.5", "low = 0.0"), r"\[parameters.restitution\] low = 0, high = 0.9 leaves the range of model 'bouncing_sphere'"
+                                 r": restitution must be in \[0.05, 0.995\]; got \[0"),
+    (("high = 0.9", "high = 1.5"), r"restitution must be in \[0.05, 0.995\]; got \[1.5"),
+    # refused for the range, not for where the drawn points fell (a sobol draw may all land inside)
+    (("kind = \"grid\"\nn = 2\n[parameters.restitution]\nlow = 0.5\nhigh = 0.9",
+      "kind = \"sobol\"\nn = 2\n[parameters.restitution]\nlow = 0.5\nhigh = 0.999"),
+     r"\[parameters.restitution\] low = 0.5, high = 0.999 leaves the range .*got \[0.999\]"),
     (("n = 2", "n = 2\nkinnd = 1"), r"\[design\]: unknown keys \['kinnd'\] \(allowed: \['kind', 'n', 'chunk_size', 'seed'\]\)"),
     (("[output]", "[output]\nplto = false"), r"\[output\]: unknown keys \['plto'\] \(allowed: \['dir', 'name', 'plot'\]\)"),
     (("high = 0.9", "hihg = 0.9"), r"parameters.restitution: unknown keys \['hihg'\] \(allowed: \['low', 'high', 'transform', 'unit'\]\)"),

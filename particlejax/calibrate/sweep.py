@@ -1,7 +1,9 @@
 """Parameter sweeps: grid, Latin hypercube or Sobol designs evaluated with ``jax.vmap`` in chunks.
 
 ``sweep(fn, space, design="sobol", n=64, chunk_size=32)`` evaluates
-``fn(values) -> {name: array}`` (or a single array) at every design point.
+``fn(values) -> {name: array}`` (or a single array) at every design point;
+``sweep_model(model, space, ...)`` sweeps a calibration scene with its checks
+and units (what ``particlejax sweep CONFIG.toml`` runs).
 Points are processed in chunks of ``chunk_size`` (one compiled program, the
 last chunk is padded), so memory is bounded by one chunk.
 
@@ -46,6 +48,23 @@ from particlejax.core import ParameterError, check_integer
 DESIGNS = ("grid", "lhs", "sobol")
 
 
+def _check_design(space: ParameterSpace, kind: str, n) -> list[int] | None:
+    """Refuse an unknown design ``kind`` or a bad ``n``; a grid's points per axis (else None)."""
+    if kind not in DESIGNS:
+        raise ParameterError(f"design must be one of {DESIGNS}; got {kind!r}")
+    if kind == "grid":
+        per_axis = [n] * space.size if np.isscalar(n) else list(n)
+        if len(per_axis) != space.size:
+            raise ParameterError(f"grid n must be one integer, or one per axis for {space.size} parameters; got {n!r}")
+        for axis, v in enumerate(per_axis):  # 2.5 points per axis is a typo, not a request for 2
+            check_integer("grid n" if np.isscalar(n) else f"grid n[{axis}]", v, 1)
+        return per_axis
+    if not np.isscalar(n):
+        raise ParameterError(f"n must be an integer >= 1 for a {kind} design; got {n!r}")
+    check_integer(f"n (points of the {kind} design)", n, 1)
+    return None
+
+
 def design_points(space: ParameterSpace, kind: str = "sobol", n: int | Sequence[int] = 64, seed: int = 0) -> dict[str, np.ndarray]:
     """Design points in physical units: dict name -> (M,).
 
@@ -56,20 +75,11 @@ def design_points(space: ParameterSpace, kind: str = "sobol", n: int | Sequence[
     Grid axes include both bounds, also of ``logit`` parameters: a sweep's range is the closed
     ``[low, high]`` (the open logit bounds only restrict the optimiser's transform).
     """
-    if kind not in DESIGNS:
-        raise ParameterError(f"design must be one of {DESIGNS}; got {kind!r}")
+    per_axis = _check_design(space, kind, n)
     if kind == "grid":
-        per_axis = [n] * space.size if np.isscalar(n) else list(n)
-        if len(per_axis) != space.size:
-            raise ParameterError(f"grid n must be one integer, or one per axis for {space.size} parameters; got {n!r}")
-        for axis, v in enumerate(per_axis):  # 2.5 points per axis is a typo, not a request for 2
-            check_integer("grid n" if np.isscalar(n) else f"grid n[{axis}]", v, 1)
         axes = [np.linspace(0.0, 1.0, int(v)) if v > 1 else np.array([0.5]) for v in per_axis]
         unit = np.array(list(itertools.product(*axes)), dtype=float)
     else:
-        if not np.isscalar(n):
-            raise ParameterError(f"n must be an integer >= 1 for a {kind} design; got {n!r}")
-        check_integer(f"n (points of the {kind} design)", n, 1)
         from scipy.stats import qmc
 
         sampler = qmc.LatinHypercube(d=space.size, seed=seed) if kind == "lhs" else qmc.Sobol(d=space.size, scramble=True, seed=seed)
@@ -467,11 +477,64 @@ def _scene_options(factory, model_name: str, options: Mapping) -> dict:
     return dict(options)
 
 
-def run_config(config: Mapping) -> tuple[SweepResult, dict[str, str]]:
-    """Run the sweep described by a parsed TOML config (see docs/calibration.md, "Sweeps").
+def _fit_space_to_model(space: ParameterSpace, model, where: Callable[[str], str]) -> ParameterSpace:
+    """``space`` checked against a scene's own: every name a parameter of ``model``, every range ``[low, high]``
+    inside the model's closed bounds (a scene runs at the ends of its optimiser's open ``logit`` range; a grid
+    includes both ends), a ``unit`` only repeating the model's; returned with the model's units.
+    ``where(name)`` names a parameter in the messages (``[parameters.<name>]`` for a TOML config)."""
+    unknown = [k for k in space.names if k not in model.space.names]
+    if unknown:
+        raise ParameterError(f"parameters {unknown} are not parameters of model {model.name!r} (allowed: {model.space.names})")
+    for p in space.parameters:
+        own = model.space[p.name]
+        if p.unit and p.unit != own.unit:  # values are in the model's units: a unit can only repeat it
+            raise ParameterError(f"{where(p.name)} unit = {p.unit!r}, but model {model.name!r} takes {p.name} in "
+                                 f"{own.unit or 'no unit'!r}; give the bounds in that unit (or leave unit out)")
+        try:
+            own.check(np.array([p.low, p.high]), closed=True)
+        except ParameterError as err:
+            raise ParameterError(f"{where(p.name)} low = {p.low:g}, high = {p.high:g} leaves the range of model "
+                                 f"{model.name!r}: {err}") from None
+    return ParameterSpace([dataclasses.replace(p, unit=model.space[p.name].unit) for p in space.parameters])
 
-    Everything (keys, design, bounds against the model's, the output directory) is checked
-    before the sweep runs.
+
+def sweep_model(
+    model,
+    space: ParameterSpace,
+    design: str = "sobol",
+    n: int | Sequence[int] = 64,
+    *,
+    chunk_size: int = 64,
+    seed: int = 0,
+    points: Mapping[str, np.ndarray] | None = None,
+    devices: Sequence | None = None,
+    out_dir: str | os.PathLike | None = None,
+    name: str | None = None,
+    progress: bool | None = None,
+    plot: bool = True,
+) -> SweepResult:
+    """Sweep a calibration scene (a :class:`~particlejax.calibrate.scenes.CurveModel`) over ``space``.
+
+    What ``particlejax sweep CONFIG.toml`` runs.  The outputs are the scene's curves on ``model.x`` and the
+    max / final / mean of each; the model's parameters that ``space`` leaves out stay at ``model.truth``.
+    Unlike a bare ``sweep(model.curves, ...)`` it also refuses, before anything runs: a ``space`` parameter
+    the model does not have, a range ``[low, high]`` outside the model's closed bounds, a ``unit`` other than
+    the model's, and design points the scene cannot run (``model.check_values``: a DEM scene's unstable time
+    step); the chunks run through ``model.curves_batched`` and the files carry the units of the parameters,
+    the curves and ``x``.  ``name`` defaults to ``model.name``; the other arguments are :func:`sweep`'s.
+    """
+    space = _fit_space_to_model(space, model, lambda p: f"space parameter {p!r}:")
+    return sweep(_model_fn(model), space, design, n, chunk_size=chunk_size, seed=seed, points=points, devices=devices,
+                 out_dir=out_dir, name=model.name if name is None else name, progress=progress, plot=plot,
+                 batch_fn=_model_fn(model, batched=True), check=model.check_values, units=_model_units(model),
+                 x=model.x, x_unit=model.x_unit)
+
+
+def run_config(config: Mapping) -> tuple[SweepResult, dict[str, str]]:
+    """Run the sweep described by a parsed TOML config (see docs/calibration.md, "Sweeps") with :func:`sweep_model`.
+
+    Everything (keys, design, bounds against the model's, the output directory, the points the scene
+    cannot run) is checked before the sweep runs.
     """
     from particlejax.calibrate import scenes
 
@@ -499,25 +562,10 @@ def run_config(config: Mapping) -> tuple[SweepResult, dict[str, str]]:
     if not isinstance(plot, bool):
         raise ParameterError(f"[output] plot must be true or false; got {plot!r}")
     check_out_dir(out_dir, "[output] dir")
-    pts = design_points(space, kind, n, seed)
+    _check_design(space, kind, n)  # before the scene is built; sweep draws the points
     model = scenes.MODELS[model_name](**options)
-    unknown = [k for k in space.names if k not in model.space.names]
-    if unknown:
-        raise ParameterError(f"parameters {unknown} are not parameters of model {model_name!r} (allowed: {model.space.names})")
-    for p in space.parameters:  # values are in the model's units: a config's unit can only repeat it
-        if p.unit and p.unit != model.space[p.name].unit:
-            raise ParameterError(f"[parameters.{p.name}] unit = {p.unit!r}, but model {model_name!r} takes {p.name} in "
-                                 f"{model.space[p.name].unit or 'no unit'!r}; give the bounds in that unit (or leave unit out)")
-    space = ParameterSpace([dataclasses.replace(p, unit=model.space[p.name].unit) for p in space.parameters])
-    for p in space.parameters:
-        try:
-            model.space[p.name].check(pts[p.name])
-        except ParameterError as err:
-            raise ParameterError(f"[parameters.{p.name}] low = {p.low:g}, high = {p.high:g} ({kind} design): "
-                                 f"the points leave the bounds of model {model_name!r}: {err}") from None
-    result = sweep(_model_fn(model), space, kind, n, chunk_size=chunk_size, seed=seed,
-                   out_dir=out_dir, name=name, plot=plot, batch_fn=_model_fn(model, batched=True), check=model.check_values,
-                   units=_model_units(model), x=model.x, x_unit=model.x_unit)
+    space = _fit_space_to_model(space, model, lambda p: f"[parameters.{p}]")
+    result = sweep_model(model, space, kind, n, chunk_size=chunk_size, seed=seed, out_dir=out_dir, name=name, plot=plot)
     return result, result.files
 
 
