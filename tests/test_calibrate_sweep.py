@@ -187,6 +187,33 @@ def test_sweep_model_checks_the_space_and_points_against_the_scene_before_runnin
     assert not (tmp_path / "out").exists()
 
 
+def test_toml_sweeps_the_fluid_channels_and_refuses_their_unrunnable_points(tmp_path):
+    from particlejax.calibrate import fluids
+
+    out = tmp_path / "out"
+    lbm = {"model": "lbm_channel", "model_options": {"times": [0.025, 0.05]}, "design": {"kind": "grid", "n": 3},
+           "parameters": {"viscosity": {"low": 0.7e-6, "high": 1.4e-6, "transform": "log", "unit": "m^2/s"}},
+           "output": {"dir": str(out), "plot": False}}
+    res, files = sweep.run_config(lbm)
+    assert set(files) == {"h5", "csv"} and res.units["viscosity"] == "m^2/s" and res.units["u_0.05s"] == "m/s"
+    model = fluids.lbm_channel(times=(0.025, 0.05))
+    nu = res.params["viscosity"]
+    np.testing.assert_allclose(nu, [0.7e-6, 0.98995e-6, 1.4e-6], rtol=1e-5)
+    single = jax.jit(model.curves)({"viscosity": nu[1], "pressure_gradient": 8.0})  # the rest at the truth
+    np.testing.assert_allclose(res.outputs["u_0.05s"][1], np.asarray(single["u_0.05s"]), rtol=1e-6)
+    for i in range(3):
+        # the start-up Poiseuille series; measured 0.27-0.34% of the peak at 16 nodes (second order in dx)
+        exact = fluids.startup_poiseuille(model.x, model.setup["times"][1], 1e-3, 8.0, nu[i], 1000.0)
+        assert np.max(np.abs(res.outputs["u_0.05s"][i] - exact)) < 0.01 * exact.max()
+    # a viscosity whose viscous limit would cut the SPH step (profiles at the wrong times) is refused up front
+    sph = {"model": "sph_channel", "design": {"kind": "grid", "n": 2},
+           "parameters": {"viscosity": {"low": 0.05, "high": 2.0, "transform": "log"}},
+           "output": {"dir": str(tmp_path / "sph"), "plot": False}}
+    with pytest.raises(ParameterError, match=r"sph_channel: viscosity = 2 m\^2/s would cut the time step.*allowed: viscosity <="):
+        sweep.run_config(sph)
+    assert not (tmp_path / "sph").exists()
+
+
 def _sum_fn(calls=None):
     def fn(v):
         if calls is not None:

@@ -530,19 +530,27 @@ def sweep_model(
                  x=model.x, x_unit=model.x_unit)
 
 
+def scene_factories() -> dict[str, Callable]:
+    """The scenes a sweep config can name (``model = "..."``): the DEM scenes of
+    :data:`particlejax.calibrate.scenes.MODELS` and the fluid channels of :mod:`particlejax.calibrate.fluids`
+    (the MD calibration samples ensembles on the host, so it has no vmappable curves to sweep)."""
+    from particlejax.calibrate import fluids, scenes
+
+    return {**scenes.MODELS, "lbm_channel": fluids.lbm_channel, "sph_channel": fluids.sph_channel}
+
+
 def run_config(config: Mapping) -> tuple[SweepResult, dict[str, str]]:
     """Run the sweep described by a parsed TOML config (see docs/calibration.md, "Sweeps") with :func:`sweep_model`.
 
     Everything (keys, design, bounds against the model's, the output directory, the points the scene
     cannot run) is checked before the sweep runs.
     """
-    from particlejax.calibrate import scenes
-
     check_config(config)
+    factories = scene_factories()
     model_name = config.get("model")
-    if model_name not in scenes.MODELS:
-        raise ParameterError(f"model must be one of {sorted(scenes.MODELS)}; got {model_name!r}")
-    options = _scene_options(scenes.MODELS[model_name], model_name, _table(config, "model_options"))
+    if model_name not in factories:
+        raise ParameterError(f"model must be one of {sorted(factories)}; got {model_name!r}")
+    options = _scene_options(factories[model_name], model_name, _table(config, "model_options"))
     entries = _table(config, "parameters")
     if not entries:
         raise ParameterError("the config needs a [parameters.<name>] table with low/high (and transform) per swept parameter")
@@ -563,7 +571,7 @@ def run_config(config: Mapping) -> tuple[SweepResult, dict[str, str]]:
         raise ParameterError(f"[output] plot must be true or false; got {plot!r}")
     check_out_dir(out_dir, "[output] dir")
     _check_design(space, kind, n)  # before the scene is built; sweep draws the points
-    model = scenes.MODELS[model_name](**options)
+    model = factories[model_name](**options)
     space = _fit_space_to_model(space, model, lambda p: f"[parameters.{p}]")
     result = sweep_model(model, space, kind, n, chunk_size=chunk_size, seed=seed, out_dir=out_dir, name=name, plot=plot)
     return result, result.files
