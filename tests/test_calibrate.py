@@ -446,6 +446,26 @@ def test_a_model_check_refuses_the_start_and_flags_the_result():
     assert "not valid: k = 8" in res.reason[0] and not res.converged[0]
 
 
+def test_the_bouncing_sphere_refuses_points_that_sink_it_through_the_floor():
+    # the damped oscillator's deepest overlap (scenes.deepest_wall_overlap) is the simulated one: measured within
+    # 2e-4 m of the runs below (the leapfrog's discretisation); a point whose overlap reaches the radius puts the
+    # centre below the floor plane, so it is refused; one at 0.92 of it runs and stays above the floor
+    model = scenes.bouncing_sphere(duration=0.6, save_every=1)  # every step: the deepest frame; first contact ends by 0.5 s
+    run = jax.jit(model.curves)
+    mass, speed = float(model.setup["state"].mass[0]), math.sqrt(2 * 9.81 * 0.4)
+    for e, k, sinks in ((0.7, 3000.0, True), (0.7, 3500.0, False), (0.995, 3500.0, True), (0.3, 2e4, False)):
+        deepest = float(scenes.deepest_wall_overlap(mass, k, e, speed, 9.81))
+        lowest = float(np.min(run({"restitution": e, "normal_stiffness": k})["height"]))
+        assert abs((0.1 - lowest) - deepest) < 2e-4, (e, k, deepest, lowest)
+        assert (lowest <= 0.0) == sinks == (deepest >= 0.1)
+        if sinks:
+            with pytest.raises(ParameterError, match=r"bouncing_sphere: 1 of 1 parameter points would push the sphere "
+                                                     r"through the floor.*reaches its radius 0.1 m.*normal_stiffness > 41\d\d N/m"):
+                model.check_values({"restitution": e, "normal_stiffness": k})
+        else:
+            model.check_values({"restitution": e, "normal_stiffness": k})
+
+
 def test_the_dem_scenes_refuse_points_their_time_step_cannot_run():
     # bouncing sphere: one sphere on a wall (m* = m), so dem.init's rule dt <= 0.5 * 2 (sqrt(1 + b^2) - b) / sqrt(k / m)
     # gives k_max = m (sqrt(1 + b^2) - b)^2 / dt^2 for the damping ratio b of the restitution

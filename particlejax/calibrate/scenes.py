@@ -122,6 +122,57 @@ def _stable_time_step_check(scene: str, state, contact, dt: float):
     return check
 
 
+def deepest_wall_overlap(mass, normal_stiffness, restitution, impact_speed, gravity):
+    """Deepest overlap of a sphere hitting a plane at ``impact_speed`` under ``gravity`` (numpy, element-wise).
+
+    The linear spring-dashpot with ratio damping (damping ratio ``zeta`` from the restitution, as
+    :func:`restitution_to_damping_ratio`) and gravity pressing it in: with ``d_s = m g / k`` the static
+    overlap, ``x = overlap - d_s`` obeys ``x'' + 2 zeta w x' + w^2 x = 0`` from ``x(0) = -d_s``, ``x'(0) = v``
+    (``w = sqrt(k / m)``), so the overlap is deepest at the first zero of ``x'``,
+    ``tan(w_d t) = v / (zeta w C + x0 w_d)`` with ``C = (v + zeta w x0) / w_d``, ``w_d = w sqrt(1 - zeta^2)``.
+    """
+    m, k, v, g = (np.asarray(a, float) for a in (mass, normal_stiffness, impact_speed, gravity))
+    log_e = np.log(np.asarray(restitution, float))
+    zeta = -log_e / np.sqrt(math.pi**2 + log_e**2)
+    w = np.sqrt(k / m)
+    w_d = w * np.sqrt(1.0 - zeta**2)
+    x0 = -m * g / k
+    c = (v + zeta * w * x0) / w_d
+    t = np.arctan2(v, zeta * w * c + x0 * w_d) / w_d
+    return -x0 + np.exp(-zeta * w * t) * (x0 * np.cos(w_d * t) + c * np.sin(w_d * t))
+
+
+def _floor_check(mass: float, radius: float, drop_height: float, gravity: float):
+    """A ``CurveModel.check`` refusing bouncing-sphere points whose sphere would sink past its radius into the
+    floor: there the centre crosses the floor plane, and the curve is a spring's, not a bounce (k_n = 1e3 N/m:
+    centre 0.09 m below the floor; k_n = 10 N/m: it settles 3.4 m below)."""
+    speed = math.sqrt(2.0 * gravity * max(drop_height - radius, 0.0))  # impact speed (a start touching the floor: 0)
+    # without damping the overlap is deepest: 1/2 k r^2 = m g r + 1/2 m v^2 gives a stiffness that always suffices
+    always = mass * (2.0 * gravity * radius + speed**2) / radius**2
+
+    def check(values):
+        deepest = deepest_wall_overlap(mass, values["normal_stiffness"], values["restitution"], speed, gravity)
+        bad = ~(deepest < radius)
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            point = ", ".join(f"{k} = {float(v[i]):.4g}" for k, v in values.items())
+            raise ParameterError(
+                f"bouncing_sphere: {int(bad.sum())} of {bad.size} parameter points would push the sphere through the floor, "
+                f"the first at {point}: its deepest overlap {float(deepest[i]):.4g} m (linear spring-dashpot, impact at "
+                f"{speed:.3g} m/s) reaches its radius {radius:g} m, where the centre crosses the floor plane; allowed: "
+                f"overlap < radius (normal_stiffness > {always:.4g} N/m suffices at any restitution), or drop from lower")
+
+    return check
+
+
+def _checks(*checks):
+    """One ``CurveModel.check`` running ``checks`` in turn."""
+    def check(values):
+        for c in checks:
+            c(values)
+    return check
+
+
 def _linear(template: dem.LinearContact, **values) -> dem.LinearContact:
     """``template`` with traced values substituted (no validation: values may be tracers)."""
     return dataclasses.replace(template, **{k: jnp.asarray(v, template.normal_stiffness.dtype) for k, v in values.items()})
@@ -171,7 +222,8 @@ def bouncing_sphere(*, duration: float = 1.0, dt: float = 5e-4, save_every: int 
     return CurveModel("bouncing_sphere", space, x, "time", "s", {"height": "m"}, curves, truth, initial,
                       {"n_steps": n_steps, "dt": dt, "save_every": save_every, "radius": radius, "density": density,
                        "drop_height": drop_height, "state": state, "template": template}, batch_curves,
-                      _stable_time_step_check("bouncing_sphere", state, contact, dt))
+                      _checks(_stable_time_step_check("bouncing_sphere", state, contact, dt),
+                              _floor_check(float(state.mass[0]), radius, drop_height, 9.81)))
 
 
 # ---------------------------------------------------------------------------- compression test
