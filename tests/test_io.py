@@ -337,7 +337,8 @@ def test_checkpoint_rejects_other_state(tmp_path):
     path = tmp_path / "ck.h5"
     with H5MDWriter(path, dimension=3) as w:
         w.write_checkpoint(make_state())
-    with pytest.raises(ParameterError, match="different kind of state"):
+    with pytest.raises(ParameterError, match=r"different kind of state: leaves only in the checkpoint \[.*\.position.*\]; "
+                                             r"leaves only in the template \[\"\['x'\]\"\]\. Resume with a state of the same scene"):
         read_checkpoint_into(path, {"x": jnp.zeros(3)})
     other = make_state()
     other = Ballistic(jnp.zeros((4, 3)), jnp.zeros((4, 3)), jnp.zeros(4), jnp.zeros((4, 2), jnp.int32),

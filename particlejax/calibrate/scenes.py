@@ -64,7 +64,8 @@ class CurveModel:
     def check_values(self, values: Mapping[str, float]) -> None:
         """Refuse concrete parameter values (scalars, or equal-length arrays over points) that this scene
         cannot simulate: outside the space's closed bounds, or failing the scene's ``check`` (the DEM
-        scenes: a stable time step, see :func:`_stable_time_step_check`).  A parameter of the space that
+        scenes: a stable time step, see :func:`_stable_time_step_check`; the bouncing sphere: no sinking
+        through the floor, :func:`_floor_check`).  A parameter of the space that
         is not given takes its ``truth`` value, as in a sweep of some of the parameters."""
         unknown = sorted(set(values) - set(self.space.names))
         if unknown:

@@ -520,7 +520,7 @@ def sweep_model(
     Unlike a bare ``sweep(model.curves, ...)`` it also refuses, before anything runs: a ``space`` parameter
     the model does not have, a range ``[low, high]`` outside the model's closed bounds, a ``unit`` other than
     the model's, and design points the scene cannot run (``model.check_values``: a DEM scene's unstable time
-    step); the chunks run through ``model.curves_batched`` and the files carry the units of the parameters,
+    step, a bouncing sphere sinking through its floor, an SPH viscosity that would cut the step); the chunks run through ``model.curves_batched`` and the files carry the units of the parameters,
     the curves and ``x``.  ``name`` defaults to ``model.name``; the other arguments are :func:`sweep`'s.
     """
     space = _fit_space_to_model(space, model, lambda p: f"space parameter {p!r}:")

@@ -638,9 +638,16 @@ def read_checkpoint_into(path: str | os.PathLike, template: Any) -> Any:
         flat, treedef = jax.tree_util.tree_flatten_with_path(template)
         paths = [jax.tree_util.keystr(k) for k, _ in flat]
         if len(flat) != len(saved["leaves"]) or paths != saved["paths"]:
+            # name the difference, not two lists of dozens of leaves
+            only_saved = [p for p in saved["paths"] if p not in paths]
+            only_template = [p for p in paths if p not in saved["paths"]]
+            diff = "; ".join([f"leaves only in the checkpoint {only_saved}"] * bool(only_saved)
+                             + [f"leaves only in the template {only_template}"] * bool(only_template))
+            diff = diff or f"the same leaves in another order ({saved['paths']})"
             raise ParameterError(
-                f"checkpoint in {path} was written by a different kind of state: leaves {saved['paths']} "
-                f"but the template has {paths}"
+                f"checkpoint in {path} was written by a different kind of state: {diff}. Resume with a state of the "
+                f"same scene, built with the same physics switched on (friction, rotation, walls, thermostat chain); "
+                f"a checkpoint written by an older particlejax whose state had other fields cannot be resumed"
             )
         for name, leaf, dtype in zip(paths, (l for _, l in flat), saved["dtypes"]):
             if _leaf_dtype(leaf) != dtype:
