@@ -95,6 +95,16 @@ def damping_ratio_to_restitution(beta):
     return jnp.exp(-math.pi * beta / jnp.sqrt(1.0 - beta**2))
 
 
+def _refuse_points(scene: str, bad: np.ndarray, values: Mapping[str, np.ndarray], would: str,
+                   detail: Callable[[int], str]) -> None:
+    """Raise the ParameterError of a ``CurveModel.check``: how many points would ``would``, the first of them
+    (every parameter's value) and ``detail(i)`` about it."""
+    i = int(np.argmax(bad))
+    point = ", ".join(f"{k} = {float(v[i]):.4g}" for k, v in values.items())
+    raise ParameterError(f"{scene}: {int(bad.sum())} of {bad.size} parameter points would {would}, the first at {point}: "
+                         f"{detail(i)}")
+
+
 def _stable_time_step_check(scene: str, state, contact, dt: float):
     """A ``CurveModel.check`` refusing points whose contact makes the scene's ``dt`` unstable.
 
@@ -112,13 +122,10 @@ def _stable_time_step_check(scene: str, state, contact, dt: float):
         allowed = LINEAR_DT_FRACTION * crit
         bad = ~(dt <= allowed)
         if np.any(bad):
-            i = int(np.argmax(bad))
-            point = ", ".join(f"{k} = {float(v[i]):.4g}" for k, v in values.items())
-            raise ParameterError(
-                f"{scene}: {int(bad.sum())} of {bad.size} parameter points would run unstable, the first at {point}: "
+            _refuse_points(scene, bad, values, "run unstable", lambda i: (
                 f"the scene's dt = {dt:g} s exceeds {LINEAR_DT_FRACTION} x its critical time step there "
                 f"({LINEAR_DT_FRACTION} x {crit[i]:.4g} = {allowed[i]:.4g} s, dem.critical_time_step; allowed: "
-                f"dt <= that); lower normal_stiffness, or build the scene with a smaller dt")
+                f"dt <= that); lower normal_stiffness, or build the scene with a smaller dt"))
 
     return check
 
@@ -155,13 +162,10 @@ def _floor_check(mass: float, radius: float, drop_height: float, gravity: float)
         deepest = deepest_wall_overlap(mass, values["normal_stiffness"], values["restitution"], speed, gravity)
         bad = ~(deepest < radius)
         if np.any(bad):
-            i = int(np.argmax(bad))
-            point = ", ".join(f"{k} = {float(v[i]):.4g}" for k, v in values.items())
-            raise ParameterError(
-                f"bouncing_sphere: {int(bad.sum())} of {bad.size} parameter points would push the sphere through the floor, "
-                f"the first at {point}: its deepest overlap {float(deepest[i]):.4g} m (linear spring-dashpot, impact at "
-                f"{speed:.3g} m/s) reaches its radius {radius:g} m, where the centre crosses the floor plane; allowed: "
-                f"overlap < radius (normal_stiffness > {always:.4g} N/m suffices at any restitution), or drop from lower")
+            _refuse_points("bouncing_sphere", bad, values, "push the sphere through the floor", lambda i: (
+                f"its deepest overlap {float(deepest[i]):.4g} m (linear spring-dashpot, impact at {speed:.3g} m/s) "
+                f"reaches its radius {radius:g} m, where the centre crosses the floor plane; allowed: overlap < radius "
+                f"(normal_stiffness > {always:.4g} N/m suffices at any restitution), or drop from lower"))
 
     return check
 
