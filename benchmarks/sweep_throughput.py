@@ -3,7 +3,9 @@
     python benchmarks/sweep_throughput.py [--json benchmarks/results/sweep_throughput.json]
     taskset -c 0 python benchmarks/sweep_throughput.py --json benchmarks/results/sweep_throughput_1core.json
 
-Scenes: the bouncing sphere (1 sphere, 1000 steps) and the 9-disc compression sample (150 steps).
+Scenes: the bouncing sphere (1 sphere, 1000 steps), the 9-disc compression sample (150 steps) and
+the LBM start-up channel (18 x 1 D2Q9 nodes, 512 steps; ``fluids.lbm_channel``, which has no
+``batch_curves``: its batched row is ``jax.vmap(model.curves)``).
 Three ways to run the 64 sets: ``sequential`` (the jitted single run called 64 times),
 ``naive_vmap`` (``jax.vmap(model.curves)``: the per-run neighbour-list ``cond`` becomes a
 select, so every member rebuilds every step) and ``batched`` (``model.batch_curves``: one
@@ -24,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from _calib_common import machine, write_json
-from particlejax.calibrate import scenes
+from particlejax.calibrate import fluids, scenes
 
 RESULTS = Path(__file__).resolve().parent / "results"  # default output, wherever the script is run from
 
@@ -50,7 +52,8 @@ def measure(model, n=64, repeats=3):
         pts["restitution"] = np.clip(pts["restitution"], 0.1, 0.95).astype(np.float32)
     single = jax.jit(model.curves)
     naive = jax.jit(jax.vmap(model.curves))
-    batched = jax.jit(model.batch_curves)
+    batched = jax.jit(model.batch_curves if model.batch_curves is not None else jax.vmap(model.curves))
+    n_steps = model.setup["n_steps"] if "n_steps" in model.setup else model.setup["steps"][-1]
     rows = [{k: pts[k][i] for k in pts} for i in range(n)]
     jax.block_until_ready(single(rows[0]))
     jax.block_until_ready(naive(pts))
@@ -66,16 +69,16 @@ def measure(model, n=64, repeats=3):
         sub = {k: v[:b] for k, v in pts.items()}
         jax.block_until_ready(batched(sub))
         tb, _ = _best(lambda: batched(sub), repeats)
-        scaling.append({"batch": b, "per_member_step_us": tb / b / model.setup["n_steps"] * 1e6})
+        scaling.append({"batch": b, "per_member_step_us": tb / b / n_steps * 1e6})
     diff = 0.0
     for k in out:
         ref = np.stack([np.asarray(s[k]) for s in seq])
         diff = max(diff, float(np.max(np.abs(np.asarray(out[k]) - ref)) / np.max(np.abs(ref))))
-    return {"scene": model.name, "n": n, "steps": int(model.setup["n_steps"]), "sequential_s": t_seq,
+    return {"scene": model.name, "n": n, "steps": int(n_steps), "sequential_s": t_seq,
             "naive_vmap_s": t_naive, "batched_s": t_batch, "speedup_batched": t_seq / t_batch,
             "speedup_naive_vmap": t_seq / t_naive, "max_rel_diff_batched_vs_sequential": diff,
-            "per_step_single_us": t_seq / n / model.setup["n_steps"] * 1e6,
-            "per_member_step_batched_us": t_batch / n / model.setup["n_steps"] * 1e6,
+            "per_step_single_us": t_seq / n / n_steps * 1e6,
+            "per_member_step_batched_us": t_batch / n / n_steps * 1e6,
             "sequential_cpu_s": cpu[0], "naive_vmap_cpu_s": cpu[1], "batched_cpu_s": cpu[2],
             "speedup_batched_cpu": cpu[0] / cpu[2], "batch_scaling": scaling}
 
@@ -122,7 +125,8 @@ def main():
     args = ap.parse_args()
     sphere = scenes.bouncing_sphere(duration=0.5, dt=5e-4, save_every=10)
     results = [measure(sphere, args.n, args.repeats),
-               measure(scenes.compression(n_side=3, load_time=0.2, n_points=20), args.n, args.repeats)]
+               measure(scenes.compression(n_side=3, load_time=0.2, n_points=20), args.n, args.repeats),
+               measure(fluids.lbm_channel(), args.n, args.repeats)]
     minimal = minimal_ball(sphere)
     reference = measure(minimal, args.n, args.repeats)
     ref_sphere = float(np.max(np.abs(np.asarray(jax.jit(minimal.curves)(sphere.truth)["height"])
