@@ -91,7 +91,7 @@ def _cmd_verify(args) -> int:
 def _cmd_sweep(args) -> int:
     from particlejax.calibrate.sweep import main_from_toml
 
-    return main_from_toml(args.config)
+    return main_from_toml(args.config, dry_run=args.dry_run)
 
 
 def _cmd_xdmf(args) -> int:
@@ -151,6 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sweep = sub.add_parser("sweep", help="batched parameter sweep from a TOML config (see particlejax.calibrate.sweep)")
     sweep.add_argument("config")
+    sweep.add_argument("--dry-run", action="store_true",
+                       help="check the config and every design point (as the sweep would), print the plan, run nothing")
     sweep.set_defaults(func=_cmd_sweep)
 
     bench = sub.add_parser("bench", help="run a packaged benchmark (e.g. tradeoff); pass its options after the name")

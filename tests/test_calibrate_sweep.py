@@ -214,6 +214,34 @@ def test_toml_sweeps_the_fluid_channels_and_refuses_their_unrunnable_points(tmp_
     assert not (tmp_path / "sph").exists()
 
 
+def test_dry_run_checks_the_shipped_config_and_every_point_but_runs_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    from pathlib import Path
+
+    from particlejax import cli
+
+    monkeypatch.chdir(tmp_path)  # the shipped config writes to sweep_output/ under the working directory
+    ran = []
+    monkeypatch.setattr(sweep, "sweep", lambda *a, **k: ran.append(1))
+    shipped = Path(__file__).resolve().parents[1] / "calibration" / "sweep_bounce.toml"
+    assert cli.main(["sweep", str(shipped), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "checked (dry run: nothing computed or written)" in out and "points: 64" in out
+    lo, hi = (float(v) for v in out.split("normal_stiffness [N/m]: ")[1].split("\n")[0].split(" .. "))
+    assert 5e3 <= lo < hi <= 1e5  # the Sobol points drawn from the config's range
+    assert "would write: sweep_output/bounce.h5, sweep_output/bounce.csv, sweep_output/bounce.png" in out
+    assert not ran and not list(tmp_path.iterdir())
+    # the same refusals as a real run (here: a point the time step cannot run), and no cluster joined
+    monkeypatch.setattr(jax.distributed, "initialize", lambda **k: ran.append("joined"))
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(_GOOD.replace("high = 0.9", "high = 0.9\n[parameters.normal_stiffness]\nlow = 1e4\nhigh = 1e9")
+                   .format(out=tmp_path / "out") + '[distributed]\ncoordinator_address = "10.0.0.1:1234"\n'
+                   'num_processes = 2\nprocess_id = 0\n')
+    with pytest.raises(ParameterError, match=r"points of the grid design: bouncing_sphere: 2 of 4 parameter points would run "
+                                             r"unstable"):
+        sweep.main_from_toml(cfg, dry_run=True)
+    assert not ran and not (tmp_path / "out").exists()
+
+
 def _sum_fn(calls=None):
     def fn(v):
         if calls is not None:

@@ -168,19 +168,7 @@ def sweep(
         raise ParameterError("devices must be a non-empty list of jax devices (default: jax.devices()); got []")
     if out_dir is not None:
         check_out_dir(out_dir)
-    if points is None:
-        pts = design_points(space, design, n, seed)  # inside [low, high] by construction
-    else:
-        pts = _given_points(space, points)
-        try:
-            space.check(pts, closed=True)
-        except ParameterError as err:
-            raise ParameterError(f"points: {err} (the range of the sweep's space)") from None
-    if check is not None:
-        try:
-            check(pts)
-        except ParameterError as err:
-            raise ParameterError(f"points of the {design if points is None else 'given'} design: {err}") from None
+    pts = _checked_points(space, design, n, seed, points, check)
     matrix = np.stack([pts[k] for k in space.names], -1).astype(np.asarray(jnp.zeros(())).dtype)
     m = matrix.shape[0]
     n_dev = len(devices)
@@ -335,6 +323,26 @@ class _SweepFiles:
 def _label(name: str, units: Mapping[str, str]) -> str:
     """``name [unit]`` (the targets' CSV header form), or ``name`` without a unit."""
     return f"{name} [{units[name]}]" if units.get(name) else name
+
+
+def _checked_points(space: ParameterSpace, design: str, n, seed: int, points: Mapping | None,
+                    check: Callable[[Mapping[str, np.ndarray]], None] | None) -> dict[str, np.ndarray]:
+    """The points :func:`sweep` evaluates (the design's, or ``points`` checked against the space's closed ranges),
+    refused when ``check`` refuses them."""
+    if points is None:
+        pts = design_points(space, design, n, seed)  # inside [low, high] by construction
+    else:
+        pts = _given_points(space, points)
+        try:
+            space.check(pts, closed=True)
+        except ParameterError as err:
+            raise ParameterError(f"points: {err} (the range of the sweep's space)") from None
+    if check is not None:
+        try:
+            check(pts)
+        except ParameterError as err:
+            raise ParameterError(f"points of the {design if points is None else 'given'} design: {err}") from None
+    return pts
 
 
 def _given_points(space: ParameterSpace, points: Mapping) -> dict[str, np.ndarray]:
@@ -539,11 +547,13 @@ def scene_factories() -> dict[str, Callable]:
     return {**scenes.MODELS, "lbm_channel": fluids.lbm_channel, "sph_channel": fluids.sph_channel}
 
 
-def run_config(config: Mapping) -> tuple[SweepResult, dict[str, str]]:
+def run_config(config: Mapping, *, dry_run: bool = False) -> tuple[SweepResult | None, dict[str, str]]:
     """Run the sweep described by a parsed TOML config (see docs/calibration.md, "Sweeps") with :func:`sweep_model`.
 
     Everything (keys, design, bounds against the model's, the output directory, the points the scene
-    cannot run) is checked before the sweep runs.
+    cannot run) is checked before the sweep runs.  ``dry_run=True`` does all of that and stops: it returns
+    ``(None, plan)`` with ``plan`` the model, the number of points, each parameter's drawn range and the
+    files the sweep would write, and computes and writes nothing (a config checked before a cluster job).
     """
     check_config(config)
     factories = scene_factories()
@@ -573,12 +583,20 @@ def run_config(config: Mapping) -> tuple[SweepResult, dict[str, str]]:
     _check_design(space, kind, n)  # before the scene is built; sweep draws the points
     model = factories[model_name](**options)
     space = _fit_space_to_model(space, model, lambda p: f"[parameters.{p}]")
+    if dry_run:
+        pts = _checked_points(space, kind, n, seed, None, model.check_values)
+        files = [os.path.join(out_dir, f"{name}.{ext}") for ext in ("h5", "csv") + (("png",) if plot else ())]
+        plan = {"model": model_name, "design": kind, "points": str(len(next(iter(pts.values())))),
+                **{f"{k} [{space[k].unit}]" if space[k].unit else k: f"{v.min():.6g} .. {v.max():.6g}" for k, v in pts.items()},
+                "would write": ", ".join(files)}
+        return None, plan
     result = sweep_model(model, space, kind, n, chunk_size=chunk_size, seed=seed, out_dir=out_dir, name=name, plot=plot)
     return result, result.files
 
 
-def main_from_toml(path: str | os.PathLike) -> int:
-    """``particlejax sweep CONFIG.toml``: run the sweep, print where the results went; returns the exit code."""
+def main_from_toml(path: str | os.PathLike, *, dry_run: bool = False) -> int:
+    """``particlejax sweep CONFIG.toml [--dry-run]``: run the sweep, print where the results went (``dry_run``:
+    check everything, print the plan, run nothing); returns the exit code."""
     import tomllib
 
     path = os.fspath(path)
@@ -598,11 +616,17 @@ def main_from_toml(path: str | os.PathLike) -> int:
                 raise ParameterError(f"[distributed] needs {list(CONFIG_TABLES['distributed'])}; missing {missing}")
             check_integer("[distributed] num_processes", dist["num_processes"], 1)
             check_integer("[distributed] process_id", dist["process_id"], 0)
+        if dist and not dry_run:  # a dry run checks the table but joins no cluster (it would wait for the others)
             jax.distributed.initialize(coordinator_address=dist["coordinator_address"],
                                        num_processes=int(dist["num_processes"]), process_id=int(dist["process_id"]))
-        result, paths = run_config(config)
+        result, paths = run_config(config, dry_run=dry_run)
     except ParameterError as err:  # the file in front of the key
         raise ParameterError(f"sweep config {path!r}: {err}") from None
+    if result is None:  # a dry run, in this process alone
+        print(f"sweep config {path!r} checked (dry run: nothing computed or written)")
+        for key, value in paths.items():
+            print(f"  {key}: {value}")
+        return 0
     if jax.process_index() == 0:
         print(f"swept {result.n_points} points ({result.design}) of {list(result.params)} on {result.n_devices} device(s), "
               f"{result.n_processes} process(es), chunks of {result.chunk_size}")
