@@ -196,6 +196,8 @@ def test_toml_sweeps_the_fluid_channels_and_refuses_their_unrunnable_points(tmp_
            "output": {"dir": str(out), "plot": False}}
     res, files = sweep.run_config(lbm)
     assert set(files) == {"h5", "csv"} and res.units["viscosity"] == "m^2/s" and res.units["u_0.05s"] == "m/s"
+    # a profile u(y) has a peak and a mean, but its last point is only the node next to the top wall
+    assert set(res.outputs) == {f"u_{t}s{s}" for t in ("0.025", "0.05") for s in ("", "_max", "_mean")}
     model = fluids.lbm_channel(times=(0.025, 0.05))
     nu = res.params["viscosity"]
     np.testing.assert_allclose(nu, [0.7e-6, 0.98995e-6, 1.4e-6], rtol=1e-5)

@@ -415,17 +415,25 @@ def load(path: str | os.PathLike) -> SweepResult:
 
 
 # ---------------------------------------------------------------------------- TOML front end
+def _summaries(model) -> tuple[str, ...]:
+    """The scalar summaries of each curve: max / final / mean against time; against a space coordinate (the
+    fluid channels' velocity profiles u(y)) max and mean only, since the last point is just a wall node."""
+    return ("max", "final", "mean") if model.x_name == "time" else ("max", "mean")
+
+
 def _model_units(model) -> dict[str, str]:
-    """Units of :func:`_model_fn`'s outputs: each curve's, also of its max / final / mean."""
-    return {f"{k}{suffix}": u for k, u in model.units.items() for suffix in ("", "_max", "_final", "_mean") if u}
+    """Units of :func:`_model_fn`'s outputs: each curve's, also of its summaries."""
+    return {f"{k}{suffix}": u for k, u in model.units.items() for suffix in ("", *(f"_{s}" for s in _summaries(model))) if u}
 
 
 def _model_fn(model, batched: bool = False):
-    """Sweep function of a scene: full curves plus max / final / mean of each (scalars go to the CSV).
+    """Sweep function of a scene: full curves plus the summaries of each (:func:`_summaries`; scalars go to the CSV).
 
     ``batched=True``: the same for a dict of (B,) arrays through ``model.curves_batched``.
     """
     fixed = dict(model.truth)
+    summaries = {"max": lambda c: jnp.max(c, axis=-1), "final": lambda c: c[..., -1], "mean": lambda c: jnp.mean(c, axis=-1)}
+    wanted = _summaries(model)
 
     def fn(values):
         merged = {k: jnp.broadcast_to(jnp.asarray(v, jnp.zeros(()).dtype), jnp.shape(next(iter(values.values()))))
@@ -435,9 +443,7 @@ def _model_fn(model, batched: bool = False):
         out = {}
         for k, c in curves.items():
             out[k] = c
-            out[f"{k}_max"] = jnp.max(c, axis=-1)
-            out[f"{k}_final"] = c[..., -1]
-            out[f"{k}_mean"] = jnp.mean(c, axis=-1)
+            out.update({f"{k}_{s}": summaries[s](c) for s in wanted})
         return out
 
     return fn
@@ -524,7 +530,7 @@ def sweep_model(
     """Sweep a calibration scene (a :class:`~particlejax.calibrate.scenes.CurveModel`) over ``space``.
 
     What ``particlejax sweep CONFIG.toml`` runs.  The outputs are the scene's curves on ``model.x`` and the
-    max / final / mean of each; the model's parameters that ``space`` leaves out stay at ``model.truth``.
+    max / final / mean of each (of a profile against y: max / mean); the model's parameters that ``space`` leaves out stay at ``model.truth``.
     Unlike a bare ``sweep(model.curves, ...)`` it also refuses, before anything runs: a ``space`` parameter
     the model does not have, a range ``[low, high]`` outside the model's closed bounds, a ``unit`` other than
     the model's, and design points the scene cannot run (``model.check_values``: a DEM scene's unstable time
