@@ -216,7 +216,7 @@ def test_toml_sweeps_the_fluid_channels_and_refuses_their_unrunnable_points(tmp_
     assert not (tmp_path / "sph").exists()
 
 
-def test_dry_run_checks_the_shipped_config_and_every_point_but_runs_and_writes_nothing(tmp_path, monkeypatch, capsys):
+def test_dry_run_checks_the_shipped_configs_and_every_point_but_runs_and_writes_nothing(tmp_path, monkeypatch, capsys):
     from pathlib import Path
 
     from particlejax import cli
@@ -224,10 +224,14 @@ def test_dry_run_checks_the_shipped_config_and_every_point_but_runs_and_writes_n
     monkeypatch.chdir(tmp_path)  # the shipped config writes to sweep_output/ under the working directory
     ran = []
     monkeypatch.setattr(sweep, "sweep", lambda *a, **k: ran.append(1))
-    shipped = Path(__file__).resolve().parents[1] / "calibration" / "sweep_bounce.toml"
-    assert cli.main(["sweep", str(shipped), "--dry-run"]) == 0
-    out = capsys.readouterr().out
-    assert "checked (dry run: nothing computed or written)" in out and "points: 64" in out
+    shipped = sorted((Path(__file__).resolve().parents[1] / "calibration").glob("sweep_*.toml"))
+    assert [p.name for p in shipped] == ["sweep_bounce.toml", "sweep_lbm_channel.toml"]
+    for config, points in zip(shipped, (64, 45)):
+        assert cli.main(["sweep", str(config), "--dry-run"]) == 0
+        out = capsys.readouterr().out
+        assert "checked (dry run: nothing computed or written)" in out and f"points: {points}" in out
+    assert "pressure_gradient [Pa/m]: 4 .. 16" in out  # a grid reaches both ends of its range
+    out = (cli.main(["sweep", str(shipped[0]), "--dry-run"]), capsys.readouterr().out)[1]
     lo, hi = (float(v) for v in out.split("normal_stiffness [N/m]: ")[1].split("\n")[0].split(" .. "))
     assert 5e3 <= lo < hi <= 1e5  # the Sobol points drawn from the config's range
     assert "would write: sweep_output/bounce.h5, sweep_output/bounce.csv, sweep_output/bounce.png" in out
