@@ -530,12 +530,14 @@ def sweep_model(
     """Sweep a calibration scene (a :class:`~particlejax.calibrate.scenes.CurveModel`) over ``space``.
 
     What ``particlejax sweep CONFIG.toml`` runs.  The outputs are the scene's curves on ``model.x`` and the
-    max / final / mean of each (of a profile against y: max / mean); the model's parameters that ``space`` leaves out stay at ``model.truth``.
-    Unlike a bare ``sweep(model.curves, ...)`` it also refuses, before anything runs: a ``space`` parameter
-    the model does not have, a range ``[low, high]`` outside the model's closed bounds, a ``unit`` other than
-    the model's, and design points the scene cannot run (``model.check_values``: a DEM scene's unstable time
-    step, a bouncing sphere sinking through its floor, an SPH viscosity that would cut the step); the chunks run through ``model.curves_batched`` and the files carry the units of the parameters,
-    the curves and ``x``.  ``name`` defaults to ``model.name``; the other arguments are :func:`sweep`'s.
+    max / final / mean of each (of a profile against y: max / mean); the model's parameters that ``space``
+    leaves out stay at ``model.truth``.  Unlike a bare ``sweep(model.curves, ...)`` it also refuses, before
+    anything runs: a ``space`` parameter the model does not have, a range ``[low, high]`` outside the model's
+    closed bounds, a ``unit`` other than the model's, and design points the scene cannot run
+    (``model.check_values``: a DEM scene's unstable time step, a bouncing sphere sinking through its floor, an
+    SPH viscosity that would cut the step).  The chunks run through ``model.curves_batched``, and the files
+    carry the units of the parameters, the curves and ``x``.  ``name`` defaults to ``model.name``; the other
+    arguments are :func:`sweep`'s.
     """
     space = _fit_space_to_model(space, model, lambda p: f"space parameter {p!r}:")
     return sweep(_model_fn(model), space, design, n, chunk_size=chunk_size, seed=seed, points=points, devices=devices,
@@ -592,8 +594,8 @@ def run_config(config: Mapping, *, dry_run: bool = False) -> tuple[SweepResult |
     if dry_run:
         pts = _checked_points(space, kind, n, seed, None, model.check_values)
         files = [os.path.join(out_dir, f"{name}.{ext}") for ext in ("h5", "csv") + (("png",) if plot else ())]
-        plan = {"model": model_name, "design": kind, "points": str(len(next(iter(pts.values())))),
-                **{f"{k} [{space[k].unit}]" if space[k].unit else k: f"{v.min():.6g} .. {v.max():.6g}" for k, v in pts.items()},
+        ranges = {_label(k, {k: space[k].unit}): f"{v.min():.6g} .. {v.max():.6g}" for k, v in pts.items()}
+        plan = {"model": model_name, "design": kind, "points": str(len(next(iter(pts.values())))), **ranges,
                 "would write": ", ".join(files)}
         return None, plan
     result = sweep_model(model, space, kind, n, chunk_size=chunk_size, seed=seed, out_dir=out_dir, name=name, plot=plot)
