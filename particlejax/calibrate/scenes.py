@@ -228,7 +228,7 @@ def bouncing_sphere(*, duration: float = 1.0, dt: float = 5e-4, save_every: int 
                       {"n_steps": n_steps, "dt": dt, "save_every": save_every, "radius": radius, "density": density,
                        "drop_height": drop_height, "state": state, "template": template}, batch_curves,
                       _checks(_stable_time_step_check("bouncing_sphere", state, contact, dt),
-                              _floor_check(float(state.mass[0]), radius, drop_height, 9.81)))
+                              _floor_check(float(state.mass[0]), radius, drop_height, -float(template.gravity[2]))))
 
 
 # ---------------------------------------------------------------------------- compression test
