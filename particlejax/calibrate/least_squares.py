@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.calibrate.optimize import NAN_CAUSE, CalibrationResult, _warn_invalid, check_results
+from particlejax.calibrate.optimize import NAN_CAUSE, CalibrationResult, _warn_invalid, check_results, check_starts
 from particlejax.calibrate.spaces import ParameterSpace
 from particlejax.core import ParameterError
 
@@ -80,10 +80,7 @@ def levenberg_marquardt(
     if not max_step > 0:
         raise ParameterError(f"max_step must be > 0; got {max_step}")
     if check is not None:
-        try:
-            check({k: float(initial[k]) for k in space.names})
-        except ParameterError as err:
-            raise ParameterError(f"initial: {err}") from None
+        check_starts(check, [{k: float(initial[k]) for k in space.names}])
     both = residual_and_jacobian(residual_fn, space)
     z = np.asarray(space.inverse({k: float(initial[k]) for k in space.names}), dtype=float)
     dtype = jnp.result_type(float)

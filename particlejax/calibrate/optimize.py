@@ -111,6 +111,15 @@ def parameter_table(names, calibrated, truth=None, initial=None, std_errors=None
     return "\n".join([fmt(header), fmt(["-" * w for w in widths])] + [fmt(r) for r in rows])
 
 
+def check_starts(check, starts: list[Mapping[str, float]]) -> None:
+    """Refuse starting points that fail ``check``, naming the start (of several) in front of the check's message."""
+    for s, values in enumerate(starts):
+        try:
+            check(values)
+        except ParameterError as err:
+            raise ParameterError(f"initial{f' (start {s})' if len(starts) > 1 else ''}: {err}") from None
+
+
 def check_results(space: ParameterSpace, check, params: np.ndarray, converged: np.ndarray, reason: list[str]) -> np.ndarray:
     """Flag the starts whose final values ``params`` (S, P) leave the space's closed bounds or fail ``check``.
 
@@ -293,12 +302,8 @@ def calibrate(
     z0 = _initial_matrix(space, initial)
     n_starts = z0.shape[0]
     if check is not None:
-        for s, z_start in enumerate(np.asarray(z0)):
-            values = {p.name: float(p.forward(z_start[i])) for i, p in enumerate(space.parameters)}
-            try:
-                check(values)
-            except ParameterError as err:
-                raise ParameterError(f"initial{f' (start {s})' if n_starts > 1 else ''}: {err}") from None
+        check_starts(check, [{p.name: float(p.forward(z_start[i])) for i, p in enumerate(space.parameters)}
+                             for z_start in np.asarray(z0)])
 
     args = None if loss_args is None else jax.tree_util.tree_map(jnp.asarray, loss_args)
 

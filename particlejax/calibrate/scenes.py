@@ -140,8 +140,7 @@ def deepest_wall_overlap(mass, normal_stiffness, restitution, impact_speed, grav
     ``tan(w_d t) = v / (zeta w C + x0 w_d)`` with ``C = (v + zeta w x0) / w_d``, ``w_d = w sqrt(1 - zeta^2)``.
     """
     m, k, v, g = (np.asarray(a, float) for a in (mass, normal_stiffness, impact_speed, gravity))
-    log_e = np.log(np.asarray(restitution, float))
-    zeta = -log_e / np.sqrt(math.pi**2 + log_e**2)
+    zeta = np.asarray(restitution_to_damping_ratio(np.asarray(restitution, float)), float)
     w = np.sqrt(k / m)
     w_d = w * np.sqrt(1.0 - zeta**2)
     x0 = -m * g / k
