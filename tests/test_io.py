@@ -7,6 +7,7 @@ without any physics package.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -508,3 +509,28 @@ def test_a_continued_run_keeps_the_chunks_of_the_whole_run():
     assert runner._chunk._cache_size() - before == 1
     np.testing.assert_array_equal(np.asarray(rest.state.position), np.asarray(whole.state.position))
     np.testing.assert_array_equal(rest.steps, np.arange(3, 19))
+
+
+@pytest.mark.parametrize("at, n_steps, message", [(15, 10, r"already at step 15, beyond n_steps=10"),
+                                                  (13, 20, r"remaining 7 steps must be a multiple of save_every=5")])
+def test_a_refused_continuation_writes_nothing(at, n_steps, message):
+    # A state continued to an n_steps it cannot reach (before it, or off the save grid) used to append its initial frame and a
+    # checkpoint to ``output`` before the step count was checked: the refused run left a stray frame behind.
+    class Recorder:
+        def __init__(self):
+            self.calls = []
+
+        def append_frames(self, *args):
+            self.calls.append("append_frames")
+
+        def write_checkpoint(self, state):
+            self.calls.append("write_checkpoint")
+
+        def flush(self):
+            self.calls.append("flush")
+
+    state = dataclasses.replace(make_state(), step_count=jnp.asarray(at, jnp.int32))
+    recorder = Recorder()
+    with pytest.raises(ParameterError, match=message):
+        run(ballistic_step, state, make_params(), n_steps, save_every=SAVE_EVERY, output=recorder, progress=False)
+    assert recorder.calls == []

@@ -211,13 +211,8 @@ def run(
         from particlejax.core.io import read_checkpoint_into
 
         state = read_checkpoint_into(resume, state)
-    else:
-        if not _health_ok(state):
-            raise SimulationError(f"initial state is not finite: {_first_bad(state.health())} contains NaN or Inf")
-        if output is not None:
-            output.append_frames(np.array([int(state.step_count)]), np.array([float(state.time)]), _stack_one(state.frame()))
-            output.write_checkpoint(state)  # a run killed in its first chunk can still resume
-            output.flush()
+    elif not _health_ok(state):
+        raise SimulationError(f"initial state is not finite: {_first_bad(state.health())} contains NaN or Inf")
     done = int(state.step_count)
     if done > n_steps:
         raise ParameterError(f"the state is already at step {done}, beyond n_steps={n_steps}")
@@ -244,10 +239,9 @@ def run(
             steps_list.append(steps_arr)
             times_list.append(times_arr)
 
-    if keep_frames and resume is None:
-        _collect(frames, _stack_one(state.frame()))
-        steps_list.append(np.array([done]))
-        times_list.append(np.array([float(state.time)]))
+    if resume is None:  # frame 0, after every check: a refused run leaves ``output`` as it was
+        # with its checkpoint, so that a run killed in its first chunk can still resume
+        store(np.array([done]), np.array([float(state.time)]), _stack_one(state.frame()), checkpoint=state)
 
     # from the whole run's frame count (n_steps counts from step 0), not the remaining one: a resumed run
     # then continues the uninterrupted run's chunk boundaries (bit-for-bit resume, docs/io.md)
