@@ -138,6 +138,50 @@ def _clump_trajectory(state, contact, n):
     return jax.lax.scan(body, state, None, length=n)
 
 
+def test_one_pebble_clumps_get_the_sphere_time_step_shear_mode_included():
+    """A one-pebble clump is a sphere: its estimate (single body on a floor, s = 1; two bodies, s = 2) equals
+    ``dem.critical_time_step`` of the same spheres, whose limit here is the shear mode (k_s = k_n, rolling: 3.5 / m,
+    shear dashpot).  The clump estimate used to bound the normal mode only, 4.3 times the sphere's step; at 0.45
+    of that (accepted) the shear spring chattered and the sphere slid on at v0 instead of rolling at 5/7 v0."""
+    from particlejax.dem.timestep import clump_critical_time_step
+
+    r, g, k, v0 = 0.05, 9.81, 1e5, 0.01  # slow: the contact sticks within a step, the regime the bound is for
+    floor = dem.make_walls([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])
+    m = 2500.0 * 4.0 / 3.0 * math.pi * r**3
+    box = dict(box=[1.0, 1.0, 1.0], origin=[-0.5, -0.5, -0.1])
+    for damping, normal, shear in (("ratio", 0.0, 0.5), ("ratio", 0.3, 0.2), ("per_unit_mass", 20.0, 50.0)):
+        contact = dem.LinearContact.create(normal_stiffness=k, shear_stiffness=k, friction=0.5, damping=damping,
+                                           normal_damping=normal, shear_damping=shear, gravity=(0.0, 0.0, -g))
+        for centres in ([[0.0, 0.0, r]], [[-0.2, 0.0, r], [0.2, 0.0, r]]):
+            state = clumps.init_clumps(centres, [[0.0, 0.0, 0.0]], r, contact, dt=1e-6, density=2500.0, walls=floor,
+                                       method="pebbles", rotation=True, **box)
+            spheres = dem.init(centres, [r] * len(centres), contact, dt=1e-6, density=2500.0, walls=floor,
+                               rotation=True)
+            expect = float(dem.critical_time_step(spheres, contact))
+            assert clump_critical_time_step(state, contact) == pytest.approx(expect, rel=1e-6), (damping, len(centres))
+
+    contact = dem.LinearContact.create(normal_stiffness=k, shear_stiffness=k, friction=0.5, shear_damping=0.5,
+                                       gravity=(0.0, 0.0, -g))
+
+    def sliding(dt, **kw):
+        return clumps.init_clumps([[0.0, 0.0, r - m * g / k]], [[0.0, 0.0, 0.0]], r, contact, dt=dt, density=2500.0,
+                                  walls=floor, method="pebbles", rotation=True, velocity=[[v0, 0.0, 0.0]], **box, **kw)
+
+    crit = clump_critical_time_step(sliding(1e-6), contact)
+    normal_only = 2.0 / math.sqrt(k / m)  # the old estimate: undamped normal mode of one body on the floor
+    assert normal_only > 4 * crit
+    with pytest.raises(ParameterError, match="critical time step"):
+        sliding(0.45 * normal_only)
+
+    def final_speed(dt):
+        state = sliding(dt, allow_unstable_dt=True)
+        end, _ = _clump_trajectory(state, contact, 100)  # >= 0.07 s; rolling sets in after 2 v0 / (7 mu g) = 6e-4 s
+        return float(end.velocity[0, 0])
+
+    assert final_speed(0.45 * crit) == pytest.approx(5.0 / 7.0 * v0, rel=2e-3)  # measured 1e-3 (half-step dashpots)
+    assert not final_speed(0.45 * normal_only) < 0.9 * v0  # the old accepted step: no rolling
+
+
 def test_clump_dropped_on_a_tessellated_mesh_floor_equals_the_plane_drop():
     """A tilted dumbbell lands on one pebble, tips onto the other and slides/rolls over a 6x6-quad mesh floor (72
     triangles, both diagonals): the same trajectory as on the analytic plane wall to float32 round-off."""

@@ -69,9 +69,13 @@ def _moving_limit(state, params: ContactParams, moving, m_min):
         density = state.mass / (volume_factor * state.radius ** state.config.dim)
         rho = jnp.max(jnp.where(moving, density, 0.0))
         r_min = jnp.min(jnp.where(moving, state.radius, jnp.inf))
-        nu = params.poisson_ratio
-        return jnp.pi * r_min * jnp.sqrt(rho / params.shear_modulus) / (0.1631 * nu + 0.8766)
+        return rayleigh_time_step(r_min, rho, params.shear_modulus, params.poisson_ratio)
     raise TypeError(f"unknown contact parameters {type(params).__name__}")
+
+
+def rayleigh_time_step(r_min, density, shear_modulus, poisson_ratio):
+    """The Rayleigh-wave step ``pi R_min sqrt(rho / G) / (0.1631 nu + 0.8766)`` of Hertz-Mindlin contacts (module doc)."""
+    return jnp.pi * r_min * jnp.sqrt(density / shear_modulus) / (0.1631 * poisson_ratio + 0.8766)
 
 
 def _oscillator_limit(stiffness, damping, effective_mass, factor, mode):
@@ -96,7 +100,7 @@ def clump_critical_time_step(state, params, density=None) -> float:
     (1/M + max_n (b x n).I^-1.(b x n)), so the largest squared frequency of a clump
     whose every pebble touches one partner is at most
 
-        omega^2 <= s k sum_p [1/M + |b_p|^2 lambda_max(P_p I^-1 P_p)]
+        omega^2 <= s k A,   A = sum_p [1/M + |b_p|^2 lambda_max(P_p I^-1 P_p)]
 
     (P_p the projector normal to b_p, I the principal inertia; in 2D |b_p|^2 / I),
     with s = 2 when two or more clumps move (a contact between two equal bodies, as
@@ -104,13 +108,21 @@ def clump_critical_time_step(state, params, density=None) -> float:
     clump on walls.  It is exact for the vertical and rocking modes of a dumbbell on
     a floor (within the factor 2 of summing the two); PFC estimates the clump step
     from the same per-body translational and rotational stiffness sums (Itasca PFC 5
-    manual, "Timestep determination").  Then dt < 2 (sqrt(1 + zeta^2) - zeta) / omega
-    as for single particles.  A clump pressed by several partners per pebble
-    oscillates faster (up to sqrt(Z)), as for spheres.
+    manual, "Timestep determination").  A clump pressed by several partners per
+    pebble oscillates faster (up to sqrt(Z)), as for spheres.
 
-    Hertz contact: the Rayleigh-wave step of the pebbles, pi R_min sqrt(rho / G) /
-    (0.1631 nu + 0.8766), with ``density`` the clumps' material density (the body's
-    mass and inertia do not enter it).
+    With friction the shear spring k_s is bounded the same way: its slip is at the
+    contact point b + R n (b alone without pebble rotation), so the tangential sum
+    takes 1/M + (|b_p| + R_p)^2 / I_min per pebble -- for a one-pebble clump 3.5 / M,
+    the sphere's factor.  Each mode is the oscillator of :func:`critical_time_step`
+    with the clump's M A in place of its factor (1 translation only, 3.5 a rolling
+    sphere): damping ratio beta sqrt(M A) (the dashpot sees the body mass, as in
+    ``clump_step``; ``"gamma"`` damping: M A gamma / (2 omega)).  Several clumps take
+    the largest A and M A jointly (a bound for every pair).  A one-pebble clump so gets
+    the step of the same sphere in ``dem.critical_time_step``.
+
+    Hertz contact: the pebbles' Rayleigh step (:func:`rayleigh_time_step`), with
+    ``density`` the clumps' material density (the body's mass and inertia do not enter it).
     """
     import numpy as np
 
@@ -119,9 +131,8 @@ def clump_critical_time_step(state, params, density=None) -> float:
     if isinstance(contact, HertzMindlin):
         if density is None:
             raise ValueError("clump_critical_time_step needs the material density for the Hertz (Rayleigh) estimate")
-        nu = float(contact.poisson_ratio)
-        r_min = float(np.min(np.asarray(peb.radius)))
-        return float(np.pi * r_min * np.sqrt(float(density) / float(contact.shear_modulus)) / (0.1631 * nu + 0.8766))
+        return float(rayleigh_time_step(float(np.min(np.asarray(peb.radius))), float(density),
+                                        float(contact.shear_modulus), float(contact.poisson_ratio)))
     if not isinstance(contact, LinearContact):
         raise TypeError(f"unknown contact parameters {type(contact).__name__}")
     offset = np.asarray(state.offset, float)
@@ -132,20 +143,26 @@ def clump_critical_time_step(state, params, density=None) -> float:
     lever2 = np.sum(offset**2, axis=1)
     if dim == 2:
         rot = lever2 / inertia[body]
+        inverse_inertia_max = 1.0 / inertia[body]
     else:
         rot = np.zeros(len(body))
         for p in range(len(body)):
             b2 = lever2[p]
             proj = np.eye(3) - (np.outer(offset[p], offset[p]) / b2 if b2 > 0 else 0.0)
             rot[p] = b2 * np.linalg.eigvalsh(proj @ np.diag(1.0 / inertia[body[p]]) @ proj).max()
-    per_pebble = 1.0 / mass[body] + rot
-    per_clump = np.bincount(body, weights=per_pebble, minlength=len(mass))
+        inverse_inertia_max = 1.0 / np.min(inertia, axis=1)[body]
     pair = 2.0 if len(mass) >= 2 else 1.0
-    k = float(np.max(np.asarray(contact.normal_stiffness)))
-    omega = np.sqrt(pair * k * float(per_clump.max()))
-    if peb.config.damping == "ratio":
-        zeta = float(np.asarray(contact.normal_damping))
-    else:  # gamma per unit effective mass: zeta = gamma m* / (2 sqrt(m* k)), m* = M / s
-        m_eff = float(mass.min()) / pair
-        zeta = float(np.asarray(contact.normal_damping)) * m_eff / (2.0 * np.sqrt(m_eff * k))
-    return float(2.0 * (np.sqrt(1.0 + zeta**2) - zeta) / omega)
+
+    def limit(stiffness, damping, per_pebble):
+        """The oscillator bound of the largest per-clump sum A (and M A) of ``per_pebble`` (s k A = omega^2)."""
+        per_clump = np.bincount(body, weights=per_pebble, minlength=len(mass))
+        factor = float(np.max(mass * per_clump))  # M A: 1 for a translating sphere
+        effective_mass = factor / (pair * float(per_clump.max()))  # factor k / m* = s k A_max
+        k = float(np.max(np.asarray(stiffness)))
+        return float(_oscillator_limit(k, float(np.max(np.asarray(damping))), effective_mass, factor, peb.config.damping))
+
+    dt = limit(contact.normal_stiffness, contact.normal_damping, 1.0 / mass[body] + rot)
+    if peb.config.friction:
+        arm = np.sqrt(lever2) + (np.asarray(peb.radius, float) if peb.config.rotation else 0.0)
+        dt = min(dt, limit(contact.shear_stiffness, contact.shear_damping, 1.0 / mass[body] + arm**2 * inverse_inertia_max))
+    return dt
