@@ -158,3 +158,41 @@ def test_tail_correction_with_a_species_matrix_larger_than_n_species():
     assert float(m.tail_pressure) == pytest.approx(float(s.tail_pressure), rel=1e-6)
     assert float(md.potential_energy(m, matrix)) == pytest.approx(float(md.potential_energy(s, scalar)), rel=1e-6)
     assert float(md.pressure(m, matrix)) == pytest.approx(float(md.pressure(s, scalar)), rel=1e-6)
+
+
+def test_run_refuses_a_cutoff_beyond_the_neighbour_list_and_invalid_dynamics():
+    # A state whose list holds pairs within 1.5 + skin, run with a 2.5 cut-off, used to give a silently wrong energy
+    # (Langevin, 108 atoms at rho = 0.8: -593 instead of -668); params changed by dataclasses.replace bypass MDParams.create.
+    import dataclasses
+
+    short = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(1.5, "truncate"), integrator="langevin")
+    state = md.init(POS108, BOX108, short, kT=1.0, skin=0.3)
+    for cutoff, message in ((md.Cutoff(2.5, "truncate"), r"cutoff.r_cut = 2.5 exceeds the r_cut = 1.5"),
+                            (md.Cutoff(2.5, "none"), r"cut-off mode 'none'.*neighbour list")):
+        with pytest.raises(ParameterError, match=message):
+            run(md.step, state, dataclasses.replace(short, cutoff=cutoff), 10, save_every=10, progress=False)
+    for name in ("dt", "kT", "gamma", "tau"):
+        bad = dataclasses.replace(short, **{name: -getattr(short, name)})
+        with pytest.raises(ParameterError, match=rf"{name} must be in \(0, inf\)"):
+            run(md.step, state, bad, 10, save_every=10, progress=False)
+
+
+def test_non_finite_or_misshapen_inputs_are_refused_naming_the_parameter():
+    params = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(2.5, "truncate"))
+    with pytest.raises(ParameterError, match=r"skin must be finite"):  # NaN skin: an empty list, no forces at all
+        md.init(POS108, BOX108, params, kT=1.0, skin=float("nan"))
+    with pytest.raises(ParameterError, match=r"box must be a scalar or have shape \(3,\); got shape \(2,\)"):
+        md.init(POS108, BOX108[:2], params, kT=1.0, skin=None)
+    with pytest.raises(ParameterError, match=r"species must be integers >= 0; got -1"):
+        md.init(POS108, BOX108, params, kT=1.0, skin=None, species=-np.ones(N108, int))
+    for n in (np.nan, np.inf):
+        with pytest.raises(ParameterError, match=r"n \(repulsive exponent\) must be finite"):
+            md.Mie.create(n=n)
+    for r_max in (0.0, -1.0):
+        with pytest.raises(ParameterError, match=r"r_max must be in \(0, box/2 = 2.519"):
+            md.radial_distribution(POS108, BOX108, r_max)
+    from particlejax.core.neighbors import neighbor_list
+    from jax_md import space
+
+    with pytest.raises(ParameterError, match=r"dr_threshold \(skin\) must be finite"):
+        neighbor_list(space.periodic(BOX108)[0], BOX108, 2.5, float("nan"))

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax_md import partition, space
 
-from particlejax.core.validation import ParameterError
+from particlejax.core.validation import ParameterError, check_range
 
 PEC = partition.PartitionErrorCode
 
@@ -381,12 +381,9 @@ def neighbor_list(
     """
     if format is not partition.Dense:
         raise ParameterError(f"format must be jax_md.partition.Dense; got {format}")
-    if not r_cutoff > 0:
-        raise ParameterError(f"r_cutoff must be > 0; got {r_cutoff}")
-    if dr_threshold < 0:
-        raise ParameterError(f"dr_threshold must be >= 0; got {dr_threshold}")
-    if capacity_multiplier < 1:
-        raise ParameterError(f"capacity_multiplier must be >= 1; got {capacity_multiplier}")
+    check_range("r_cutoff", r_cutoff, 0.0, None, low_inclusive=False)
+    check_range("dr_threshold (skin)", dr_threshold, 0.0)  # NaN would build an empty list
+    check_range("capacity_multiplier", capacity_multiplier, 1.0)
     box_arr = np.asarray(box, dtype=np.float64)
     cutoff = float(r_cutoff + dr_threshold)
 

@@ -127,6 +127,7 @@ class Mie:
         check_positive("sigma", sigma)
         # The tail integral and the prefactor need m > 3 (finite long-range correction) and n > m.
         check_range("m (attractive exponent)", m, 3.0, None, low_inclusive=False)
+        check_range("n (repulsive exponent)", n, 3.0, None, low_inclusive=False)
         n_arr, m_arr = np.asarray(n, float), np.asarray(m, float)
         if np.any(n_arr <= m_arr):
             raise ParameterError(f"n (repulsive exponent) must be > m (attractive exponent); got n={n!r}, m={m!r}")

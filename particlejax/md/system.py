@@ -26,7 +26,7 @@ import numpy as np
 from jax_md import partition
 from jax_md import simulate as jmd_simulate
 
-from particlejax.core import ParameterError, check_positive, check_range, pytree_dataclass, replace, static_field
+from particlejax.core import ParameterError, check_integer, check_positive, check_range, pytree_dataclass, replace, static_field
 from particlejax.core import neighbors as _neighbors
 from particlejax.core.precision import require_scope
 from particlejax.md.potentials import Cutoff, Pairs, cutoff_energy, tail_corrections
@@ -175,6 +175,17 @@ class MDState:
                     f"state was initialised {has}; {remedy}")
         if params.cutoff.tail_correction and not self.tail_correction:
             raise ParameterError(f"cutoff.tail_correction=True, but this state was initialised without tail corrections; {remedy}")
+        if self.neighbors.update_fn is not _brute_update:
+            # the list holds the pairs within the init cut-off + skin: a longer one would miss pairs silently
+            if params.cutoff.mode == "none":
+                raise ParameterError(f"cut-off mode 'none' (every pair interacts), but this state keeps a neighbour list "
+                                     f"for r_cut = {self.r_cut:g}; {remedy} (it then uses all pairs)")
+            if params.cutoff.r_cut > self.r_cut:
+                raise ParameterError(
+                    f"cutoff.r_cut = {params.cutoff.r_cut:g} exceeds the r_cut = {self.r_cut:g} this state's neighbour "
+                    f"list was built for (pairs beyond it would be missing; allowed: r_cut <= {self.r_cut:g}); {remedy}")
+        for name in ("dt", "kT", "gamma", "tau"):  # as MDParams.create, for params changed by dataclasses.replace
+            check_positive(name, getattr(params, name))
         _check_term_shapes(params.terms, self.position.shape[0], self.n_species)
 
     def overflowed(self):
@@ -421,6 +432,8 @@ def init(
     if velocity is not None and kT is not None:
         raise ParameterError("give velocity or kT, not both: kT draws thermal velocities, and would be ignored with velocity given")
     f = jnp.zeros(()).dtype
+    if np.shape(box) not in ((), (1,), (3,)):
+        raise ParameterError(f"box must be a scalar or have shape (3,); got shape {np.shape(box)}")
     box = jnp.broadcast_to(jnp.asarray(box, f), (3,))
     check_positive("box", box)
     position = jnp.asarray(position, f)
@@ -439,12 +452,14 @@ def init(
     species = jnp.zeros(N, jnp.int32) if species is None else jnp.asarray(species, jnp.int32)
     if species.shape != (N,):
         raise ParameterError(f"species must have shape (N,) = ({N},); got {species.shape}")
+    if np.min(np.asarray(species)) < 0:
+        raise ParameterError(f"species must be integers >= 0; got {int(np.min(np.asarray(species)))}")
     n_species = int(np.max(np.asarray(species))) + 1 if n_species is None else int(n_species)
     if np.min(np.asarray(species)) < 0 or np.max(np.asarray(species)) >= n_species:
         raise ParameterError(f"species must be in [0, {n_species - 1}]")
     _check_term_shapes(params.terms, N, n_species)
-    if skin is not None and skin < 0:
-        raise ParameterError(f"skin must be in [0, inf) or None; got {skin!r}")
+    if skin is not None:  # NaN would build an empty list: no pair would ever interact
+        check_range("skin", skin, 0.0)
     key = jax.random.PRNGKey(seed)
     key, sub = jax.random.split(key)
     if velocity is None:
@@ -665,8 +680,9 @@ def radial_distribution(positions, box, r_max: float, n_bins: int = 100):
     if positions.ndim == 2:
         positions = positions[None]
     box = np.broadcast_to(np.asarray(box, float), (3,))
-    if r_max > 0.5 * np.min(box):
+    if not 0 < r_max <= 0.5 * np.min(box):
         raise ParameterError(f"r_max must be in (0, box/2 = {0.5 * np.min(box):g}]; got {r_max}")
+    check_integer("n_bins", n_bins, 1)
     F, N, _ = positions.shape
     edges = np.linspace(0.0, r_max, n_bins + 1)
     hist = np.zeros(n_bins)
