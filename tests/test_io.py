@@ -421,6 +421,15 @@ def test_resume_refuses_other_scene(tmp_path, reference):
         H5MDWriter(path, mode="a", dimension=2)
 
 
+def test_resume_into_a_writer_of_mode_w_says_it_truncated_the_file(tmp_path, reference):
+    # mode "w" empties the file before run() reads its checkpoint; the message used to blame an interrupted first chunk
+    ref_path, _, _ = reference
+    path = tmp_path / "copy.h5"
+    path.write_bytes(ref_path.read_bytes())
+    with pytest.raises(ParameterError, match=r"opened in mode 'w'.*truncated.*mode='a'"):
+        run_to(path, resume=str(path))
+
+
 # --------------------------------------------------------------------------- XDMF
 
 

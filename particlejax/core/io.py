@@ -132,6 +132,7 @@ class H5MDWriter:
         self.units = dict(units or {})
         self._keys: tuple[str, ...] | None = None
         self._file: h5py.File | None = None
+        self.truncated = False
         if mode == "a" and os.path.exists(self.path):
             self._open_existing(dimension, box_edges, periodic, attrs)
         else:
@@ -145,6 +146,7 @@ class H5MDWriter:
         self.periodic = _check_periodic(periodic, self.dimension)
         self.box_edges = _check_edges(box_edges, self.dimension, self.periodic)
         parameters = _parameters_json(attrs)
+        self.truncated = os.path.exists(self.path)  # an older file at path was emptied (resume then has nothing)
         try:
             f = h5py.File(self.path, "w")
         except OSError as err:
@@ -551,6 +553,13 @@ def _checkpoint_step(f: h5py.File) -> int | None:
 
 def _read_checkpoint_from(f: h5py.File, path: str) -> dict[str, Any]:
     if "checkpoint" not in f or "current" not in f["checkpoint"].attrs:
+        writer = _OPEN_WRITERS.get(os.path.realpath(path))
+        if writer is not None and getattr(writer, "truncated", False):
+            raise ParameterError(
+                f"resume file {path} is open in an H5MDWriter opened in mode 'w', which truncated it (a new file) "
+                f"before its checkpoint could be read: the interrupted run's frames are gone. To continue a run, "
+                f"open its file with H5MDWriter(path, mode='a'), which keeps the frames up to the last checkpoint"
+            )
         raise ParameterError(
             f"resume file {path} holds no checkpoint (the run was interrupted before its first chunk finished): start it again without resume"
         )
