@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -59,6 +60,12 @@ def _cmd_verify(args) -> int:
     for m in methods:
         if m not in METHODS:
             raise ParameterError(f"method must be one of {', '.join(METHODS)}; got {m!r}")
+    if args.json:  # before the cases run (minutes at full size), not after
+        folder = Path(args.json).resolve().parent
+        if not folder.is_dir():
+            raise ParameterError(f"--json {args.json}: directory {folder} does not exist")
+        if not os.access(folder, os.W_OK):
+            raise ParameterError(f"--json {args.json}: directory {folder} is not writable")
     t0 = time.perf_counter()
     done: list = []  # the rows of the finished cases, kept if the run is interrupted
 
@@ -145,7 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
     verify = sub.add_parser("verify", help="run the verification cases against analytical and published references")
     verify.add_argument("methods", nargs="*", help="dem, sph, lbm, md, calibrate (default: all)")
     verify.add_argument("--json", help="also write the rows as JSON")
-    verify.add_argument("--size", choices=("full", "small"), default="full")
+    verify.add_argument("--size", choices=("full", "small"), default="full",
+                        help="full: the published cases at full resolution (default; minutes per method); "
+                             "small: the reduced sizes the tests run")
     verify.add_argument("--case", help="only cases whose name contains this text")
     verify.set_defaults(func=_cmd_verify)
 

@@ -68,3 +68,16 @@ def test_the_verify_command_reports_each_case_and_keeps_the_finished_rows_when_i
     assert "[1/2] sph fine: 1 rows, 0 failed" in captured.err
     assert "1 passed, 0 failed" in captured.out and "INTERRUPTED" in captured.out
     assert [r["case"] for r in json.loads(out.read_text())] == ["fine"]
+
+
+def test_the_verify_command_refuses_a_json_path_it_cannot_write_before_running_anything(monkeypatch, capsys,
+                                                                                         tmp_path):
+    # the rows used to be computed (minutes at full size) and then lost to a FileNotFoundError traceback
+    from particlejax import cli
+
+    ran = []
+    monkeypatch.setattr(verify, "cases_for", lambda method: ran.append(method) or _cases(method))
+    out = tmp_path / "missing" / "rows.json"
+    assert cli.main(["verify", "sph", "--size", "small", "--json", str(out)]) == 2
+    assert ran == [] and not out.exists()
+    assert f"--json {out}: directory {out.parent} does not exist" in capsys.readouterr().err
