@@ -218,3 +218,76 @@ def test_grid_writer_append_drops_frames_after_the_checkpoint(tmp_path):
     fields = read_fields(path)
     assert fields["step"].tolist() == [0, 10, 20, 30]
     assert len(fields["velocity"]) == 4
+
+
+@pytest.mark.parametrize("name, value", [
+    ("body_force", (np.nan, 0.0)),
+    ("gravity", (np.inf, 0.0)),
+    ("wall_velocity", (np.nan, 0.0)),
+    ("inlet_velocity", (0.0, -np.inf)),
+    ("sc_coupling", np.nan),
+    ("sc_wall_density", np.inf),
+])
+def test_non_finite_parameters_are_refused_by_name(name, value):
+    """A NaN force, lid speed or coupling ran until "density became NaN at step 1 ... max |u| = 0", naming nothing."""
+    with pytest.raises(ParameterError, match=rf"^{name} must be finite"):
+        lbm.make_params(0.8, **{name: value})
+
+
+@pytest.mark.parametrize("name, value, match", [
+    ("body_force", (1e-5, 0.0, 0.0), r"body_force must be a 2-vector \(Fx, Fy\), shape \(2,\) on the D2Q9 lattice; got shape \(3,\)"),
+    ("gravity", 9.81, r"gravity must be a 2-vector \(gx, gy\), shape \(2,\) on the D2Q9 lattice; got shape \(\)"),
+    ("wall_velocity", np.zeros((2, 2)), r"wall_velocity must be a 2-vector \(ux, uy\), shape \(2,\) on the D2Q9 lattice; got shape \(2, 2\)"),
+    ("sc_coupling", (1.0, 2.0), r"sc_coupling must be a scalar; got shape \(2,\)"),
+])
+def test_parameter_of_the_wrong_shape_is_refused(name, value, match):
+    with pytest.raises(ParameterError, match=match):
+        lbm.make_params(0.8, **{name: value})
+
+
+def test_make_params_accepts_traced_values():
+    """Calibration differentiates through the parameters: the checks skip tracers (no compilation here)."""
+    def force_x(f):
+        p = lbm.make_params(0.8 + f, body_force=(f, 0.0), gravity=(0.0, -f), wall_velocity=(f, 0.0), sc_coupling=f)
+        return p.body_force[0] + p.sc_coupling
+    assert float(jax.grad(force_x)(1e-3)) == 2.0
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(moving=np.ones(6, bool)), r"moving mask must have shape \(5, 6\) \(ny, nx\); got \(6,\)"),
+    (dict(moving=np.ones((5, 7), bool)), r"moving mask must have shape \(5, 6\) \(ny, nx\); got \(5, 7\)"),
+    (dict(velocity_side="left", inlet_profile=np.full(5, np.nan)), r"inlet_profile must be finite"),
+])
+def test_geometry_masks_and_profile_are_checked(kw, match):
+    with pytest.raises(ParameterError, match=match):
+        lbm.make_geometry((5, 6), walls=("bottom", "top"), **kw)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(density=np.ones((7, 8))), r"density must be a scalar or broadcast to the lattice shape \(6, 8\) \(ny, nx\); got shape \(7, 8\)"),
+    (dict(density_2=np.ones(6), shan_chen="two"), r"density_2 must be a scalar or broadcast to the lattice shape \(6, 8\) \(ny, nx\); got shape \(6,\)"),
+])
+def test_init_field_of_the_wrong_shape_is_refused(kw, match):
+    with pytest.raises(ParameterError, match=match):
+        lbm.init(lbm.make_geometry((6, 8)), **kw)
+
+
+def test_grid_writer_append_refuses_steps_already_in_the_file(tmp_path):
+    """Re-running from step 0 without ``resume`` into an appended file stored steps [0 10 20 0 10 20]."""
+    from particlejax.lbm.io import GridWriter, read_fields
+
+    path = tmp_path / "again.h5"
+    frames = lambda n: {"density": np.ones((n, 4, 4)), "velocity": np.zeros((n, 4, 4, 2))}  # noqa: E731
+    with GridWriter(path) as out:
+        out.append_frames([0, 10, 20], [0.0, 10.0, 20.0], frames(3))
+    with GridWriter(path, mode="a") as out:
+        with pytest.raises(ParameterError, match=r"increasing step order: .* already ends at step 20, got step 0 \(resume with run\(\.\.\., resume=\.\.\.\) or open the file with mode='w'"):
+            out.append_frames([0, 10, 20], [0.0, 10.0, 20.0], frames(3))
+        with pytest.raises(ParameterError, match=r"steps must increase strictly within a call; got \[30, 30\]"):
+            out.append_frames([30, 30], [30.0, 30.0], frames(2))
+        with pytest.raises(ParameterError, match=r"frame field 'velocity' has 1 frames, expected 2"):
+            out.append_frames([30, 40], [30.0, 40.0], {"density": np.ones((2, 4, 4)), "velocity": np.zeros((1, 4, 4, 2))})
+        out.append_frames([30], [30.0], frames(1))  # continuing after the last step is fine
+    fields = read_fields(path)
+    assert fields["step"].tolist() == [0, 10, 20, 30]  # nothing written twice, nothing lost, nothing half-written
+    assert len(fields["time"]) == len(fields["density"]) == len(fields["velocity"]) == 4

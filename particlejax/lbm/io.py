@@ -79,17 +79,39 @@ class GridWriter:
 
     # --- runner output interface ----------------------------------------------
     def append_frames(self, steps: Any, times: Any, frames: Mapping[str, Any]) -> None:
+        """Append F frames: ``steps`` (F,) ints increasing past the file's last step, ``times`` (F,), ``frames[name]`` (F, ...).
+
+        Everything is checked before anything is written, so a refused call leaves the file as it was.
+        """
+        self._require_open()
         steps = np.atleast_1d(np.asarray(steps, np.int64))
         times = np.atleast_1d(np.asarray(times, np.float64)) * self.dt
         n = len(steps)
-        self._append("step", steps)
-        self._append("time", times)
+        if times.shape != (n,):
+            raise ParameterError(f"times must have shape ({n},) like steps; got {times.shape}")
+        if n == 0:
+            return
+        if np.any(np.diff(steps) <= 0):
+            raise ParameterError(f"steps must increase strictly within a call; got {steps.tolist()}")
+        f = self._fields
+        if "step" in f and f["step"].shape[0] and steps[0] <= f["step"][-1]:
+            # the same rule as H5MDWriter: appending again from step 0 without resume would store every step twice
+            raise ParameterError(
+                f"frames must be appended in increasing step order: {self.path} already ends at step "
+                f"{int(f['step'][-1])}, got step {int(steps[0])} (resume with run(..., resume=...) "
+                "or open the file with mode='w' to start over)"
+            )
+        columns = {"step": steps, "time": times}
         for name, value in frames.items():
             arr = np.asarray(value)
-            if arr.shape[0] != n:
-                raise ParameterError(f"frame field {name!r} has {arr.shape[0]} frames, expected {n}")
+            if arr.ndim == 0 or arr.shape[0] != n:
+                raise ParameterError(f"frame field {name!r} has {arr.shape[0] if arr.ndim else 0} frames, expected {n}")
             if name == "velocity" and arr.shape[-1] == 2:
                 arr = np.concatenate([arr, np.zeros(arr.shape[:-1] + (1,), arr.dtype)], axis=-1)
+            if name in f and f[name].shape[1:] != arr.shape[1:]:
+                raise ParameterError(f"frame field {name!r} changed shape from {f[name].shape[1:]} to {arr.shape[1:]}")
+            columns[name] = arr
+        for name, arr in columns.items():
             if arr.ndim >= 3 and self._shape is None:
                 self._shape = tuple(arr.shape[1:3])
             self._append(name, arr)

@@ -164,15 +164,22 @@ def make_params(
         raise ParameterError(f"backend must be one of {BACKENDS}; got {backend!r}")
     check_range("magic", magic, 0.0, None, low_inclusive=False)
     check_range("outlet_density", outlet_density, 0.0, None, low_inclusive=False)
-    for name, vec in (("wall_velocity", wall_velocity), ("inlet_velocity", inlet_velocity)):
-        try:
-            arr = np.asarray(vec, dtype=float)
-        except Exception:  # traced (inside grad/vmap): validated where it was concrete
-            arr = None
-        if arr is not None:
-            if arr.shape != (2,):
-                raise ParameterError(f"{name} must be a 2-vector (ux, uy); got shape {arr.shape}")
-            _check_speed(name, arr, tau, collision)
+    if (shape := _shape_of("sc_coupling", sc_coupling)) != ():
+        raise ParameterError(f"sc_coupling must be a scalar; got shape {shape}")
+    check_range("sc_coupling", sc_coupling)  # finite (check_range passes traced values)
+    check_range("sc_wall_density", sc_wall_density)
+    for name, vec, parts in (("body_force", body_force, "(Fx, Fy)"), ("gravity", gravity, "(gx, gy)"),
+                             ("wall_velocity", wall_velocity, "(ux, uy)"), ("inlet_velocity", inlet_velocity, "(ux, uy)")):
+        if (shape := _shape_of(name, vec)) != (2,):  # tracers have a shape too
+            raise ParameterError(f"{name} must be a 2-vector {parts}, shape (2,) on the D2Q9 lattice; got shape {shape}")
+        check_range(name, vec)
+        if name in ("wall_velocity", "inlet_velocity"):
+            try:
+                arr = np.asarray(vec, dtype=float)
+            except Exception:  # traced (inside grad/vmap): validated where it was concrete
+                arr = None
+            if arr is not None:
+                _check_speed(name, arr, tau, collision)
     dtype = dtype or jnp.zeros(()).dtype
     vec = lambda v: jnp.asarray(v, dtype).reshape(2)  # noqa: E731
     return Params(
@@ -188,6 +195,30 @@ def make_params(
         collision=collision,
         backend=backend,
     )
+
+
+def _shape_of(name: str, value) -> tuple[int, ...]:
+    """Shape of a number, sequence or array, concrete or traced (a tracer inside a tuple too)."""
+    try:
+        return np.shape(np.asarray(value, dtype=float))
+    except Exception:  # traced, or not numeric
+        pass
+    try:
+        return tuple(jnp.shape(jnp.asarray(value)))
+    except (TypeError, ValueError, OverflowError):
+        raise ParameterError(f"{name} must be numeric and finite; got {value!r:.80}") from None
+
+
+def _lattice_field(name: str, value, shape: tuple[int, int], dtype) -> jax.Array:
+    """``value`` (a scalar or an array that broadcasts to the (ny, nx) lattice) broadcast to ``shape``."""
+    arr = jnp.asarray(value, dtype)
+    try:
+        fits = np.broadcast_shapes(arr.shape, shape) == shape
+    except ValueError:
+        fits = False
+    if not fits:
+        raise ParameterError(f"{name} must be a scalar or broadcast to the lattice shape {shape} (ny, nx); got shape {arr.shape}")
+    return jnp.broadcast_to(arr, shape)
 
 
 def viscosity(tau) -> jax.Array:
@@ -242,6 +273,8 @@ def make_geometry(
     if mask.shape != (ny, nx):
         raise ParameterError(f"solid mask must have shape {(ny, nx)}; got {mask.shape}")
     mov = np.zeros((ny, nx), bool) if moving is None else np.asarray(moving, bool).copy()
+    if mov.shape != (ny, nx):
+        raise ParameterError(f"moving mask must have shape {(ny, nx)} (ny, nx); got {mov.shape}")
     for side in tuple(walls) + ((lid,) if lid else ()):
         if side not in SIDES:
             raise ParameterError(f"walls/lid must be among {SIDES}; got {side!r}")
@@ -267,6 +300,7 @@ def make_geometry(
     prof = np.ones(n_along) if inlet_profile is None else np.asarray(inlet_profile, float)
     if prof.shape != (n_along,):
         raise ParameterError(f"inlet_profile must have shape ({n_along},); got {prof.shape}")
+    check_range("inlet_profile", prof)  # finite
     dtype = jnp.zeros(()).dtype
     return Geometry(
         solid=jnp.asarray(mask),
@@ -432,7 +466,7 @@ def init(
         raise ParameterError("shan_chen='two' needs density_2 (the second component's density field)")
     dtype = dtype or jnp.zeros(()).dtype
     shape = geometry.solid.shape
-    rho = jnp.broadcast_to(jnp.asarray(density, dtype), shape)
+    rho = _lattice_field("density", density, shape, dtype)
     check_range("density", rho, 0.0, None, low_inclusive=False)
     vel = jnp.asarray(velocity, dtype)
     if vel.shape == (2,):
@@ -447,7 +481,7 @@ def init(
     uy = jnp.where(solid, 0.0, uy)
     rho2 = None
     if shan_chen == "two":
-        rho2 = jnp.broadcast_to(jnp.asarray(density_2, dtype), shape)
+        rho2 = _lattice_field("density_2", density_2, shape, dtype)
         check_range("density_2", rho2, 0.0, None, low_inclusive=False)
     ux1, uy1, ux2, uy2 = ux, uy, ux, uy
     if params is not None:
