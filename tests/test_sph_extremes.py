@@ -143,3 +143,104 @@ def test_empty_and_coincident_fluid_are_refused():
     sc = _box_scene().add_fluid_block([0, 0], [0.5, 0.5])  # the same block twice
     with pytest.raises(ParameterError, match=r"fluid particles must be at least 0\.01 dx=0\.001 apart: 50 fluid particles"):
         sc.build(sound_speed=50.0, dt=1e-4)
+
+
+# --------------------------------------------------------------------------- parameter ranges (audit)
+@pytest.mark.parametrize("kw, match", [
+    (dict(viscosity=-1.0), r"viscosity must be in \[0, inf\); got -1"),
+    (dict(dt=-1.0), r"dt must be in \(0, inf\); got -1"),
+    (dict(sound_speed=0.0), r"sound_speed must be in \(0, inf\); got 0"),
+    (dict(alpha=-0.1), r"alpha must be in \[0, inf\); got -0\.1"),
+    (dict(background_pressure=np.nan), r"background_pressure must be finite.*got nan"),
+    (dict(gravity=(0.0, np.nan)), r"gravity must be finite.*got \[0, nan\]"),
+    (dict(gravity=(0.0, 0.0, -9.81)), r"gravity must be a vector of length 2; got shape \(3,\)"),
+])
+def test_make_params_refuses_out_of_range_values(kw, match):
+    from particlejax.sph import make_params
+
+    with pytest.raises(ParameterError, match=match):
+        make_params(2, **kw)
+
+
+def test_make_params_passes_traced_values_through():
+    import jax
+
+    from particlejax.sph import make_params
+
+    assert float(jax.grad(lambda nu: 2.0 * make_params(2, viscosity=nu).viscosity)(0.5)) == 2.0
+
+
+@pytest.mark.parametrize("name, value, match", [
+    ("viscosity", -0.1, r"viscosity must be in \[0, inf\); got -0\.1"),
+    ("dt", -1e-4, r"dt must be in \(0, inf\); got -0\.0001"),
+    ("sound_speed", -10.0, r"sound_speed must be in \(0, inf\); got -10"),
+    ("alpha", -0.1, r"alpha must be in \[0, inf\); got -0\.1"),
+    ("reference_density", np.array([1000.0, 1.0]), r"reference_density must be a scalar; got shape \(2,\)"),
+])
+def test_run_refuses_out_of_range_params(block_at_wall, name, value, match):
+    """State.check_params (the runner's hook, concrete params) applies Scene.build's ranges: a negative viscosity ran
+    and pumped energy in.  The config is switched to laminar viscosity so that the range, not the built-off check,
+    is what refuses it (check_params compiles nothing)."""
+    import dataclasses
+
+    state, params = block_at_wall
+    state = replace(state, config=dataclasses.replace(state.config, laminar_viscosity=True))
+    bad = replace(params, **{name: np.asarray(value, np.float32)})
+    with pytest.raises(ParameterError, match=match):
+        state.check_params(bad)
+    if name == "viscosity":
+        with pytest.raises(ParameterError, match=match):
+            run(step, state, bad, 2, save_every=1)
+
+
+# --------------------------------------------------------------------------- geometry and build inputs (audit)
+def test_inverted_tank_and_empty_obstacles_are_refused():
+    sc = Scene(0.1, 2)
+    with pytest.raises(ParameterError, match=r"upper must be > lower in every axis.*lower=\[1, 1\], upper=\[0, 0\]"):
+        sc.add_tank([1, 1], [0, 0])
+    with pytest.raises(ParameterError, match=r"upper must be > lower in every axis.*lower=\[0, 1\], upper=\[1, 0\]"):
+        sc.add_tank([0, 1], [1, 0])
+    with pytest.raises(ParameterError, match=r"vertices must have shape \(N, 2\) with N >= 3.*got \(2, 2\)"):
+        sc.add_obstacle_polygon([[0, 0], [1, 1]])
+    with pytest.raises(ParameterError, match=r"the box obstacle holds no lattice point"):
+        sc.add_obstacle_box([1, 1], [0, 0])
+    assert not sc._walls
+
+
+def test_non_finite_points_and_velocities_are_refused():
+    sc = Scene(0.1, 2)
+    with pytest.raises(ParameterError, match=r"points must be finite; got \[nan, 0\.3\] \(row 1"):
+        sc.add_fluid_points([[0.0, 0.0], [np.nan, 0.3]])
+    with pytest.raises(ParameterError, match=r"velocity must be finite"):
+        sc.add_fluid_block([0, 0], [0.6, 0.6], velocity=(np.nan, 0.0))
+    with pytest.raises(ParameterError, match=r"lower must be finite"):
+        sc.add_fluid_block([0, np.nan], [0.6, 0.6])
+    assert not sc._fluid
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(gravity=(0.0, np.nan)), r"gravity must be finite"),
+    (dict(background_pressure=np.nan), r"background_pressure must be finite"),
+    (dict(cfl=np.nan), r"cfl must be finite and in \(0, 1\]; got nan"),
+    (dict(skin_factor=np.nan), r"skin_factor must be finite and in \[0, inf\); got nan"),
+    (dict(skin_factor=-1.0), r"skin_factor must be in \[0, inf\); got -1"),
+    (dict(expected_max_velocity=np.nan), r"expected_max_velocity must be finite"),
+    (dict(particle_mass=np.ones(5)), r"particle_mass must be a scalar or have shape \(25,\).*got \(5,\)"),
+    (dict(reference_density=[1000.0, 1.0]), r"reference_density must be a scalar; got shape \(2,\)"),
+])
+def test_non_finite_and_misshapen_build_inputs_are_refused(kw, match):
+    with pytest.raises(ParameterError, match=match):
+        _box_scene().build(sound_speed=50.0, dt=1e-4, **kw)
+
+
+def test_scene_arguments_and_lattice_spacing():
+    from particlejax.sph import lattice
+
+    with pytest.raises(ParameterError, match=r"dim must be an integer in \[1, 3\]; got 2\.0"):
+        Scene(0.1, dim=2.0)
+    assert Scene(0.1, 2, periodic=True, domain=([0, 0], [1, 1])).periodic == (True, True)  # a bool means every axis
+    with pytest.raises(ParameterError, match=r"domain must be \(lower, upper\) with upper > lower \(finite\) on the periodic axes; got lower=\[1, 0\]"):
+        Scene(0.1, 2, periodic=(True, False), domain=([1, 0], [0, 1]))
+    for dx in (0.0, -0.1):
+        with pytest.raises(ParameterError, match=r"dx must be in \(0, inf\)"):
+            lattice([0, 0], [1, 1], dx)

@@ -96,7 +96,49 @@ class Params:
     damping: jax.Array  # λ of the relaxation force -λ v
 
 
+# Allowed range of each parameter: (low, high, low_inclusive); None is unbounded.  Every value must be finite.
+# Shared by make_params, Scene.build and State.check_params (the runner's hook), so that all three agree.
+PARAM_RANGES = {
+    "dt": (0.0, None, False),
+    "sound_speed": (0.0, None, False),
+    "reference_density": (0.0, None, False),
+    "alpha": (0.0, None, True),
+    "viscosity": (0.0, None, True),  # ν < 0 pumps energy in
+    "delta": (0.0, None, True),
+    "gravity": (None, None, True),
+    "background_pressure": (None, None, True),
+    "transport_pressure": (0.0, None, True),  # p_b < 0 would pull particles into clumps, not regularise them
+    "xsph_epsilon": (0.0, 1.0, True),
+    "polytropic_constant": (0.0, None, False),
+    "gravitational_constant": (0.0, None, True),  # G < 0 is repulsive: no self-gravity
+    "softening": (0.0, None, False),
+    "confinement": (0.0, None, True),
+    "damping": (0.0, None, True),
+}
+
+
+def check_param_values(params, dim: int | None = None, *, scalar: bool = False) -> None:
+    """Refuse concrete parameter values outside :data:`PARAM_RANGES` (traced values pass: see ``check_range``).
+
+    ``dim``: check that gravity is a vector of that length; ``scalar``: the parameters of one run (not a batch),
+    every parameter but gravity a scalar."""
+    from particlejax.core import ParameterError, check_range
+
+    for name, (low, high, low_inclusive) in PARAM_RANGES.items():
+        value = getattr(params, name, None)
+        if value is None:
+            continue
+        check_range(name, value, low, high, low_inclusive=low_inclusive)
+        shape = np.shape(value)
+        if name == "gravity":
+            if dim is not None and (shape[-1:] != (dim,) or (scalar and len(shape) != 1)):
+                raise ParameterError(f"gravity must be a vector of length {dim}; got shape {shape}")
+        elif scalar and shape != ():
+            raise ParameterError(f"{name} must be a scalar; got shape {shape}")
+
+
 def make_params(dim: int, dtype=None, **kw) -> Params:
+    """SPH parameters (defaults below); values outside their range (:data:`PARAM_RANGES`) are refused."""
     defaults = dict(
         dt=1e-4,
         sound_speed=10.0,
@@ -121,7 +163,9 @@ def make_params(dim: int, dtype=None, **kw) -> Params:
         raise ParameterError(f"unknown SPH parameter(s) {sorted(unknown)}; allowed: {sorted(defaults)}")
     defaults.update(kw)
     dtype = dtype or jnp.zeros(()).dtype
-    return Params(**{k: jnp.asarray(v, dtype) for k, v in defaults.items()})
+    params = Params(**{k: jnp.asarray(v, dtype) for k, v in defaults.items()})
+    check_param_values(params, dim)  # after the cast: a dt that rounds to 0 in float32 is refused too
+    return params
 
 
 class _Fns:
@@ -186,9 +230,11 @@ class State:
         return replace(self, nbrs=nbrs)
 
     def check_params(self, params) -> None:
-        """Refuse a nonzero value of a term this state was built without (it would be silently ignored)."""
+        """Refuse values outside their range (as Scene.build does), and a nonzero value of a term this state was
+        built without (it would be silently ignored)."""
         check_precision(self, params)
         cfg = self.config
+        check_param_values(params, cfg.dim, scalar=True)
         for name, flag, switch in _SWITCHED_TERMS:
             value = getattr(params, name, None)
             if value is None or getattr(cfg, flag):

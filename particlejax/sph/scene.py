@@ -25,6 +25,7 @@ from particlejax.sph.model import (
     Config,
     State,
     _Fns,
+    check_param_values,
     initialise_forces,
     make_params,
 )
@@ -36,7 +37,10 @@ FLUID_MIN_SEPARATION = 0.01  # in dx; closer fluid particles are duplicates (the
 
 def lattice(lower, upper, dx) -> np.ndarray:
     """Cell-centred lattice points filling the box [lower, upper]."""
+    check_positive("dx", dx)  # dx <= 0 gave an empty lattice and RuntimeWarnings
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    check_range("lower", lower)
+    check_range("upper", upper)
     counts = np.maximum(np.round((upper - lower) / dx).astype(int), 0)
     axes = [lower[i] + (np.arange(counts[i]) + 0.5) * dx for i in range(len(lower))]
     grid = np.meshgrid(*axes, indexing="ij")
@@ -77,7 +81,7 @@ class Scene:
       dim: 2 or 3 (1 also works for fluid-only scenes).
       h_factor: smoothing length in units of dx (must be >= 1).
       kernel: ``"wendland"`` (default), ``"cubic_spline"`` or ``"gaussian"``.
-      periodic: per-axis periodicity; periodic axes need ``domain``.
+      periodic: per-axis periodicity (a bare bool: every axis); periodic axes need ``domain``.
       domain: ``(lower, upper)`` of the periodic box (non-periodic axes: ignored).
     """
 
@@ -90,21 +94,39 @@ class Scene:
             )
         if kernel not in KERNELS:
             raise ParameterError(f"kernel must be one of {KERNELS}; got {kernel!r}")
-        if dim not in (1, 2, 3):
-            raise ParameterError(f"dim must be in [1, 3]; got {dim!r}")
+        if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or dim not in (1, 2, 3):
+            raise ParameterError(f"dim must be an integer in [1, 3]; got {dim!r}")
+        dim = int(dim)
         self.dx = float(dx)
         self.dim = dim
         self.h = float(h_factor * dx)
         self.kernel = Kernel(kernel, dim)
-        self.periodic = tuple(bool(p) for p in (periodic or (False,) * dim))
+        if periodic is None or isinstance(periodic, (bool, np.bool_)):
+            self.periodic = (bool(periodic),) * dim  # a bare bool: every axis (as H5MDWriter)
+        else:
+            self.periodic = tuple(bool(p) for p in np.asarray(periodic).reshape(-1))
         if len(self.periodic) != dim:
-            raise ParameterError(f"periodic must have {dim} entries; got {periodic!r}")
+            raise ParameterError(f"periodic must be a bool or have {dim} entries (one per axis); got {periodic!r}")
         if any(self.periodic) and domain is None:
             raise ParameterError("domain=(lower, upper) is required when an axis is periodic")
-        self.domain = None if domain is None else (np.asarray(domain[0], float), np.asarray(domain[1], float))
+        self.domain = None if domain is None else self._domain(domain)
         self._fluid: list[np.ndarray] = []
         self._fluid_v: list[np.ndarray] = []
         self._walls: list[np.ndarray] = []
+
+    def _domain(self, domain):
+        """``(lower, upper)`` as arrays; on the periodic axes (the only ones used) finite with upper > lower."""
+        try:
+            lower, upper = (np.asarray(c, float) for c in domain)
+        except (TypeError, ValueError):
+            raise ParameterError(f"domain must be (lower, upper), each of shape ({self.dim},); got {domain!r}") from None
+        if lower.shape != (self.dim,) or upper.shape != (self.dim,):
+            raise ParameterError(f"domain must be (lower, upper), each of shape ({self.dim},); got shapes {lower.shape}, {upper.shape}")
+        per = np.asarray(self.periodic)
+        if not np.all(np.isfinite(lower[per]) & np.isfinite(upper[per])) or np.any(upper[per] <= lower[per]):
+            raise ParameterError(f"domain must be (lower, upper) with upper > lower (finite) on the periodic axes; got "
+                                 f"lower={_fmt(lower)}, upper={_fmt(upper)}")
+        return lower, upper
 
     @property
     def wall_layers(self) -> int:
@@ -129,6 +151,7 @@ class Scene:
                 vel = np.broadcast_to(vel, pts.shape).copy()
             except ValueError:
                 raise ParameterError(f"{name} must have shape ({self.dim},) or ({len(pts)}, {self.dim}) (one row per point); got {vel.shape}") from None
+            _check_finite_rows(name, vel)
         self._fluid.append(pts)
         self._fluid_v.append(vel)
         return self
@@ -145,6 +168,7 @@ class Scene:
             pts = pts[:, None]
         if pts.ndim != 2 or pts.shape[1] != self.dim:
             raise ParameterError(f"{name} must have shape (N, {self.dim}) in a {self.dim}D scene; got {pts.shape}")
+        _check_finite_rows(name, pts)  # else a raw scipy error at build (or NaN positions)
         return pts
 
     def _corners(self, lower, upper):
@@ -152,6 +176,7 @@ class Scene:
         for name, c in (("lower", lower), ("upper", upper)):
             if c.shape != (self.dim,):
                 raise ParameterError(f"{name} must have shape ({self.dim},) in a {self.dim}D scene; got {c.shape}")
+            check_range(name, c)
         return lower, upper
 
     def add_tank(self, lower, upper, open_top: bool = True):
@@ -161,6 +186,9 @@ class Scene:
         left open when ``open_top``.
         """
         lower, upper = self._corners(lower, upper)
+        if np.any(upper <= lower):  # an inverted box has no inside: it gave no wall particles at all
+            raise ParameterError(f"upper must be > lower in every axis (the tank's inner box); got lower={_fmt(lower)}, "
+                                 f"upper={_fmt(upper)}")
         t = self.wall_layers * self.dx
         lo = np.where(self.periodic, lower, lower - t)
         hi = np.where(self.periodic, upper, upper + t)
@@ -174,7 +202,12 @@ class Scene:
 
     def add_obstacle_box(self, lower, upper):
         """A solid block of wall particles filling [lower, upper]."""
-        self._walls.append(lattice(*self._corners(lower, upper), self.dx))
+        lower, upper = self._corners(lower, upper)
+        pts = lattice(lower, upper, self.dx)
+        if len(pts) == 0:  # inverted or thinner than dx/2: silently no obstacle
+            raise ParameterError(f"the box obstacle holds no lattice point at dx={self.dx:g}: upper must exceed lower by at "
+                                 f"least dx/2 in every axis; got lower={_fmt(lower)}, upper={_fmt(upper)}")
+        self._walls.append(pts)
         return self
 
     def add_obstacle_polygon(self, vertices):
@@ -184,8 +217,14 @@ class Scene:
         from matplotlib.path import Path
 
         v = np.asarray(vertices, float)
+        if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3:  # fewer than 3 vertices enclose nothing
+            raise ParameterError(f"vertices must have shape (N, 2) with N >= 3 (a closed polygon); got {v.shape}")
+        _check_finite_rows("vertices", v)
         pts = lattice(v.min(0), v.max(0), self.dx)
-        self._walls.append(pts[Path(v).contains_points(pts)])
+        pts = pts[Path(v).contains_points(pts)]
+        if len(pts) == 0:
+            raise ParameterError(f"the polygon obstacle holds no lattice point at dx={self.dx:g}: dx must be below the obstacle's size")
+        self._walls.append(pts)
         return self
 
     def add_obstacle_mesh(self, mesh, *, scale: float = 1.0, translate=None, thickness: float | None = None, carve: bool = True):
@@ -296,22 +335,15 @@ class Scene:
             raise ParameterError("the scene has no fluid particles (n_fluid must be >= 1): call add_fluid_block with lower < upper first")
         if eos != "linear":
             check_positive("gamma", gamma)
+        check_range("cfl", cfl, 0.0, 1.0, low_inclusive=False)
+        check_range("skin_factor", skin_factor, 0.0, None)  # NaN gave an empty neighbour list: no interactions
+        if expected_max_velocity is not None:
+            check_range("expected_max_velocity", expected_max_velocity, 0.0, None)
         dim = self.dim
         params = make_params(dim, **param_values)
+        # the ranges of model.PARAM_RANGES (make_params checked them), and one state: scalars, gravity (dim,)
+        check_param_values(params, dim, scalar=True)
         pv = {k: np.asarray(getattr(params, k)) for k in ("dt", "sound_speed", "reference_density", "alpha", "viscosity", "delta", "gravity", "xsph_epsilon", "transport_pressure", "gravitational_constant", "softening", "polytropic_constant", "confinement", "damping")}
-        check_positive("dt", pv["dt"])
-        check_positive("sound_speed", pv["sound_speed"])
-        check_positive("reference_density", pv["reference_density"])
-        check_range("alpha", pv["alpha"], 0.0, None)
-        check_range("viscosity", pv["viscosity"], 0.0, None)
-        check_range("delta", pv["delta"], 0.0, None)
-        check_range("xsph_epsilon", pv["xsph_epsilon"], 0.0, 1.0)
-        check_positive("softening", pv["softening"])
-        check_positive("polytropic_constant", pv["polytropic_constant"])
-        check_range("confinement", pv["confinement"], 0.0, None)
-        check_range("damping", pv["damping"], 0.0, None)
-        if pv["gravity"].shape[-1:] != (dim,):
-            raise ParameterError(f"gravity must be a vector of length {dim}; got shape {pv['gravity'].shape}")
         on = lambda flag, value: bool(np.any(value != 0)) if flag is None else bool(flag)  # noqa: E731
         artificial_viscosity = on(artificial_viscosity, pv["alpha"])
         laminar_viscosity = on(laminar_viscosity, pv["viscosity"])
@@ -410,8 +442,11 @@ class Scene:
         rho0 = float(np.max(pv["reference_density"]))
         mass_np = np.full(cfg.n_total, rho0 * self.dx**dim)
         if particle_mass is not None:
-            pm = np.broadcast_to(np.asarray(particle_mass, float), (cfg.n_fluid,))
+            pm = np.asarray(particle_mass, float)
+            if pm.shape not in ((), (1,), (cfg.n_fluid,)):
+                raise ParameterError(f"particle_mass must be a scalar or have shape ({cfg.n_fluid},) (one per fluid particle); got {pm.shape}")
             check_positive("particle_mass", pm)
+            pm = np.broadcast_to(pm, (cfg.n_fluid,))
             mass_np[: cfg.n_fluid] = pm
         mass = jnp.asarray(mass_np, dtype)
         if initial_density is None:
@@ -510,6 +545,18 @@ class Scene:
                 f"fluid particles must be at least dx/2={0.5 * self.dx:g} from wall particles (particles inside walls): "
                 f"{int(bad.sum())} fluid particles are closer, e.g. at {fluid[bad][0]}"
             )
+
+
+def _check_finite_rows(name, arr):
+    """Refuse non-finite rows of an (N, dim) array, naming the first."""
+    bad = ~np.all(np.isfinite(arr), axis=1)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise ParameterError(f"{name} must be finite; got {_fmt(arr[i])} (row {i}; {int(bad.sum())} non-finite rows)")
+
+
+def _fmt(vec) -> str:
+    return "[" + ", ".join(f"{float(x):g}" for x in np.ravel(vec)) + "]"
 
 
 def _load_mesh(mesh):
