@@ -1,8 +1,10 @@
 """CLI and TOML scenes: a scene runs to H5MD + PNG; malformed scenes give named errors, never a traceback."""
 
+import dataclasses
 import math
 import tomllib
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -11,7 +13,7 @@ from hypothesis import strategies as st
 from particlejax import cli
 from particlejax.core import ParameterError
 from particlejax.core.io import read_trajectory
-from particlejax.dem.scene import DEFAULT_SCENE, SceneError, load_scene_text, scene_from_dict
+from particlejax.dem.scene import DEFAULT_SCENE, SceneError, load_scene_text, run_scene, scene_from_dict
 
 SMALL = """
 [scene]
@@ -144,3 +146,64 @@ def test_dt_fraction_gets_the_same_refusals_as_dt():
     text = DEFAULT_SCENE.replace("dt_fraction = 0.1", "dt_fraction = 0.7")
     with pytest.raises(SceneError, match=r"0\.70 of the critical time step.*allowed: 0 < dt <= 0\.5"):
         scene_from_dict(tomllib.loads(text))
+
+
+def test_a_refused_run_keeps_the_trajectory_already_in_the_output_directory(tmp_path):
+    """`particlejax run` of a scene whose parameters the runner refused truncated the trajectory already in --out
+    (the writer was opened first); every check now comes before the writer, and the loader refuses a local damping
+    coefficient the scene does not enable, naming both keys (it pointed at dem.init(...))."""
+    old = tmp_path / "scene.h5"
+    old.write_bytes(b"an earlier run")
+    damped = SMALL.replace("friction = 0.4", "friction = 0.4\nlocal_damping = 0.5")
+    with pytest.raises(SceneError, match=r"contact.local_damping = 0.5 .*needs scene.local_damping = true"):
+        load_scene_text(damped)
+    scene_file = tmp_path / "damped.toml"
+    scene_file.write_text(damped)
+    assert cli.main(["run", str(scene_file), "--out", str(tmp_path), "--no-progress"]) == 2
+    # a Scene built or edited in Python: run_scene checks its parameters before opening the file
+    scene = load_scene_text(SMALL)
+    edited = dataclasses.replace(scene, params=dataclasses.replace(scene.params, local_damping=jnp.asarray(0.5)))
+    with pytest.raises(ParameterError, match=r"local_damping = 0.5 in the parameters"):
+        run_scene(edited, tmp_path, progress=False)
+    assert old.read_bytes() == b"an earlier run"
+    assert load_scene_text(damped.replace("dt_fraction = 0.2", "dt_fraction = 0.2\nlocal_damping = true")).state.config.local_damping
+
+
+@pytest.mark.parametrize(
+    "output, match",
+    [
+        ('h5md = "a.png"\npng = "a.png"', r"output.h5md must be a file name ending in .h5, .h5md or .hdf5; got 'a.png'"),
+        ('h5md = "a.h5"\npng = "a.h5"', r"output.png must be a file name ending in an image format matplotlib writes \(.*\.png.*; got .a\.h5."),
+        ('h5md = ""', r"output.h5md must be a file name .*got ''"),
+        ('png = "picture"', r"output.png must be a file name ending in an image format"),
+        ('h5md = "../up.h5"', r"output.h5md must be a file name .*\(no directories\)"),
+    ],
+)
+def test_output_names_that_would_clash_or_fail_after_the_run_are_refused(output, match):
+    """h5md = png overwrote the trajectory with the picture, png = "a.h5" failed after the whole run with a raw
+    matplotlib error, h5md = "" with a late h5py one."""
+    with pytest.raises(SceneError, match=match):
+        load_scene_text(SMALL + "[output]\n" + output + "\n")
+    assert load_scene_text(SMALL + '[output]\nh5md = "run.hdf5"\npng = "run.pdf"\n').png == "run.pdf"
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (("counts = [4, 4]", "counts = [4, 4]\nseed = -1"), r"particles.seed must be an integer >= 0; got -1"),
+        (('generator = "lattice"', 'generator = "list"\npositions = [[0.5, 0.5]]'),
+         r"particles.counts belongs to generator = 'lattice', not 'list'"),
+        (('generator = "lattice"', 'generator = "random"\nn = 3'), r"particles.counts belongs to generator = 'lattice', not 'random'"),
+        (("counts = [4, 4]", "counts = [4, 4]\nn = 50"), r"particles.n belongs to generator = 'random', not 'lattice'"),
+        (("open_top = true", "open_top = true\nwalls = false"), r"domain.open_top needs domain.walls = true"),
+        (("radius = 0.08", "radius = { distribution = 'uniform', r_min = 0.05, r_max = 0.08, median = 0.06 }"),
+         r"particles.radius.median belongs to distribution = 'lognormal', not 'uniform'"),
+        (("radius = 0.08", "radius = { distribution = 'lognormal', median = 0.06, sigma = 0.1, r_min = -1.0 }"),
+         r"particles.radius.r_min must be in \(0, inf\); got -1"),
+    ],
+)
+def test_keys_the_scene_would_ignore_or_misread_are_refused(edit, match):
+    """The docstring promises that typos are not swallowed: a key of another generator or distribution (or
+    open_top without walls) was silently ignored, seed = -1 raised a raw numpy error."""
+    with pytest.raises(SceneError, match=match):
+        load_scene_text(SMALL.replace(*edit, 1))

@@ -119,3 +119,18 @@ def test_bad_analysis_input_is_refused():
     state = dem.init([[0.0, 0.0]], R, params, dt=1e-4)
     with pytest.raises(ParameterError, match="volume is required"):
         analysis.love_weber_stress(state, params)
+
+
+def test_fabric_refuses_weights_it_cannot_average_and_normalises_the_normals():
+    """All-zero weights returned a NaN tensor, (2, 2) normals of length 2 a trace of 4 (the docstring says unit
+    normals: a direction, so they are normalised; zero or non-finite ones are refused)."""
+    normals = np.array([[1.0, 0.0], [0.0, 1.0]])
+    with pytest.raises(ParameterError, match=r"fabric weights must be >= 0 with a positive sum"):
+        analysis.fabric(normals, np.zeros(2))
+    with pytest.raises(ParameterError, match=r"fabric weights must be >= 0"):
+        analysis.fabric(normals, [1.0, -0.5])
+    with pytest.raises(ParameterError, match=r"fabric weights must have shape \(2,\) \(one per normal\); got shape \(3,\)"):
+        analysis.fabric(normals, np.ones(3))
+    with pytest.raises(ParameterError, match=r"fabric normals must be finite, non-zero vectors"):
+        analysis.fabric(np.array([[1.0, 0.0], [0.0, 0.0]]))
+    np.testing.assert_allclose(analysis.fabric(2.0 * normals)["tensor"], np.eye(2) / 2)

@@ -237,3 +237,16 @@ def test_bond_stiffness_gradients_match_finite_differences():
             fd = (float(objective(shifted(h))) - float(objective(shifted(-h)))) / (2 * h)
             assert fd != 0.0
             np.testing.assert_allclose(float(getattr(grad, name)), fd, rtol=1e-5, err_msg=name)
+
+
+def test_bond_pairs_must_be_distinct_whole_indices():
+    """pairs = [[0, 1], [1, 0], [0, 1]] made three stacked bonds (three times the stiffness), [[0.7, 1.2]] was
+    truncated to [[0, 1]]: both refused (make_bonds is not reached, nothing is compiled)."""
+    params = _params(2)
+    box = dict(box=[6.0, 6.0], origin=[-3.0, -3.0])
+    state = dem.init([[0.0, 0.0], [1.0, 0.0]], R, params.contact, dt=DT, rotation=True, **box)
+    with pytest.raises(ParameterError, match=r"pairs must not repeat a pair: \[1, 0\] \(row 1\) bonds the same particles as row 0"):
+        dem.bond_contacts(state, params, pairs=[[0, 1], [1, 0], [0, 1]])
+    with pytest.raises(ParameterError, match=r"pairs must be whole particle indices; got \[\[0.7, 1.2\]\]"):
+        dem.bond_contacts(state, params, pairs=[[0.7, 1.2]])
+    assert dem.bond_contacts(state, params, pairs=np.array([[1.0, 0.0]])).bonds.count == 1

@@ -454,3 +454,84 @@ def test_the_tangential_mode_bounds_the_critical_step():
     # k_s = 2/7 k_n (3.5 k_s = k_n): the two modes coincide, and the normal one is the limit as before
     matched = dataclasses.replace(params, shear_stiffness=jnp.asarray(2.0 / 7.0 * k), shear_damping=jnp.asarray(beta / math.sqrt(3.5)))
     assert abs(float(dem.critical_time_step(probe, matched)) / normal - 1) < 1e-5
+
+
+def test_run_refuses_parameters_of_the_other_contact_law():
+    """A state built with LinearContact run with HertzMindlin parameters silently ran Hertz physics while
+    config.contact said "linear" (and the native backend raised a raw AttributeError): refused, naming both laws
+    (check_params is the runner's first call: nothing is compiled)."""
+    linear = dem.LinearContact.create(normal_stiffness=1e4)
+    hertz = dem.HertzMindlin.create(shear_modulus=1e6, poisson_ratio=0.3)
+    two = [[0.0, 0.0, 0.0], [0.25, 0.0, 0.0]]
+    state = dem.init(two, 0.1, linear, dt=1e-5)
+    with pytest.raises(ParameterError, match=r"built for the linear contact law \(LinearContact, .*the parameters are HertzMindlin"):
+        run(dem.step, state, hertz, 10, save_every=10)
+    with pytest.raises(ParameterError, match=r"built for the linear contact law"):
+        state.check_params(dem.DEMParams(hertz))
+    with pytest.raises(ParameterError, match=r"built for the Hertz-Mindlin contact law \(HertzMindlin, .*the parameters are LinearContact"):
+        dem.init(two, 0.1, hertz, dt=1e-5).check_params(linear)
+    # the damping mode is static too: refused before its values are range-checked in the wrong mode
+    per_mass = dem.LinearContact.create(normal_stiffness=1e4, normal_damping=5.0, damping="per_unit_mass")
+    with pytest.raises(ParameterError, match=r"created with damping='per_unit_mass', but the state was built with damping='ratio'"):
+        state.check_params(per_mass)
+    state.check_params(linear)
+
+
+def test_contact_parameters_must_be_scalars():
+    """friction=[0.1, 0.2] for a 3-particle scene ran silently (broadcast over neighbour slots), [0.1, 0.2, 0.3]
+    raised a raw broadcasting error, normal_stiffness=[1e4, 2e4, 3e4] a raw TypeError in init and "abc" a raw
+    ValueError: a single run takes scalars (a sweep vmaps over a stacked batch, whose leaves are then tracers)."""
+    with pytest.raises(ParameterError, match=r"friction must be a scalar \(one value for every contact\); got shape \(2,\)"):
+        dem.LinearContact.create(normal_stiffness=1e4, friction=[0.1, 0.2])
+    with pytest.raises(ParameterError, match=r"normal_stiffness must be a scalar .* got shape \(3,\)"):
+        dem.LinearContact.create(normal_stiffness=[1e4, 2e4, 3e4])
+    with pytest.raises(ParameterError, match=r"normal_stiffness must be a number; got 'abc'"):
+        dem.LinearContact.create(normal_stiffness="abc")
+    with pytest.raises(ParameterError, match=r"poisson_ratio must be a scalar"):
+        dem.HertzMindlin.create(shear_modulus=1e6, poisson_ratio=[0.3, 0.3])
+    with pytest.raises(ParameterError, match=r"gravity must be a vector of 2 or 3 components; got shape \(\)"):
+        dem.LinearContact.create(normal_stiffness=1e4, gravity=-9.81)
+    plain = dem.LinearContact.create(normal_stiffness=1e4)
+    state = dem.init([[0.0, 0.0, 0.0], [0.25, 0.0, 0.0], [0.6, 0.0, 0.0]], 0.1, plain, dt=1e-5)
+    with pytest.raises(ParameterError, match=r"shear_damping must be a scalar .* got shape \(3,\)"):
+        state.check_params(dataclasses.replace(plain, shear_damping=jnp.zeros(3)))  # what run calls first
+    # traced values pass: grad and vmap over the constructor's arguments still work
+    assert float(jax.grad(lambda k: dem.LinearContact.create(normal_stiffness=k).normal_stiffness)(1e4)) == 1.0
+    stacked = jax.vmap(lambda mu: dem.LinearContact.create(normal_stiffness=1e4, friction=mu).friction)(jnp.asarray([0.1, 0.2]))
+    assert stacked.shape == (2,)
+
+
+def test_init_refuses_malformed_arguments_naming_them():
+    """Each of these was accepted (NaN velocities that rollout carried, a NaN origin that bypassed the
+    outside-the-domain check, a NaN or negative max_initial_overlap that disabled the overlap check, a fractional
+    min_neighbours) or raised a raw numpy/TypeError."""
+    params = dem.LinearContact.create(normal_stiffness=1e4, friction=0.3)
+    two = [[0.0, 0.0, 0.0], [0.25, 0.0, 0.0]]
+    cases = [
+        (dict(velocity=np.full((2, 3), np.nan)), r"velocity must be finite"),
+        (dict(velocity=np.full((2, 3), np.inf)), r"velocity must be finite"),
+        (dict(angular_velocity=np.full((2, 3), np.nan)), r"angular_velocity must be finite"),
+        (dict(dt=[1e-5, 2e-5]), r"dt must be a scalar; got shape \(2,\)"),
+        (dict(dt="1e-5"), r"dt must be a number; got '1e-5'"),
+        (dict(capacity_multiplier=np.nan), r"capacity_multiplier must be finite and in \[1, inf\)"),
+        (dict(box=[1.0, 1.0]), r"box must be a scalar or 3 values \(one per axis\); got shape \(2,\)"),
+        (dict(box=[1.0, 1.0, 1.0], origin=[0.0, 0.0]), r"origin must be a scalar or 3 values .* got shape \(2,\)"),
+        (dict(box=[1.0, 1.0], periodic=True), r"box must be a scalar or 3 values"),
+        (dict(box=[1.0, 1.0, 1.0], origin=[np.nan, 0.0, 0.0]), r"origin must be finite"),
+        (dict(max_initial_overlap=np.nan), r"max_initial_overlap must be in \[0, inf\]; got nan"),
+        (dict(max_initial_overlap=-1.0), r"max_initial_overlap must be in \[0, inf\]; got -1"),
+        (dict(min_neighbours=2.5), r"min_neighbours must be an integer >= 0; got 2.5"),
+    ]
+    for kwargs, match in cases:
+        kwargs = {"dt": 1e-5, **kwargs}
+        with pytest.raises(ParameterError, match=match):
+            dem.init(two, 0.1, params, **kwargs)
+    assert dem.init(two, 0.1, params, dt=1e-5, max_initial_overlap=math.inf, min_neighbours=np.int64(1)).n_particles == 2
+
+
+def test_box_walls_refuse_an_inverted_box():
+    """upper < lower made walls facing outwards, and init then blamed the particles ("overlaps wall")."""
+    with pytest.raises(ParameterError, match=r"box_walls needs upper > lower on every axis; got lower \[1.0, 0.0, 0.0\], upper \[0.0, 1.0, 1.0\]"):
+        dem.box_walls([1, 0, 0], [0, 1, 1])
+    with pytest.raises(ParameterError, match=r"box_walls needs finite corners"):
+        dem.box_walls([0, 0, np.nan], [1, 1, 1])

@@ -49,3 +49,34 @@ def test_bad_generator_input():
         generate.radii_from_sieve(10, [2, 1], [0, 1])
     with pytest.raises(ParameterError, match="r_max must be >= r_min"):
         generate.radii_uniform(10, 0.2, 0.1)
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: generate.radii_uniform(3, 0.1, float("nan")), r"r_max must be finite"),
+        (lambda: generate.radii_uniform(3, 0.1, float("inf")), r"r_max must be finite"),
+        (lambda: generate.radii_uniform(-1, 0.1, 0.2), r"n must be an integer >= 1; got -1"),
+        (lambda: generate.radii_uniform(2.7, 0.1, 0.2), r"n must be an integer >= 1; got 2.7"),
+        (lambda: generate.radii_lognormal(0, 0.1, 0.2), r"n must be an integer >= 1; got 0"),
+        (lambda: generate.radii_lognormal(3, 0.1, 0.2, r_min=-1.0), r"r_min must be in \(0, inf\); got -1"),
+        (lambda: generate.radii_from_sieve(2.5, [1.0, 2.0], [0.0, 1.0]), r"n must be an integer >= 1"),
+        (lambda: generate.random_packing(np.array([]), [0, 0], [1, 1]), r"radii must hold at least one radius"),
+        (lambda: generate.random_packing(np.array([0.1]), [0, 0], [1, 1, 1]),
+         r"lower and upper must be corners of 2 or 3 coordinates each; got shapes \(2,\) and \(3,\)"),
+        (lambda: generate.random_packing(np.array([0.1]), [0, 0], [1, np.nan]), r"upper must be finite"),
+        (lambda: generate.cubic_lattice([2, 2], 1.0, origin=[0, 0, 0]), r"origin must have 2 coordinates \(one per axis\); got shape \(3,\)"),
+        (lambda: generate.cubic_lattice([2.5, 2], 1.0), r"counts must be 2 or 3 integers >= 1; got \[2.5, 2"),
+        (lambda: generate.hexagonal_lattice([2, 2, 2], 1.0), r"counts must be 2 integers >= 1"),
+        (lambda: generate.hexagonal_lattice([0, 3], 1.0), r"counts must be 2 integers >= 1; got \[0"),
+        (lambda: generate.hexagonal_lattice([-1, 3], 1.0), r"counts must be 2 integers >= 1"),
+        (lambda: generate.hexagonal_lattice([2, 2], 1.0, origin=[0.0]), r"origin must have 2 coordinates"),
+    ],
+)
+def test_malformed_generator_input_is_refused_naming_it(make, match):
+    """Each raised a raw numpy error (OverflowError, broadcasting, unpacking) or silently returned an empty or
+    truncated result (n = 2.7 drew 2 radii, counts = [2.5, 2] made 4 sites, hexagonal counts [0, 3] none)."""
+    with pytest.raises(ParameterError, match=match):
+        make()
+    assert generate.cubic_lattice([2.0, 2], 1.0).shape == (4, 2)  # whole numbers as floats are fine
+    assert generate.radii_uniform(np.int64(3), 0.1, 0.1).shape == (3,)

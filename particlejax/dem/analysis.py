@@ -239,7 +239,7 @@ def _anisotropy_scalar(dev: np.ndarray) -> float:
 
 
 def fabric(normals: np.ndarray, weights: np.ndarray | None = None) -> dict[str, np.ndarray | float]:
-    """Fabric tensor of unit ``normals`` (M, dim), its deviator and scalar anisotropy (module doc).
+    """Fabric tensor of ``normals`` (M, dim; normalised to unit length), its deviator and scalar anisotropy (module doc).
 
     With ``weights`` (e.g. normal forces) this is the weighted tensor
     ``sum w n n / sum w``, whose anisotropy (minus the geometric one) is the
@@ -249,7 +249,17 @@ def fabric(normals: np.ndarray, weights: np.ndarray | None = None) -> dict[str, 
     if normals.ndim != 2 or normals.shape[0] == 0:
         raise ParameterError("fabric needs at least one contact normal, as an (M, dim) array")
     dim = normals.shape[1]
+    # unit normals: a direction only (a normal of length 2 gave trace 4)
+    length = np.linalg.norm(normals, axis=1)
+    if not np.all(np.isfinite(length)) or np.any(length == 0):
+        raise ParameterError("fabric normals must be finite, non-zero vectors (they are normalised to unit length)")
+    normals = normals / length[:, None]
     w = np.ones(len(normals)) if weights is None else np.asarray(weights, float)
+    if w.shape != (len(normals),):
+        raise ParameterError(f"fabric weights must have shape ({len(normals)},) (one per normal); got shape {w.shape}")
+    if not np.all(np.isfinite(w)) or np.any(w < 0) or not w.sum() > 0:  # all-zero weights gave a NaN tensor
+        raise ParameterError(f"fabric weights must be >= 0 with a positive sum (finite); got sum {w.sum():g}, "
+                             f"smallest {w.min():g}")
     tensor = np.einsum("m,ma,mb->ab", w, normals, normals) / w.sum()
     dev = (4.0 if dim == 2 else 7.5) * (tensor - np.eye(dim) / dim)
     evals, evecs = np.linalg.eigh(dev)
@@ -360,7 +370,8 @@ def frame_statistics(state: DEMState, params, volume: float | None = None) -> di
     out = {"stress": stress, "counts": contact_counts(state, params), "coordination": coordination_number(state, params)}
     if len(c["i"]):
         out["fabric"] = fabric(c["normal"])
-        weighted = fabric(c["normal"], np.maximum(c["normal_force"], 0.0) + 1e-300)
+        # float64: 1e-300 (no force anywhere: the geometric fabric) vanishes in float32, and the weights with it
+        weighted = fabric(c["normal"], np.maximum(np.asarray(c["normal_force"], np.float64), 0.0) + 1e-300)
         out["force_anisotropy"] = weighted["anisotropy"]
         out["polar"] = polar_distribution(c["normal"], c["normal_force"])
         out["pdf"] = force_pdf(c["normal_force"]) if np.any(c["normal_force"] > 0) else None

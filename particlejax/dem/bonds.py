@@ -245,9 +245,23 @@ def bond_contacts(state: DEMState, params, *, gap: float = 0.0, pairs=None, allo
         keep = i < j
         i, j = i[keep], j[keep]
     else:
-        pairs = np.asarray(pairs, dtype=np.int64)
+        try:
+            given = np.asarray(pairs, dtype=float)
+        except (TypeError, ValueError):
+            raise ParameterError(f"pairs must be an (B, 2) array of distinct particle indices in [0, {n - 1}]") from None
+        if not np.all(given == np.round(given)):  # an int cast truncated [[0.7, 1.2]] to [[0, 1]]
+            raise ParameterError(f"pairs must be whole particle indices; got {np.asarray(pairs).tolist()}")
+        pairs = given.astype(np.int64)
         if pairs.ndim != 2 or pairs.shape[1] != 2 or np.any(pairs < 0) or np.any(pairs >= n) or np.any(pairs[:, 0] == pairs[:, 1]):
             raise ParameterError(f"pairs must be an (B, 2) array of distinct particle indices in [0, {n - 1}]")
+        # a repeated pair (either order) stacked bonds: several times the stiffness, and a lower critical step
+        key = np.sort(pairs, axis=1)
+        _, first_row, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        repeated = np.nonzero(first_row[inverse.ravel()] != np.arange(len(pairs)))[0]
+        if repeated.size:
+            row = int(repeated[0])
+            raise ParameterError(f"pairs must not repeat a pair: {pairs[row].tolist()} (row {row}) bonds the same particles "
+                                 f"as row {int(first_row[inverse.ravel()[row]])}")
         i, j = pairs[:, 0], pairs[:, 1]
     d = pos[j] - pos[i]
     if box is not None:

@@ -11,7 +11,31 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from particlejax.core import ParameterError, check_positive, check_range
+from particlejax.core import ParameterError, check_integer, check_positive, check_range
+
+
+def _counts(counts, dims: tuple[int, ...]) -> list[int]:
+    """Sites per axis: whole numbers >= 1 (int() truncated 2.5 to 2; 0 or -1 gave an empty lattice)."""
+    what = " or ".join(str(d) for d in dims)
+    try:
+        arr = np.asarray(counts, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if (arr is None or arr.ndim != 1 or arr.size not in dims or not np.all(np.isfinite(arr)) or np.any(arr < 1)
+            or np.any(arr != np.round(arr))):
+        shown = list(counts) if isinstance(counts, (list, tuple, np.ndarray)) else counts
+        raise ParameterError(f"counts must be {what} integers >= 1; got {shown}")
+    return [int(c) for c in arr]
+
+
+def _origin(origin, dim: int, spacing: float) -> np.ndarray:
+    if origin is None:
+        return np.full(dim, 0.5 * spacing)
+    arr = np.asarray(origin, float)
+    if arr.shape != (dim,):
+        raise ParameterError(f"origin must have {dim} coordinates (one per axis); got shape {arr.shape}")
+    check_range("origin", arr)  # finite
+    return arr
 
 
 def cubic_lattice(counts: Sequence[int], spacing: float, origin: Sequence[float] | None = None,
@@ -25,13 +49,11 @@ def cubic_lattice(counts: Sequence[int], spacing: float, origin: Sequence[float]
       jitter: uniform random displacement in [-jitter, jitter] (>= 0, < spacing/2).
       jitter_axes: axes that are jittered (default: all).
     """
-    counts = [int(c) for c in counts]
-    if len(counts) not in (2, 3) or min(counts) < 1:
-        raise ParameterError(f"counts must be 2 or 3 integers >= 1; got {counts}")
+    counts = _counts(counts, (2, 3))
     check_positive("spacing", spacing)
     check_range("jitter", jitter, 0.0, 0.5 * spacing, high_inclusive=False)
     dim = len(counts)
-    origin = np.full(dim, 0.5 * spacing) if origin is None else np.asarray(origin, float)
+    origin = _origin(origin, dim, spacing)
     grid = np.stack(np.meshgrid(*[np.arange(c) for c in counts], indexing="ij"), -1).reshape(-1, dim)
     pos = origin + spacing * grid
     if jitter > 0:
@@ -43,9 +65,9 @@ def cubic_lattice(counts: Sequence[int], spacing: float, origin: Sequence[float]
 
 def hexagonal_lattice(counts: Sequence[int], spacing: float, origin: Sequence[float] | None = None) -> np.ndarray:
     """Dense 2D hexagonal lattice (rows offset by half a spacing)."""
-    nx, ny = (int(c) for c in counts)
+    nx, ny = _counts(counts, (2,))
     check_positive("spacing", spacing)
-    origin = np.full(2, 0.5 * spacing) if origin is None else np.asarray(origin, float)
+    origin = _origin(origin, 2, spacing)
     i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     x = spacing * (i + 0.5 * (j % 2))
     y = spacing * math.sqrt(3.0) / 2.0 * j
@@ -54,7 +76,10 @@ def hexagonal_lattice(counts: Sequence[int], spacing: float, origin: Sequence[fl
 
 def radii_uniform(n: int, r_min: float, r_max: float, seed: int = 0) -> np.ndarray:
     """n radii uniform in [r_min, r_max]."""
+    check_integer("n", n, 1)
     check_positive("r_min", r_min)
+    if not math.isfinite(r_max):  # numpy raised a raw OverflowError
+        raise ParameterError(f"r_max must be finite and >= r_min = {r_min}; got {r_max}")
     if r_max < r_min:
         raise ParameterError(f"r_max must be >= r_min = {r_min}; got {r_max}")
     return np.random.default_rng(seed).uniform(r_min, r_max, int(n))
@@ -63,8 +88,11 @@ def radii_uniform(n: int, r_min: float, r_max: float, seed: int = 0) -> np.ndarr
 def radii_lognormal(n: int, median: float, sigma: float, r_min: float | None = None, r_max: float | None = None,
                     seed: int = 0) -> np.ndarray:
     """n radii from a lognormal distribution (median, log-standard deviation sigma), optionally truncated."""
+    check_integer("n", n, 1)
     check_positive("median", median)
     check_range("sigma", sigma, 0.0)
+    if r_min is not None:  # a negative bound was accepted (radii are > 0 anyway)
+        check_positive("r_min", r_min)
     rng = np.random.default_rng(seed)
     lo = 0.0 if r_min is None else r_min
     hi = np.inf if r_max is None else r_max
@@ -99,6 +127,7 @@ def radii_from_sieve(n: int, sizes: Sequence[float], passing: Sequence[float], s
     Within each sieve interval the diameter is log-uniform.  A mass-based curve
     is converted to numbers by weighting with d^-3.
     """
+    check_integer("n", n, 1)
     sizes = np.asarray(sizes, float)
     passing = np.asarray(passing, float)
     if sizes.ndim != 1 or sizes.size < 2 or sizes.shape != passing.shape:
@@ -133,9 +162,15 @@ def random_packing(radii: np.ndarray, lower: Sequence[float], upper: Sequence[fl
     random sequential addition limit is ~38% volume fraction in 3D, ~55% in 2D).
     """
     radii = np.asarray(radii, float)
+    if radii.ndim != 1 or radii.size == 0:
+        raise ParameterError(f"radii must hold at least one radius, as a 1-D array; got shape {radii.shape}")
     check_positive("radii", radii)
     lower = np.asarray(lower, float)
     upper = np.asarray(upper, float)
+    if lower.shape != upper.shape or lower.shape not in ((2,), (3,)):
+        raise ParameterError(f"lower and upper must be corners of 2 or 3 coordinates each; got shapes {lower.shape} and {upper.shape}")
+    check_range("lower", lower)  # finite: a NaN corner raised a raw OverflowError
+    check_range("upper", upper)
     dim = lower.size
     side = upper - lower
     if np.any(side <= 2 * radii.max()):

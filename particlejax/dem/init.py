@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError, check_positive, check_range
+from particlejax.core import ParameterError, check_integer, check_positive, check_range
 from particlejax.core import neighbors as nbr
 from particlejax.dem.params import ContactParams, LinearContact, split, validate
 from particlejax.dem.state import DEMConfig, DEMState, Walls
@@ -49,6 +49,10 @@ def box_walls(lower: Sequence[float], upper: Sequence[float], open_top: bool = F
     upper = np.asarray(upper, float)
     if lower.ndim != 1 or lower.shape != upper.shape or lower.size not in (2, 3):
         raise ParameterError(f"box_walls needs lower and upper corners of the same length 2 or 3; got shapes {lower.shape} and {upper.shape}")
+    if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper))):
+        raise ParameterError(f"box_walls needs finite corners; got lower {lower.tolist()}, upper {upper.tolist()}")
+    if np.any(upper <= lower):  # the walls would face outwards, and init blamed the particles ("overlaps wall")
+        raise ParameterError(f"box_walls needs upper > lower on every axis; got lower {lower.tolist()}, upper {upper.tolist()}")
     dim = lower.size
     points, normals = [], []
     for axis in range(dim):
@@ -162,8 +166,17 @@ def init(
     radius = jnp.broadcast_to(jnp.asarray(radius, dtype=float), (n,))
     check_positive("radius", radius)
     check_positive("density", density)
+    _check_number("dt", dt)
     check_positive("dt", dt)
     check_positive("position_resolution", position_resolution)
+    _check_number("capacity_multiplier", capacity_multiplier)
+    check_range("capacity_multiplier", capacity_multiplier, 1.0)
+    # inf switches the overlap checks off; NaN or a negative limit did so silently (every comparison False)
+    _check_number("max_initial_overlap", max_initial_overlap)
+    if not float(max_initial_overlap) >= 0:
+        raise ParameterError(f"max_initial_overlap must be in [0, inf]; got {float(max_initial_overlap):g}")
+    if min_neighbours is not None:
+        check_integer("min_neighbours", min_neighbours, 0)
     declared = getattr(split(params)[0], "damping", None)
     if damping is None:
         damping = declared or "ratio"
@@ -174,6 +187,11 @@ def init(
     full_params = params
     params, rolling_params, _ = split(params)
     fixed_arr, fixed_axes = fixed_masks(fixed, n, dim)
+    # non-finite starts: run catches them, rollout (under grad) would carry them silently
+    if velocity is not None:
+        velocity = _finite_array("velocity", velocity, (n, dim))
+    if angular_velocity is not None:
+        angular_velocity = _finite_array("angular_velocity", angular_velocity, (n, 3) if dim == 3 else (n,))
     if backend == "native":  # before any allocation: refuse early, naming the feature
         _check_native(full_params, periodic=bool(periodic), local_damping=bool(local_damping),
                       meshes=bool(meshes is not None and (not isinstance(meshes, (list, tuple)) or len(meshes))),
@@ -215,9 +233,9 @@ def init(
     if periodic:
         if box is None:
             raise ParameterError("box (side lengths) is required when periodic=True")
-        box_arr = np.broadcast_to(np.asarray(box, float), (dim,)).copy()
+        box_arr = _per_axis("box", box, dim)
         check_positive("box", box_arr)
-        origin_arr = np.zeros(dim) if origin is None else np.broadcast_to(np.asarray(origin, float), (dim,)).copy()
+        origin_arr = np.zeros(dim) if origin is None else _per_axis("origin", origin, dim)
         # minimum image: a pair closer than the contact distance 2 r_max through two images at once (or a
         # particle touching its own image) is counted once, with the wrong force
         small = box_arr <= 4.0 * r_np.max()
@@ -235,9 +253,9 @@ def init(
             lo = np.minimum(lo, walls_np.min(axis=0))
             hi = np.maximum(hi, walls_np.max(axis=0))
         if box is not None:
-            box_arr = np.broadcast_to(np.asarray(box, float), (dim,)).copy()
+            box_arr = _per_axis("box", box, dim)
             check_positive("box", box_arr)
-            origin_arr = np.zeros(dim) if origin is None else np.broadcast_to(np.asarray(origin, float), (dim,)).copy()
+            origin_arr = np.zeros(dim) if origin is None else _per_axis("origin", origin, dim)
             outside = np.any((pos_np < origin_arr) | (pos_np > origin_arr + box_arr), axis=1)
             if np.any(outside):
                 raise ParameterError(
@@ -255,7 +273,6 @@ def init(
     cutoff = 2.0 * float(r_np.max())
     if min_neighbours is None:
         min_neighbours = min(16 if dim == 3 else 8, n - 1)
-    check_range("min_neighbours", min_neighbours, 0.0)
     neighbor_fns = nbr.neighbor_list(
         disp, box_arr, cutoff, float(skin), capacity_multiplier, periodic=periodic, origin=origin_arr,
         min_capacity=min_neighbours,
@@ -326,6 +343,43 @@ def init(
         state = dataclasses.replace(state, meshes=mesh_walls)
     check_time_step(state, full_params, allow_unstable_dt)
     return dataclasses.replace(state, allow_unstable_dt=bool(allow_unstable_dt))  # runs check it again unless allowed
+
+
+def _check_number(name: str, value) -> None:
+    """One real number (a string converted silently, an array failed later with a raw TypeError)."""
+    if isinstance(value, (str, bytes)):
+        raise ParameterError(f"{name} must be a number; got {value!r}")
+    try:
+        shape = np.shape(np.asarray(value, dtype=float))
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name} must be a number; got {value!r}") from None
+    if shape != ():
+        raise ParameterError(f"{name} must be a scalar; got shape {shape}")
+
+
+def _per_axis(name: str, value, dim: int) -> np.ndarray:
+    """A scalar or one finite value per axis, as a (dim,) array (a wrong length was a raw broadcast error)."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name} must be a scalar or {dim} numbers (one per axis); got {value!r}") from None
+    if arr.shape not in ((), (dim,)):
+        raise ParameterError(f"{name} must be a scalar or {dim} values (one per axis); got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):  # a NaN origin let every particle pass the outside-the-domain check
+        raise ParameterError(f"{name} must be finite; got {arr.tolist()}")
+    return np.broadcast_to(arr, (dim,)).copy()
+
+
+def _finite_array(name: str, value, shape: tuple) -> jax.Array:
+    try:
+        arr = jnp.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name} must be an array of numbers of shape {shape}; got {value!r}") from None
+    if arr.shape != shape:
+        raise ParameterError(f"{name} must have shape {shape}; got {arr.shape}")
+    if not np.all(np.isfinite(np.asarray(arr))):
+        raise ParameterError(f"{name} must be finite; got {int(np.sum(~np.isfinite(np.asarray(arr))))} NaN/Inf value(s)")
+    return arr
 
 
 def fixed_masks(fixed, n: int, dim: int):

@@ -74,9 +74,10 @@ class LinearContact:
     ) -> "LinearContact":
         """Validated constructor (``damping`` says how to read the damping values: "ratio", the default, or
         "per_unit_mass"; kept for :func:`particlejax.dem.init`)."""
+        _check_scalars(normal_stiffness=normal_stiffness, shear_stiffness=shear_stiffness)
         check_positive("normal_stiffness", normal_stiffness)
         check_range("shear_stiffness", shear_stiffness, 0.0)
-        check_range("gravity", gravity)  # finite
+        _check_gravity(gravity)
         _check_common(normal_damping, shear_damping, friction, local_damping, damping)
         values = map(_as_float, (normal_stiffness, shear_stiffness, normal_damping, shear_damping, friction, gravity, local_damping))
         return LinearContact(*values, damping=damping)
@@ -112,9 +113,10 @@ class HertzMindlin:
         local_damping=0.0,
         damping: str | None = None,
     ) -> "HertzMindlin":
+        _check_scalars(shear_modulus=shear_modulus, poisson_ratio=poisson_ratio)
         check_positive("shear_modulus", shear_modulus)
         check_range("poisson_ratio", poisson_ratio, -1.0, 0.5, low_inclusive=False, high_inclusive=False)
-        check_range("gravity", gravity)  # finite
+        _check_gravity(gravity)
         _check_common(normal_damping, shear_damping, friction, local_damping, damping)
         values = map(_as_float, (shear_modulus, poisson_ratio, normal_damping, shear_damping, friction, gravity, local_damping))
         return HertzMindlin(*values, damping=damping)
@@ -125,9 +127,39 @@ ContactParams = LinearContact | HertzMindlin
 
 def _check_common(normal_damping, shear_damping, friction, local_damping, damping: str) -> None:
     """Checks shared by both contact laws: damping values, friction, local damping."""
+    _check_scalars(normal_damping=normal_damping, shear_damping=shear_damping, friction=friction, local_damping=local_damping)
     _check_damping(normal_damping, shear_damping, damping)
     check_range("friction", friction, 0.0)
     check_range("local_damping", local_damping, 0.0, 1.0, high_inclusive=False)
+
+
+def _check_scalars(**values) -> None:
+    """Every contact value is one number for every contact: an array was broadcast over the neighbour slots
+    (meaningless) or failed deep in init.  Tracers pass: a vmapped sweep's leaves are per-member scalars there,
+    and a concrete stacked batch goes to the batched step, not through here."""
+    for name, value in values.items():
+        if isinstance(value, jax.core.Tracer):
+            continue
+        if isinstance(value, (str, bytes)):
+            raise ParameterError(f"{name} must be a number; got {value!r}")
+        try:
+            shape = np.shape(np.asarray(value, dtype=float))
+        except (TypeError, ValueError):
+            raise ParameterError(f"{name} must be a number; got {value!r}") from None
+        if shape != ():
+            raise ParameterError(f"{name} must be a scalar (one value for every contact); got shape {shape}")
+
+
+def _check_gravity(gravity) -> None:
+    if isinstance(gravity, jax.core.Tracer):
+        return
+    try:
+        shape = np.shape(np.asarray(gravity, dtype=float))
+    except (TypeError, ValueError):
+        raise ParameterError(f"gravity must be a vector of 2 or 3 numbers; got {gravity!r}") from None
+    if shape not in ((2,), (3,)):
+        raise ParameterError(f"gravity must be a vector of 2 or 3 components; got shape {shape}")
+    check_range("gravity", gravity)  # finite
 
 
 def _check_damping(normal, shear, damping: str | None) -> None:

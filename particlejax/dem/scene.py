@@ -17,8 +17,9 @@ Format (all lengths, times and masses in one consistent unit system)::
     periodic = false         # periodic box = [domain] upper - lower
     damping_form = "ratio"   # "ratio" (beta) or "per_unit_mass" (LAMMPS gamma)
     skin = 0.2               # neighbour skin (default: 0.2 mean diameter)
+    local_damping = false    # PFC local damping (true: contact.local_damping is applied)
 
-    [domain]                 # box walls on every face (open_top leaves the +z/+y face open)
+    [domain]                 # box walls on every face (open_top, with walls, leaves the +z/+y face open)
     lower = [0, 0, 0]
     upper = [10, 10, 20]
     walls = true
@@ -37,7 +38,7 @@ Format (all lengths, times and masses in one consistent unit system)::
     angular_velocity = [0, 0, 0]   # optional, about centre (default: the vertex mean)
     centre = [0, 0, 0]       # optional
 
-    [particles]
+    [particles]              # a key of another generator (e.g. counts with "list") is an error
     generator = "lattice"    # "lattice", "random" or "list"
     counts = [8, 8, 8]       # lattice: sites per axis
     spacing = 1.2            # lattice spacing
@@ -48,7 +49,7 @@ Format (all lengths, times and masses in one consistent unit system)::
     radius = 0.5             # or a table, see [particles.radius]
     density = 2500.0
     velocity = [0, 0, 0]     # initial velocity of every particle (optional)
-    seed = 0
+    seed = 0                 # >= 0
 
     [particles.radius]       # a size distribution instead of a fixed radius
     distribution = "uniform" # "uniform" (r_min, r_max), "lognormal" (median, sigma[, r_min, r_max]),
@@ -61,10 +62,14 @@ Format (all lengths, times and masses in one consistent unit system)::
     normal_damping = 0.2
     shear_damping = 0.0
     friction = 0.5
+    local_damping = 0.0      # alpha in [0, 1); > 0 needs scene.local_damping = true
 
-    [output]
-    h5md = "scene.h5"        # relative to the output directory
-    png = "scene.png"
+    [output]                 # file names in the output directory (no directories)
+    h5md = "scene.h5"        # .h5, .h5md or .hdf5 (the XDMF sidecar gets .xdmf)
+    png = "scene.png"        # any image format matplotlib writes: .png, .pdf, .svg, ...
+
+Every check is made when the scene is loaded (and again by :func:`run_scene` before it opens the
+trajectory file), so a refused scene never truncates an earlier run's output.
 """
 
 from __future__ import annotations
@@ -78,7 +83,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError
+from particlejax.core import ParameterError, SimulationError, check_integer
 
 
 class SceneError(ParameterError):
@@ -244,6 +249,9 @@ def scene_from_dict(data: dict) -> Scene:
         raise
     except ParameterError as exc:
         raise SceneError(f"contact: {exc}") from None
+    if contact.get("local_damping", 0.0) > 0 and not scene.get("local_damping", False):
+        raise SceneError(f"contact.local_damping = {contact['local_damping']:g} needs scene.local_damping = true "
+                         "(without it the state has no local damping and the coefficient would be ignored)")
 
     # domain and walls
     lower = upper = None
@@ -257,6 +265,9 @@ def scene_from_dict(data: dict) -> Scene:
     periodic = scene.get("periodic", False)
     if periodic and lower is None:
         raise SceneError("scene.periodic = true needs a [domain] (the periodic box)")
+    if domain.get("open_top") and not domain.get("walls", not periodic):  # no box walls: open_top would be ignored
+        raise SceneError("domain.open_top needs domain.walls = true (the box walls; "
+                         f"{'scene.periodic = true has none' if periodic else 'domain.walls = false'})")
     wall_points, wall_normals, wall_velocities = [], [], []
     if domain.get("walls", not periodic) and lower is not None:
         if periodic:
@@ -284,6 +295,8 @@ def scene_from_dict(data: dict) -> Scene:
 
     # particles
     seed = particles.get("seed", 0)
+    if seed < 0:
+        raise SceneError(f"particles.seed must be an integer >= 0; got {seed}")
     generator = particles["generator"]
     radius_spec = particles["radius"]
     try:
@@ -310,14 +323,39 @@ def scene_from_dict(data: dict) -> Scene:
             state = dataclasses.replace(state, dt=jnp.asarray(dt, dtype=state.dt.dtype), allow_unstable_dt=False)
             # the same refusals as an explicit dt (e.g. above 0.5 of critical for linear contacts)
             dem.check_time_step(state, params)
+        state.check_params(params)  # what the runner checks first, so that a loaded scene runs
     except SceneError:
         raise
     except ParameterError as exc:
         raise SceneError(str(exc)) from None
 
+    h5md, png = _output_names(output.get("h5md", "scene.h5"), output.get("png", "scene.png"))
     description = {k: v for k, v in data.items()}
-    return Scene(state, params, steps, save_every, output.get("h5md", "scene.h5"), output.get("png", "scene.png"),
-                 scene.get("title", "particlejax DEM scene"), description)
+    return Scene(state, params, steps, save_every, h5md, png, scene.get("title", "particlejax DEM scene"), description)
+
+
+_H5MD_SUFFIXES = (".h5", ".h5md", ".hdf5")
+
+
+def _output_names(h5md: str, png: str) -> tuple[str, str]:
+    """[output] h5md and png, checked (see :func:`_output_name`)."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    images = tuple(f".{ext}" for ext in FigureCanvasBase.get_supported_filetypes())
+    return (_output_name("output.h5md", h5md, _H5MD_SUFFIXES, ".h5, .h5md or .hdf5"),
+            _output_name("output.png", png, images, f"an image format matplotlib writes ({', '.join(images)})"))
+
+
+def _output_name(path: str, name: str, suffixes: tuple[str, ...], allowed: str) -> str:
+    """A file name in the output directory with a suffix from ``suffixes``: checked before the run, because a
+    bad name failed only after it (matplotlib, h5py), and h5md = png overwrote the trajectory with the picture
+    (the two suffix sets are disjoint, and neither holds the trajectory's .xdmf sidecar)."""
+    if name in ("", ".", "..") or Path(name).name != name or "\\" in name:
+        raise SceneError(f"{path} must be a file name ending in {allowed}, written into the output directory "
+                         f"(no directories); got {name!r}")
+    if Path(name).suffix.lower() not in suffixes or not Path(name).stem:
+        raise SceneError(f"{path} must be a file name ending in {allowed}; got {name!r}")
+    return name
 
 
 def _meshes(raw) -> list:
@@ -343,7 +381,18 @@ def _meshes(raw) -> list:
     return specs
 
 
+# keys that only one generator / distribution reads: given to another they were silently ignored
+_GENERATOR_KEYS = {"counts": "lattice", "spacing": "lattice", "origin": "lattice", "jitter": "lattice", "n": "random",
+                   "positions": "list"}
+_DISTRIBUTION_KEYS = {"uniform": ("r_min", "r_max"), "lognormal": ("median", "sigma", "r_min", "r_max"),
+                      "sieve": ("sizes", "passing")}
+
+
 def _particles(particles, generator, radius_spec, dim, seed, lower, upper, periodic, generate):
+    if generator in ("lattice", "random", "list"):
+        for key, owner in _GENERATOR_KEYS.items():
+            if key in particles and owner != generator:
+                raise SceneError(f"particles.{key} belongs to generator = '{owner}', not '{generator}'")
     if generator == "lattice":
         for key in ("counts", "spacing"):
             if key not in particles:
@@ -394,6 +443,13 @@ def _radii(spec, n, seed, generate):
     for key in need[kind]:
         if key not in spec:
             raise SceneError(f"missing required key particles.radius.{key} (distribution = '{kind}')")
+    for key in spec:
+        if key != "distribution" and key not in _DISTRIBUTION_KEYS[kind]:
+            owner = next(k for k, keys in _DISTRIBUTION_KEYS.items() if key in keys)
+            raise SceneError(f"particles.radius.{key} belongs to distribution = '{owner}', not '{kind}'")
+    for key in ("r_min", "r_max", "median"):
+        if key in spec:
+            _positive(f"particles.radius.{key}", spec[key])
     if kind == "uniform":
         return generate.radii_uniform(n, spec["r_min"], spec["r_max"], seed)
     if kind == "lognormal":
@@ -453,11 +509,21 @@ def run_scene(scene: Scene, out_dir: str | Path, progress: bool | None = None) -
     from particlejax.core.runner import run
     from particlejax.dem import step
 
+    state = scene.state
+    # every check the runner makes before the writer is opened: H5MDWriter truncates an earlier trajectory
+    state.check_params(scene.params)
+    check_integer("scene.steps", scene.steps, 1)
+    check_integer("scene.save_every", scene.save_every, 1)
+    if scene.steps % scene.save_every:
+        raise SceneError(f"scene.save_every must divide scene.steps ({scene.steps}); got {scene.save_every}")
+    bad = [name for name, value in state.health().items() if not np.all(np.isfinite(np.asarray(value)))]
+    if bad:
+        raise SimulationError(f"initial state is not finite: {bad[0]} contains NaN or Inf")
+    h5md, png = _output_names(scene.h5md, scene.png)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    h5_path = out / scene.h5md
-    png_path = out / scene.png
-    state = scene.state
+    h5_path = out / h5md
+    png_path = out / png
     attrs = {"scene": scene.description, "dt": float(state.dt), "contact": state.config.contact}
     with H5MDWriter(h5_path, dimension=state.config.dim, box_edges=np.asarray(state.config.box),
                     periodic=(state.config.periodic,) * state.config.dim, attrs=attrs) as writer:

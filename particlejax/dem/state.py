@@ -244,8 +244,22 @@ class DEMState:
         if not isinstance(params, (LinearContact, HertzMindlin, DEMParams)):
             return
         config = self.config
-        validate(params, config.damping, config.dim)
         contact, rolling, _ = split(params)
+        # the law is static: the step dispatches on the parameters' type, so the other law's parameters ran the
+        # other physics under this state's config (and the native kernel failed on the missing fields)
+        laws = {"linear": ("linear", "LinearContact"), "hertz": ("Hertz-Mindlin", "HertzMindlin")}
+        given = "linear" if isinstance(contact, LinearContact) else "hertz" if isinstance(contact, HertzMindlin) else None
+        if given is not None and given != config.contact:
+            (built_law, built_cls), (law, cls) = laws[config.contact], laws[given]
+            raise ParameterError(f"the state was built for the {built_law} contact law ({built_cls}, config.contact = "
+                                 f"{config.contact!r}), but the parameters are {cls} ({law}); pass {built_cls} parameters, "
+                                 f"or build the state by dem.init with the {cls} parameters")
+        declared = getattr(contact, "damping", None)
+        if declared is not None and declared != config.damping:  # before the values are range-checked in the wrong mode
+            raise ParameterError(f"the contact parameters were created with damping={declared!r}, but the state was built "
+                                 f"with damping={config.damping!r}: the damping values would be misread; create them with "
+                                 f"damping={config.damping!r} or build the state with theirs")
+        validate(params, config.damping, config.dim)
         built = "dem.init with these parameters"
 
         def shown(value):
