@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -494,3 +495,66 @@ def test_the_dem_scenes_refuse_points_their_time_step_cannot_run():
     with pytest.raises(ParameterError, match="initial: bouncing_sphere: 1 of 1 parameter points would run unstable"):
         optimize.calibrate_curves(model, {"height": np.zeros(model.x.size)},
                                   {"restitution": 0.3, "normal_stiffness": 2 * k_max}, progress=False)
+
+
+def test_losses_refuse_shapes_that_would_broadcast_and_bad_weights():
+    t = targets.TargetCurve([0.0, 1.0, 2.0], [1.0, 2.0, 3.0])
+    # a (3, 1) prediction equal to the target broadcast to (3, 3): MSE 1.333 instead of 0; a scalar broadcast too
+    for bad in (jnp.array([[1.0], [2.0], [3.0]]), jnp.array(2.0), jnp.ones(4)):
+        with pytest.raises(ParameterError, match=rf"prediction for curve 'h' has shape {re.escape(str(bad.shape))}; "
+                                                 r"expected \(3,\), the shape of the target's y"):
+            losses.multi_curve_loss({"h": bad}, {"h": t}, kind="mse")
+        with pytest.raises(ParameterError, match=r"prediction has shape .* must equal the target's shape \(3,\)"):
+            losses.mse(bad, t.y)
+        with pytest.raises(ParameterError, match=r"prediction has shape .* must equal the target's shape \(3,\)"):
+            losses.residuals(bad, t.y)
+    with pytest.raises(ParameterError, match=r"weight has shape \(2,\); it must equal the target's shape \(3,\)"):
+        losses.mse(t.y, t.y, jnp.ones(2))
+    for w, match in [(-1.0, r"weights\['h'\] must be in \[0, inf\); got -1"), (float("nan"), r"weights\['h'\] must be finite"),
+                     ("2", r"weights\['h'\] must be a number >= 0; got '2'"), (True, r"weights\['h'\] must be a number >= 0; got True")]:
+        with pytest.raises(ParameterError, match=match):
+            losses.multi_curve_loss({"h": jnp.zeros(3)}, {"h": t}, weights={"h": w})
+    with pytest.raises(ParameterError, match=r"curve weights are all zero"):
+        losses.multi_curve_loss({"h": jnp.zeros(3)}, {"h": t}, weights={"h": 0.0})
+    for w, match in [([1.0, -1.0, 1.0], r"weight must be in \[0, inf\)"), ([0.0, 0.0, 0.0], r"weight .*at least one point > 0")]:
+        with pytest.raises(ParameterError, match=match):
+            losses.mse(t.y, t.y, jnp.asarray(w))
+    # the exact shapes still work, also under jit, grad and vmap (per-member shapes) with traced weights
+    assert float(losses.multi_curve_loss({"h": jnp.array([1.0, 2.0, 3.0])}, {"h": t}, kind="mse")) == 0.0
+    assert float(losses.multi_curve_loss({"h": jnp.zeros(3)}, {"h": t}, weights={"h": 0.5, }, kind="mse")) == pytest.approx(7 / 3)
+    batch = jax.jit(jax.vmap(losses.mse, in_axes=(0, None, None)))(jnp.zeros((4, 3)), jnp.asarray(t.y), jnp.ones(3))
+    np.testing.assert_allclose(batch, 14 / 3, rtol=1e-6)
+    g = jax.grad(lambda p, w: losses.relative_mse(p, jnp.asarray(t.y), w))(jnp.zeros(3), jnp.ones(3))
+    assert g.shape == (3,) and np.all(np.isfinite(g))
+
+
+def _recording_toy_model(calls):
+    x = np.linspace(0.0, 1.0, 11)
+    space = spaces.ParameterSpace([spaces.Parameter("a", 0.1, 10.0, "log")])
+
+    def curves(v):
+        calls.append(1)  # runs while JAX traces: the calibration got as far as simulating
+        return {"y": v["a"] * jnp.asarray(x)}
+
+    return scenes.CurveModel("toy", space, x, "t", "s", {"y": "m"}, curves, {"a": 2.0}, {"a": 1.0})
+
+
+def test_calibrate_curves_checks_the_targets_and_weights_before_simulating():
+    calls = []
+    model = _recording_toy_model(calls)
+    good = 2 * model.x
+    nan = good.copy()
+    nan[3] = np.nan
+    for tgt, weights, match in [
+        (good[:-1], None, r"targets\['y'\] has shape \(10,\); expected \(11,\): one value per point of model.x \(11 points, 0 .. 1\)"),
+        (good[:, None], None, r"targets\['y'\] has shape \(11, 1\); expected \(11,\)"),  # was broadcast: a wrong loss
+        (nan, None, r"targets\['y'\] must be finite; got nan at index 3"),  # was a NaN loss blamed on the simulation
+        (["a"] * 11, None, r"targets\['y'\] must be an array of numbers"),
+        (targets.TargetCurve(model.x, good), None, r"targets\['y'\] is a TargetCurve; pass its values on model.x: "
+                                                   r"curve.resample\(model.x\)"),
+        (good, {"y": -1.0}, r"weights\['y'\] must be in \[0, inf\); got -1"),  # the loss went negative
+        (good, {"y": float("nan")}, r"weights\['y'\] must be finite"),
+    ]:
+        with pytest.raises(ParameterError, match=match):
+            optimize.calibrate_curves(model, {"y": tgt}, weights=weights, progress=False)
+    assert not calls

@@ -380,3 +380,57 @@ def test_an_interrupted_sweep_keeps_the_chunks_it_finished(tmp_path, monkeypatch
         assert f.attrs["complete"] and f.attrs["points_done"] == 7
     assert len((tmp_path / "cut.csv").read_text().splitlines()) == 8
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.csv", "cut.h5"]  # the partial files are gone
+
+
+@pytest.mark.parametrize("edit, match", [
+    # a name with a directory part passed the dry run, then the real run crashed after the first chunk with
+    # h5py's FileNotFoundError (out/sub/bounce.partial.h5), or "../escape" wrote outside dir
+    (("[output]\n", '[output]\nname = "sub/bounce"\n'), r"\[output\] name must be a plain file name .*got 'sub/bounce'"),
+    (("[output]\n", '[output]\nname = "../escape"\n'), r"\[output\] name must be a plain file name .*got '../escape'"),
+    (("[output]\n", '[output]\nname = ".."\n'), r"\[output\] name must be a plain file name .*got '..'"),
+    (("[output]\n", '[output]\nname = "a\\\\b"\n'), r"\[output\] name must be a plain file name .*got 'a\\\\b'"),
+    (("[output]\n", '[output]\nname = "  "\n'), r"\[output\] name must be a non-empty file name; got '  '"),
+    # numpy turned the string into a number for check_positive, then the scene failed with a raw TypeError
+    (("duration = 0.1", 'duration = "0.1"'), r"\[model_options\] duration must be a number; got '0.1' \(a string\)"),
+    (("duration = 0.1", "duration = true"), r"\[model_options\] duration must be a number; got True \(a boolean\)"),
+    (("duration = 0.1", "duration = 0.1\nsave_every = [4]"), r"\[model_options\] save_every must be a number; got \[4\]"),
+    (("duration = 0.1", 'duration = 0.1\ntruth = {{restitution = "0.7", normal_stiffness = 2e4}}'),
+     r"\[model_options\] truth.restitution must be a number; got '0.7' \(a string\)"),
+    # low = true was read as 1.0 (then refused as low > high, naming neither), low = "0.3" as 0.3
+    (("low = 0.5", "low = true"), r"\[parameters.restitution\] low must be a number; got True \(a boolean\)"),
+    (("low = 0.5", 'low = "0.5"'), r"\[parameters.restitution\] low must be a number; got '0.5' \(a string\)"),
+    (("high = 0.9", 'high = [0.9]'), r"\[parameters.restitution\] high must be a number; got \[0.9\]"),
+])
+@pytest.mark.parametrize("dry_run", [True, False])
+def test_output_names_and_option_and_bound_types_are_checked_at_config_load(tmp_path, monkeypatch, edit, match, dry_run):
+    ran = []
+    monkeypatch.setattr(sweep, "sweep", lambda *a, **k: ran.append(1))
+    text = _GOOD.replace(*edit).format(out=tmp_path / "out")
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(text)
+    with pytest.raises(ParameterError, match=r"sweep config .*s\.toml.*" + match):
+        sweep.main_from_toml(cfg, dry_run=dry_run)
+    assert not ran and not (tmp_path / "out").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]
+
+
+def test_model_options_of_the_right_types_still_pass():
+    # an integer where a float is wanted, a table of numbers, a list of numbers where the default is a tuple
+    options = {"duration": 1, "dt": 5e-4, "save_every": 4, "truth": {"restitution": 0.7, "normal_stiffness": 20000}}
+    assert sweep._scene_options(scenes.bouncing_sphere, "bouncing_sphere", options) == options
+    from particlejax.calibrate import fluids
+
+    assert sweep._scene_options(fluids.lbm_channel, "lbm_channel", {"times": [0.025, 1]}) == {"times": [0.025, 1]}
+    with pytest.raises(ParameterError, match=r"\[model_options\] times\[1\] must be a number; got '0.05' \(a string\)"):
+        sweep._scene_options(fluids.lbm_channel, "lbm_channel", {"times": [0.025, "0.05"]})
+
+
+@pytest.mark.parametrize("name", ["sub/s", "../s", "..", "", "a\\b"])
+def test_sweep_and_write_refuse_an_output_name_with_a_directory_part_before_evaluating(tmp_path, name):
+    calls = []
+    with pytest.raises(ParameterError, match=r"name must be a (plain|non-empty) file name"):
+        sweep.sweep(_sum_fn(calls), AB, "lhs", 2, plot=False, out_dir=tmp_path / "out", name=name)
+    assert not calls and not (tmp_path / "out").exists()
+    res = sweep.sweep(_sum_fn(), AB, points={"a": [0.5], "b": [2.0]}, plot=False)  # no out_dir: the name only labels
+    with pytest.raises(ParameterError, match=r"name must be a (plain|non-empty) file name"):
+        sweep.write(res, tmp_path / "out", name)
+    assert not (tmp_path / "out").exists()

@@ -11,15 +11,38 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from particlejax.calibrate.targets import TargetCurve, interpolate
 from particlejax.core import ParameterError
+from particlejax.core.validation import check_range
+
+
+def _check_args(prediction, target, weight=None) -> None:
+    """Shapes must match exactly (static: checked under jit/grad/vmap too, where vmap's are per member):
+    ``p - t`` would broadcast a (3, 1) prediction against a (3,) target into a (3, 3) residual.  Concrete
+    per-point weights must be finite, >= 0 and not all zero (``sum w = 0``: the loss is 0/0); traced ones
+    (a calibration stage's window) are not inspected."""
+    ts = tuple(np.shape(target))
+    if tuple(np.shape(prediction)) != ts:
+        raise ParameterError(f"prediction has shape {tuple(np.shape(prediction))}; it must equal the target's shape {ts} "
+                             f"(no broadcasting)")
+    if weight is None:
+        return
+    if tuple(np.shape(weight)) != ts:
+        raise ParameterError(f"weight has shape {tuple(np.shape(weight))}; it must equal the target's shape {ts}")
+    if isinstance(weight, jax.core.Tracer):
+        return
+    check_range("weight", weight, 0.0)
+    if not np.any(np.asarray(weight, dtype=float) > 0):
+        raise ParameterError("weight must have at least one point > 0 (all zero: the weighted loss is 0/0)")
 
 
 def mse(prediction, target, weight=None):
-    """``sum w (p - t)^2 / sum w`` (``w = 1`` by default)."""
+    """``sum w (p - t)^2 / sum w`` (``w = 1`` by default); ``prediction``, ``target`` and ``weight`` of one shape."""
+    _check_args(prediction, target, weight)
     r = jnp.asarray(prediction) - jnp.asarray(target)
     if weight is None:
         return jnp.mean(r * r)
@@ -39,6 +62,7 @@ LOSSES = {"mse": mse, "relative": relative_mse}
 
 def residuals(prediction, target, weight=None, *, relative: bool = False):
     """Residual vector ``sqrt(w) (p - t)`` (divided by the target's rms when ``relative``); for Gauss-Newton."""
+    _check_args(prediction, target, weight)
     t = jnp.asarray(target)
     r = jnp.asarray(prediction) - t
     if weight is not None:
@@ -57,10 +81,31 @@ def curve_loss(x_sim, y_sim, target: TargetCurve, kind: str = "mse"):
 
 
 def check_weights(weights: Mapping[str, float] | None, targets: Mapping) -> None:
-    """Refuse curve weights that name no target curve (a misspelt name would silently weigh nothing)."""
+    """Refuse curve weights that name no target curve (a misspelt name would silently weigh nothing), that are
+    not numbers, not finite or negative (a negative weight makes the loss negative, a NaN one makes it NaN),
+    or that are zero for every curve (the loss would be 0 everywhere)."""
     unknown = sorted(set(weights or {}) - set(targets))
     if unknown:
         raise ParameterError(f"weights {unknown} name no target curve (allowed: {sorted(targets)})")
+    values = {k: curve_weight(weights, k) for k in targets}
+    if values and not any(w > 0 for w in values.values()):
+        raise ParameterError(f"curve weights are all zero ({weights}): the loss would be 0 for any parameters; "
+                             f"give at least one curve a weight > 0")
+
+
+def curve_weight(weights: Mapping[str, float] | None, name: str) -> float:
+    """The weight of curve ``name`` (default 1), refused unless a finite number >= 0 (naming ``weights[name]``)."""
+    if weights is None or name not in weights:
+        return 1.0
+    w, where = weights[name], f"weights[{name!r}]"
+    if isinstance(w, (bool, np.bool_, str, bytes)) or np.ndim(w) != 0:
+        raise ParameterError(f"{where} must be a number >= 0; got {w!r}")
+    try:
+        w = float(w)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{where} must be a number >= 0; got {w!r}") from None
+    check_range(where, w, 0.0)
+    return w
 
 
 def multi_curve_loss(predictions: Mapping[str, jnp.ndarray], targets: Mapping[str, TargetCurve],
@@ -72,10 +117,17 @@ def multi_curve_loss(predictions: Mapping[str, jnp.ndarray], targets: Mapping[st
     if missing:
         raise ParameterError(f"predictions missing for target curves {missing}")
     check_weights(weights, targets)
+    for name, tgt in targets.items():
+        if not isinstance(tgt, TargetCurve):
+            raise ParameterError(f"targets[{name!r}] must be a TargetCurve (targets.load_csv, targets.TargetCurve); "
+                                 f"got {type(tgt).__name__}")
+        shape = tuple(np.shape(predictions[name]))  # static: checked under jit/grad/vmap too (per member)
+        if shape != tgt.y.shape:
+            raise ParameterError(f"prediction for curve {name!r} has shape {shape}; expected {tgt.y.shape}, the shape of "
+                                 f"the target's y (predictions are given at the target's x)")
     total = 0.0
     for name, tgt in targets.items():
-        w = 1.0 if weights is None else float(weights.get(name, 1.0))
-        total = total + w * LOSSES[kind](predictions[name], tgt.y, tgt.weight)
+        total = total + curve_weight(weights, name) * LOSSES[kind](predictions[name], tgt.y, tgt.weight)
     return total
 
 

@@ -414,8 +414,13 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
     event is matched with the wrong one (see docs/calibration.md); the early
     window removes them.  Returns ``(result, stage_results)``; ``result.evaluations``
     is the total over the stages.
+
+    ``targets`` maps curve names of the model to finite arrays of exactly the shape of ``model.x`` (for a
+    :class:`~particlejax.calibrate.targets.TargetCurve` pass ``curve.resample(model.x)``); ``weights``
+    (default 1 per curve) must be finite numbers >= 0, not all zero.  Both are checked before anything
+    is simulated.
     """
-    from particlejax.calibrate.losses import LOSSES, check_weights
+    from particlejax.calibrate.losses import LOSSES, check_weights, curve_weight
 
     if kind not in LOSSES:
         raise ParameterError(f"kind must be one of {sorted(LOSSES)}; got {kind!r}")
@@ -427,9 +432,11 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
     unknown = sorted(set(targets) - set(model.units))
     if unknown:
         raise ParameterError(f"targets {unknown} are not curves of model {model.name!r} (allowed: {curve_names})")
+    if not targets:
+        raise ParameterError(f"targets must give at least one curve of model {model.name!r} (allowed: {curve_names})")
     check_weights(weights, targets)
-    tgt = {k: jnp.asarray(v) for k, v in targets.items()}
-    curve_w = {k: float((weights or {}).get(k, 1.0)) for k in tgt}
+    tgt = {k: _checked_target(k, v, model) for k, v in targets.items()}
+    curve_w = {k: curve_weight(weights, k) for k in tgt}
     x = np.asarray(model.x, dtype=float)
 
     def loss(values, window):
@@ -462,6 +469,32 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
     final = results[-1]
     final.evaluations = np.sum([r.evaluations for r in results], axis=0)
     return final, results
+
+
+def _checked_target(name: str, values, model) -> jax.Array:
+    """A target of :func:`calibrate_curves`: finite numbers of exactly the shape of the model's curves (those
+    of ``model.x``), before anything is simulated.  A target one point short was a raw JAX shape error, a
+    (N, 1) column broadcast into a wrong loss, a NaN a NaN loss blamed on the simulation."""
+    from particlejax.calibrate.targets import TargetCurve
+
+    where, expected = f"targets[{name!r}]", tuple(np.shape(model.x))
+    x = np.asarray(model.x, dtype=float)
+    on_x = f"model.x ({x.size} points, {x.min():g} .. {x.max():g})" if x.size else "model.x"
+    if isinstance(values, TargetCurve):
+        raise ParameterError(f"{where} is a TargetCurve; pass its values on model.x: curve.resample(model.x) "
+                             f"(linear interpolation; the curve's x must cover {on_x})")
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{where} must be an array of numbers of shape {expected}, one per point of {on_x}; "
+                             f"got {type(values).__name__}") from None
+    if arr.shape != expected:
+        raise ParameterError(f"{where} has shape {arr.shape}; expected {expected}: one value per point of {on_x}")
+    bad = ~np.isfinite(arr)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise ParameterError(f"{where} must be finite; got {arr[i]} at index {i} ({int(bad.sum())} non-finite values)")
+    return jnp.asarray(values)
 
 
 def check_output_file(name: str, path) -> None:

@@ -168,6 +168,7 @@ def sweep(
         raise ParameterError("devices must be a non-empty list of jax devices (default: jax.devices()); got []")
     if out_dir is not None:
         check_out_dir(out_dir)
+        check_output_name(name)
     pts = _checked_points(space, design, n, seed, points, check)
     matrix = np.stack([pts[k] for k in space.names], -1).astype(np.asarray(jnp.zeros(())).dtype)
     m = matrix.shape[0]
@@ -377,6 +378,7 @@ def write(result: SweepResult, out_dir: str | os.PathLike, name: str = "sweep", 
     Units (``result.units``) are the datasets' ``unit`` attributes and ``[unit]`` in the CSV header.
     The files are those of a sweep (:class:`_SweepFiles`), written in one append.
     """
+    check_output_name(name)
     files = _SweepFiles(out_dir, name, result.n_points, x, x_unit)
     files.append(result)
     return files.finish(result, plot)
@@ -478,7 +480,60 @@ def check_config(config: Mapping) -> None:
         raise ParameterError(f"sweep config: unknown keys or tables {unknown} (allowed: {allowed})")
 
 
+def _is_number(value) -> bool:
+    """A TOML number (int or float), not a boolean (``true`` is an int to Python) or a string."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _kind(value) -> str:
+    return {bool: " (a boolean)", str: " (a string)"}.get(type(value), "")
+
+
+def check_number(name: str, value) -> None:
+    """Raise :class:`ParameterError` unless ``value`` is an int or float (a bool or a string like ``"1.0"``
+    would pass numpy's conversion in the range checks and fail later, or silently read as 1.0)."""
+    if not _is_number(value):
+        raise ParameterError(f"{name} must be a number; got {value!r}{_kind(value)}")
+
+
+def _wants_number(param) -> bool:
+    """Whether a scene keyword takes a number: annotated ``float``/``int`` (``from __future__`` annotations are
+    strings), else a numeric default."""
+    ann = param.annotation
+    if isinstance(ann, str):
+        kinds = {a.strip() for a in ann.split("|")}
+        if kinds & {"float", "int"}:
+            return True
+    elif ann in (float, int):
+        return True
+    return _is_number(param.default)
+
+
+def _check_option(key: str, value, param) -> None:
+    """Refuse a ``[model_options]`` value of the wrong TOML type, naming it: a number where the scene takes a
+    number, a list of numbers where its default is one (``times``), a table of numbers for a ``truth`` /
+    ``initial`` (default None), a boolean where it takes a boolean."""
+    where = f"[model_options] {key}"
+    default = param.default
+    if value is None and default is None:  # (a Python config; TOML has no null) the scene's own default
+        return
+    if _wants_number(param):
+        check_number(where, value)
+    elif isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ParameterError(f"{where} must be true or false; got {value!r}")
+    elif isinstance(default, (tuple, list)) and default and all(_is_number(v) for v in default):
+        if not isinstance(value, (tuple, list)):
+            raise ParameterError(f"{where} must be a list of numbers; got {value!r}{_kind(value)}")
+        for i, v in enumerate(value):
+            check_number(f"{where}[{i}]", v)
+    elif default is None and isinstance(value, Mapping):  # truth / initial: parameter values
+        for k, v in value.items():
+            check_number(f"{where}.{k}", v)
+
+
 def _scene_options(factory, model_name: str, options: Mapping) -> dict:
+    """``options`` checked against the scene's keywords: every key one of them, every value of its type."""
     import inspect
 
     params = inspect.signature(factory).parameters
@@ -488,7 +543,31 @@ def _scene_options(factory, model_name: str, options: Mapping) -> dict:
     unknown = sorted(set(options) - set(allowed))
     if unknown:
         raise ParameterError(f"[model_options]: unknown options {unknown} of model {model_name!r} (allowed: {allowed})")
+    for key, value in options.items():
+        _check_option(key, value, params[key])
     return dict(options)
+
+
+def _check_bounds(entries: Mapping) -> None:
+    """``low`` / ``high`` of each ``[parameters.<name>]`` must be TOML numbers (``ParameterSpace.from_config``
+    converts with ``float``: ``low = true`` read as 1.0, ``low = "0.3"`` as 0.3)."""
+    for name, spec in entries.items():
+        if isinstance(spec, Mapping):
+            for key in ("low", "high"):
+                if key in spec:
+                    check_number(f"[parameters.{name}] {key}", spec[key])
+
+
+def check_output_name(name, what: str = "name") -> None:
+    """Raise :class:`ParameterError` unless ``name`` is a plain file name: the sweep writes ``<dir>/<name>.h5``
+    etc., so a directory part (``"sub/bounce"``: h5py's FileNotFoundError after the first chunk) or ``..``
+    (``"../escape"``: files outside ``dir``) is refused before anything runs."""
+    if not isinstance(name, str) or not name.strip():
+        raise ParameterError(f"{what} must be a non-empty file name; got {name!r}")
+    separators = {"/", "\\", "\0", os.sep} | ({os.altsep} if os.altsep else set())
+    if any(c in name for c in separators) or name in (".", ".."):
+        raise ParameterError(f"{what} must be a plain file name without a path separator or '..' (the files are "
+                             f"<dir>/<name>.h5, .csv, .png; put sub-directories in the output dir); got {name!r}")
 
 
 def _fit_space_to_model(space: ParameterSpace, model, where: Callable[[str], str]) -> ParameterSpace:
@@ -572,6 +651,7 @@ def run_config(config: Mapping, *, dry_run: bool = False) -> tuple[SweepResult |
     entries = _table(config, "parameters")
     if not entries:
         raise ParameterError("the config needs a [parameters.<name>] table with low/high (and transform) per swept parameter")
+    _check_bounds(entries)
     space = ParameterSpace.from_config(entries)
     d = _table(config, "design")
     kind = d.get("kind", "sobol")
@@ -583,8 +663,9 @@ def run_config(config: Mapping, *, dry_run: bool = False) -> tuple[SweepResult |
     out_dir = out.get("dir", "sweep_output")
     name = out.get("name", model_name)
     plot = out.get("plot", True)
-    if not isinstance(out_dir, str) or not isinstance(name, str) or not name:
-        raise ParameterError(f"[output] dir and name must be non-empty strings; got dir={out_dir!r}, name={name!r}")
+    if not isinstance(out_dir, str) or not out_dir:
+        raise ParameterError(f"[output] dir must be a non-empty string; got dir={out_dir!r}")
+    check_output_name(name, "[output] name")
     if not isinstance(plot, bool):
         raise ParameterError(f"[output] plot must be true or false; got {plot!r}")
     check_out_dir(out_dir, "[output] dir")

@@ -49,8 +49,8 @@ class TargetCurve:
     comments: tuple[str, ...] = ()
 
     def __post_init__(self):
-        x = np.asarray(self.x, dtype=float)
-        y = np.asarray(self.y, dtype=float)
+        x = _numbers("target curve x", self.x)
+        y = _numbers("target curve y", self.y)
         if x.ndim != 1 or y.shape != x.shape or x.size < 2:
             raise ParameterError(f"target curve needs 1-D x and y of equal length >= 2; got shapes {x.shape} and {y.shape}")
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
@@ -60,9 +60,14 @@ class TargetCurve:
         object.__setattr__(self, "x", x)
         object.__setattr__(self, "y", y)
         if self.weight is not None:
-            w = np.broadcast_to(np.asarray(self.weight, dtype=float), x.shape).copy()
+            w = _numbers("target weight", self.weight)
+            if w.ndim and w.shape != x.shape:  # a scalar broadcasts; any other shape is a mistake
+                raise ParameterError(f"target weight must be a scalar or of the shape of x {x.shape}; got shape {w.shape}")
+            w = np.broadcast_to(w, x.shape).copy()
             if np.any(w < 0) or not np.all(np.isfinite(w)):
                 raise ParameterError("target weights must be finite and >= 0")
+            if not np.any(w > 0):  # sum w = 0: the weighted loss is 0/0
+                raise ParameterError("target weight must have at least one point > 0; got all zero")
             object.__setattr__(self, "weight", w)
 
     @property
@@ -91,6 +96,15 @@ class TargetCurve:
         return np.interp(x_new, self.x, self.y)
 
 
+def _numbers(name: str, values) -> np.ndarray:
+    """``values`` as a float array, or a :class:`ParameterError` naming ``name`` (not numpy's "could not convert")."""
+    try:
+        return np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        shown = list(values) if isinstance(values, (list, tuple)) and len(values) <= 4 else values
+        raise ParameterError(f"{name} must be numbers; got {shown!r}") from None
+
+
 def interpolate(x_sim, y_sim, x_target):
     """Simulated curve ``(x_sim, y_sim)`` evaluated at ``x_target`` (differentiable, ``jnp.interp``).
 
@@ -99,17 +113,26 @@ def interpolate(x_sim, y_sim, x_target):
     the target's abscissae (gradients flow through ``y_sim`` and, for
     simulated abscissae such as a measured strain, through ``x_sim``).
     """
-    _check_abscissae(x_sim, x_target)
+    _check_abscissae(x_sim, x_target, y_sim)
     return jnp.interp(jnp.asarray(x_target), x_sim, y_sim)
 
 
-def _check_abscissae(x_sim, x_target) -> None:
+def _check_abscissae(x_sim, x_target, y_sim=None) -> None:
     """Concrete ``x_sim`` must be non-decreasing and cover ``x_target`` (jnp.interp would extrapolate flat)."""
     if np.size(x_sim) == 0:  # shapes are static: checked under tracing too
         raise ParameterError(f"simulated x (x_sim) must be non-empty; got shape {tuple(np.shape(x_sim))}")
+    if np.ndim(x_sim) != 1 or (y_sim is not None and np.shape(y_sim) != np.shape(x_sim)):
+        raise ParameterError(f"simulated x_sim and y_sim must be 1-D of equal length; got shapes {tuple(np.shape(x_sim))} "
+                             f"and {tuple(np.shape(y_sim))}")
     if isinstance(x_sim, jax.core.Tracer) or isinstance(x_target, jax.core.Tracer):
         return
     xs, xt = np.ravel(np.asarray(x_sim)), np.ravel(np.asarray(x_target, dtype=float))
+    # NaN compares False: it passed the increasing and coverage tests below and came back as NaN
+    for what, arr in (("simulated x (x_sim)", xs), ("target x", xt)):
+        bad = ~np.isfinite(arr)
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise ParameterError(f"{what} must be finite; got {arr[i]} at index {i}")
     if xt.size == 0:
         return
     if np.any(np.diff(xs) < 0):
@@ -213,17 +236,70 @@ def load_csv(path: str | os.PathLike, y: str | None = None) -> TargetCurve:
 
 def save_csv(path: str | os.PathLike, x, columns: Mapping[str, np.ndarray], *, x_name: str = "x", x_unit: str = "",
              units: Mapping[str, str] | None = None, comments: Sequence[str] = ()) -> None:
-    """Write ``x`` and named y columns with a ``name [unit]`` header (the format of :func:`load_csv`)."""
+    """Write ``x`` and named y columns with a ``name [unit]`` header (the format of :func:`load_csv`).
+
+    Refused before the file is opened (an existing file is kept): what :func:`load_csv` would refuse or misread
+    (an ``x`` not strictly increasing, NaN/Inf, fewer than 2 points, no y column, a name or unit holding
+    ``,``, ``[`` or ``]`` or a line break, a name starting with ``#``, duplicate names, a comment with a line
+    break).  Numbers are written round-trip exact (``repr``: the shortest string that reads back as the same
+    float64).
+    """
     units = dict(units or {})
-    x = np.asarray(x, dtype=float)
-    cols = [np.asarray(v, dtype=float) for v in columns.values()]
+    x = _numbers("x", x)
+    cols = [_numbers(f"column {name!r}", v) for name, v in columns.items()]
+    if x.ndim != 1 or x.size < 2:
+        raise ParameterError(f"save_csv needs at least 2 points in a 1-D x; got shape {x.shape}")
+    if not cols:
+        raise ParameterError("save_csv needs at least one y column in columns; got none")
     for name, c in zip(columns, cols):
         if c.shape != x.shape:
             raise ParameterError(f"column {name!r} has shape {c.shape}, x has {x.shape}")
+    for what, arr in [("x", x)] + [(f"column {name!r}", c) for name, c in zip(columns, cols)]:
+        bad = ~np.isfinite(arr)
+        if np.any(bad):
+            raise ParameterError(f"{what} must be finite; got {arr[np.argmax(bad)]} at index {int(np.argmax(bad))}")
+    if np.any(np.diff(x) <= 0):
+        i = int(np.argmax(np.diff(x) <= 0))
+        raise ParameterError(f"x must be strictly increasing; got {float(x[i])!r} -> {float(x[i + 1])!r} at index {i + 1}")
+    unknown = sorted(set(units) - set(columns))
+    if unknown:
+        raise ParameterError(f"units {unknown} name no column (allowed: {list(columns)})")
+    _check_label("x_name", x_name, unit=False)
+    _check_label("x_unit", x_unit, unit=True)
+    for name in columns:
+        _check_label("column name", name, unit=False)
+        _check_label(f"unit of column {name!r}", units.get(name, ""), unit=True)
+    names = [x_name, *columns]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ParameterError(f"duplicate column names {dup} (x_name and the columns); load_csv refuses them")
+    for i, line in enumerate(comments):
+        if not isinstance(line, str) or "\n" in line or "\r" in line:
+            raise ParameterError(f"comments[{i}] cannot hold a line break (each is one '#' line); got {line!r}")
     cell = lambda n, u: f"{n} [{u}]" if u else n  # noqa: E731
+    header = [cell(x_name, x_unit)] + [cell(n, units.get(n, "")) for n in columns]
+    if all(_is_number(c) for c in header):
+        raise ParameterError(f"the header {','.join(header)!r} is all numbers: load_csv would read it as data; give x_name "
+                             f"or a column a name that is not a number")
     with open(os.fspath(path), "w", encoding="utf-8") as fh:  # plain UTF-8, no BOM
         for line in comments:
             fh.write(f"# {line}\n")
-        fh.write(",".join([cell(x_name, x_unit)] + [cell(n, units.get(n, "")) for n in columns]) + "\n")
+        fh.write(",".join(header) + "\n")
         for i in range(x.size):
-            fh.write(",".join(f"{v:.9g}" for v in [x[i]] + [c[i] for c in cols]) + "\n")
+            fh.write(",".join(repr(float(v)) for v in [x[i]] + [c[i] for c in cols]) + "\n")
+
+
+def _check_label(what: str, text, *, unit: bool) -> None:
+    """A name or unit of the CSV header must read back as itself: ``,`` splits the cells, ``[`` / ``]`` delimit
+    the unit, a line break ends the header, a leading ``#`` makes it a comment, outer spaces are stripped."""
+    if not isinstance(text, str):
+        raise ParameterError(f"{what} must be a string; got {text!r}")
+    if not unit and not text:
+        raise ParameterError(f"{what} {text!r} must be non-empty")
+    if any(c in text for c in ",[]\n\r"):
+        raise ParameterError(f"{what} {text!r} cannot hold ',', '[', ']' or a line break (the CSV header is "
+                             f"'name [unit],...')")
+    if text != text.strip():
+        raise ParameterError(f"{what} {text!r} cannot start or end with spaces (load_csv strips them)")
+    if not unit and text.startswith("#"):
+        raise ParameterError(f"{what} {text!r} cannot start with '#' (load_csv reads such a line as a comment)")
