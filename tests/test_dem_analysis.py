@@ -134,3 +134,9 @@ def test_fabric_refuses_weights_it_cannot_average_and_normalises_the_normals():
     with pytest.raises(ParameterError, match=r"fabric normals must be finite, non-zero vectors"):
         analysis.fabric(np.array([[1.0, 0.0], [0.0, 0.0]]))
     np.testing.assert_allclose(analysis.fabric(2.0 * normals)["tensor"], np.eye(2) / 2)
+
+
+def test_polar_distribution_needs_at_least_one_bin():
+    # bins=0 returned empty arrays (a rose diagram of nothing) instead of saying why
+    with pytest.raises(ParameterError, match=r"bins must be an integer >= 1; got 0"):
+        analysis.polar_distribution(np.array([[1.0, 0.0]]), np.array([1.0]), bins=0)

@@ -291,3 +291,11 @@ def test_grid_writer_append_refuses_steps_already_in_the_file(tmp_path):
     fields = read_fields(path)
     assert fields["step"].tolist() == [0, 10, 20, 30]  # nothing written twice, nothing lost, nothing half-written
     assert len(fields["time"]) == len(fields["density"]) == len(fields["velocity"]) == 4
+
+
+def test_a_fractional_lattice_shape_and_an_unused_second_density_are_refused():
+    # (5.7, 6) was silently truncated to a (5, 6) lattice; density_2 without shan_chen="two" was silently dropped
+    with pytest.raises(ParameterError, match=r"shape must be two integers \(ny >= 3, nx >= 1\); got \(5.7, 6\)"):
+        lbm.make_geometry((5.7, 6))
+    with pytest.raises(ParameterError, match=r"density_2 is given but shan_chen = 'none': .*shan_chen='two'"):
+        lbm.init(lbm.make_geometry((6, 8)), density_2=1.0)

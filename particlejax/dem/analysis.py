@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError
+from particlejax.core import ParameterError, check_integer
 from particlejax.dem.contact import contact_response, spin_velocity
 from particlejax.dem.params import split
 from particlejax.dem.state import DEMState, Walls
@@ -313,6 +313,7 @@ def polar_distribution(normals: np.ndarray, forces: np.ndarray, bins: int = 36) 
 
     Each contact counts in both directions (n and -n), as in the rose diagrams of figs. 2.11-2.12.
     """
+    check_integer("bins", bins, 1)
     normals = np.asarray(normals, float)
     forces = np.asarray(forces, float)
     angles = np.concatenate([np.arctan2(normals[:, 1], normals[:, 0]), np.arctan2(-normals[:, 1], -normals[:, 0])]) % (2 * np.pi)

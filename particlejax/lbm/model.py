@@ -18,6 +18,7 @@ Use :mod:`particlejax.lbm.units` to get there from physical units.
 
 from __future__ import annotations
 
+import operator
 import warnings
 from typing import Any
 
@@ -266,9 +267,12 @@ def make_geometry(
     half a node inside the domain).  lid: a side whose wall moves (cavity lid).
     solid / moving: extra boolean masks (obstacles, porous media from an image).
     """
-    ny, nx = (int(shape[0]), int(shape[1]))
-    if ny < 3 or nx < 1:
-        raise ParameterError(f"shape must be (ny >= 3, nx >= 1); got {shape}")
+    try:
+        ny, nx = (operator.index(shape[0]), operator.index(shape[1])) if len(shape) == 2 else (None, None)
+    except (TypeError, IndexError):  # int(5.7) would silently build a 5-row lattice
+        ny = nx = None
+    if ny is None or ny < 3 or nx < 1:
+        raise ParameterError(f"shape must be two integers (ny >= 3, nx >= 1); got {shape}")
     mask = np.zeros((ny, nx), bool) if solid is None else np.asarray(solid, bool).copy()
     if mask.shape != (ny, nx):
         raise ParameterError(f"solid mask must have shape {(ny, nx)}; got {mask.shape}")
@@ -464,6 +468,8 @@ def init(
         raise ParameterError(f"shan_chen must be 'none', 'single' or 'two'; got {shan_chen!r}")
     if shan_chen == "two" and density_2 is None:
         raise ParameterError("shan_chen='two' needs density_2 (the second component's density field)")
+    if shan_chen != "two" and density_2 is not None:  # it would be dropped: a one-component state
+        raise ParameterError(f"density_2 is given but shan_chen = {shan_chen!r}: a second component needs shan_chen='two'")
     dtype = dtype or jnp.zeros(()).dtype
     shape = geometry.solid.shape
     rho = _lattice_field("density", density, shape, dtype)
