@@ -67,6 +67,22 @@ _MAX_REALLOCATIONS = 8
 _OPEN_WRITERS: "weakref.WeakValueDictionary[str, H5MDWriter]" = weakref.WeakValueDictionary()
 
 
+def check_frame_steps(steps: np.ndarray, times: np.ndarray, path: str | None = None, last_step: int | None = None) -> None:
+    """The step rule of the runner's writers (H5MDWriter, lbm.io.GridWriter): ``times`` one per step, steps
+    strictly increasing within a call and after ``last_step``, the file's last (a rerun from step 0 without
+    ``resume`` would store every step twice)."""
+    n = steps.shape[0]
+    if times.shape != (n,):
+        raise ParameterError(f"times must have shape ({n},) like steps; got {times.shape}")
+    if np.any(np.diff(steps) <= 0):
+        raise ParameterError(f"steps must increase strictly within a call; got {steps.tolist()}")
+    if n and last_step is not None and steps[0] <= last_step:
+        raise ParameterError(
+            f"frames must be appended in increasing step order: {path} already ends at step {last_step}, got step "
+            f"{int(steps[0])} (resume with run(..., resume=...) or open the file with mode='w' to start over)"
+        )
+
+
 def _version() -> str:
     try:
         from particlejax import __version__
@@ -218,12 +234,9 @@ class H5MDWriter:
         steps = np.asarray(steps, dtype=np.int64).reshape(-1)
         times = np.asarray(times, dtype=np.float64).reshape(-1)
         n = steps.shape[0]
-        if times.shape != (n,):
-            raise ParameterError(f"times must have shape ({n},) like steps; got {times.shape}")
+        check_frame_steps(steps, times)
         if n == 0:
             return
-        if np.any(np.diff(steps) <= 0):
-            raise ParameterError(f"steps must increase strictly within a call; got {steps.tolist()}")
         keys = tuple(sorted(k for k in frames if k != _BOX_EDGES))
         if not keys:
             raise ParameterError("frames must hold at least one quantity (e.g. 'position')")
@@ -378,12 +391,7 @@ class H5MDWriter:
                 "(the number of particles must stay fixed in one file)"
             )
         old = value.shape[0]
-        if old and steps[0] <= element["step"][old - 1]:
-            raise ParameterError(
-                f"frames must be appended in increasing step order: {path} already ends at step "
-                f"{int(element['step'][old - 1])}, got step {int(steps[0])} (resume with run(..., resume=...) "
-                "or open the file with mode='w' to start over)"
-            )
+        check_frame_steps(steps, times, path, int(element["step"][old - 1]) if old else None)
         for name, data in (("step", steps), ("time", times), ("value", arr)):
             element[name].resize(old + n, axis=0)
             element[name][old : old + n] = data

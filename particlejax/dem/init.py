@@ -12,7 +12,7 @@ import numpy as np
 
 from particlejax.core import ParameterError, check_integer, check_positive, check_range
 from particlejax.core import neighbors as nbr
-from particlejax.dem.params import ContactParams, LinearContact, split, validate
+from particlejax.dem.params import ContactParams, LinearContact, check_scalar, split, validate
 from particlejax.dem.state import DEMConfig, DEMState, Walls
 from particlejax.dem.timestep import critical_time_step
 
@@ -166,13 +166,13 @@ def init(
     radius = jnp.broadcast_to(jnp.asarray(radius, dtype=float), (n,))
     check_positive("radius", radius)
     check_positive("density", density)
-    _check_number("dt", dt)
+    check_scalar("dt", dt)
     check_positive("dt", dt)
     check_positive("position_resolution", position_resolution)
-    _check_number("capacity_multiplier", capacity_multiplier)
+    check_scalar("capacity_multiplier", capacity_multiplier)
     check_range("capacity_multiplier", capacity_multiplier, 1.0)
     # inf switches the overlap checks off; NaN or a negative limit did so silently (every comparison False)
-    _check_number("max_initial_overlap", max_initial_overlap)
+    check_scalar("max_initial_overlap", max_initial_overlap)
     if not float(max_initial_overlap) >= 0:
         raise ParameterError(f"max_initial_overlap must be in [0, inf]; got {float(max_initial_overlap):g}")
     if min_neighbours is not None:
@@ -343,18 +343,6 @@ def init(
         state = dataclasses.replace(state, meshes=mesh_walls)
     check_time_step(state, full_params, allow_unstable_dt)
     return dataclasses.replace(state, allow_unstable_dt=bool(allow_unstable_dt))  # runs check it again unless allowed
-
-
-def _check_number(name: str, value) -> None:
-    """One real number (a string converted silently, an array failed later with a raw TypeError)."""
-    if isinstance(value, (str, bytes)):
-        raise ParameterError(f"{name} must be a number; got {value!r}")
-    try:
-        shape = np.shape(np.asarray(value, dtype=float))
-    except (TypeError, ValueError):
-        raise ParameterError(f"{name} must be a number; got {value!r}") from None
-    if shape != ():
-        raise ParameterError(f"{name} must be a scalar; got shape {shape}")
 
 
 def _per_axis(name: str, value, dim: int) -> np.ndarray:

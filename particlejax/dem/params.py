@@ -133,21 +133,27 @@ def _check_common(normal_damping, shear_damping, friction, local_damping, dampin
     check_range("local_damping", local_damping, 0.0, 1.0, high_inclusive=False)
 
 
+def check_scalar(name: str, value, why: str = "") -> None:
+    """One real number (a string was converted silently, an array broadcast or failed later with a raw
+    TypeError); ``why`` is added to the shape message.  Tracers pass."""
+    if isinstance(value, jax.core.Tracer):
+        return
+    if isinstance(value, (str, bytes)):
+        raise ParameterError(f"{name} must be a number; got {value!r}")
+    try:
+        shape = np.shape(np.asarray(value, dtype=float))
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name} must be a number; got {value!r}") from None
+    if shape != ():
+        raise ParameterError(f"{name} must be a scalar{why}; got shape {shape}")
+
+
 def _check_scalars(**values) -> None:
     """Every contact value is one number for every contact: an array was broadcast over the neighbour slots
     (meaningless) or failed deep in init.  Tracers pass: a vmapped sweep's leaves are per-member scalars there,
     and a concrete stacked batch goes to the batched step, not through here."""
     for name, value in values.items():
-        if isinstance(value, jax.core.Tracer):
-            continue
-        if isinstance(value, (str, bytes)):
-            raise ParameterError(f"{name} must be a number; got {value!r}")
-        try:
-            shape = np.shape(np.asarray(value, dtype=float))
-        except (TypeError, ValueError):
-            raise ParameterError(f"{name} must be a number; got {value!r}") from None
-        if shape != ():
-            raise ParameterError(f"{name} must be a scalar (one value for every contact); got shape {shape}")
+        check_scalar(name, value, " (one value for every contact)")
 
 
 def _check_gravity(gravity) -> None:

@@ -27,6 +27,7 @@ import h5py
 import numpy as np
 
 from particlejax.core import ParameterError
+from particlejax.core.io import check_frame_steps
 
 
 class GridWriter:
@@ -87,20 +88,10 @@ class GridWriter:
         steps = np.atleast_1d(np.asarray(steps, np.int64))
         times = np.atleast_1d(np.asarray(times, np.float64)) * self.dt
         n = len(steps)
-        if times.shape != (n,):
-            raise ParameterError(f"times must have shape ({n},) like steps; got {times.shape}")
+        f = self._fields
+        check_frame_steps(steps, times, self.path, int(f["step"][-1]) if "step" in f and f["step"].shape[0] else None)
         if n == 0:
             return
-        if np.any(np.diff(steps) <= 0):
-            raise ParameterError(f"steps must increase strictly within a call; got {steps.tolist()}")
-        f = self._fields
-        if "step" in f and f["step"].shape[0] and steps[0] <= f["step"][-1]:
-            # the same rule as H5MDWriter: appending again from step 0 without resume would store every step twice
-            raise ParameterError(
-                f"frames must be appended in increasing step order: {self.path} already ends at step "
-                f"{int(f['step'][-1])}, got step {int(steps[0])} (resume with run(..., resume=...) "
-                "or open the file with mode='w' to start over)"
-            )
         columns = {"step": steps, "time": times}
         for name, value in frames.items():
             arr = np.asarray(value)
