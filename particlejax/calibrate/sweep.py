@@ -44,6 +44,7 @@ import numpy as np
 from particlejax.calibrate.optimize import NAN_CAUSE
 from particlejax.calibrate.spaces import ParameterSpace
 from particlejax.core import ParameterError, check_integer
+from particlejax.core.validation import is_plain_file_name
 
 DESIGNS = ("grid", "lhs", "sobol")
 
@@ -564,8 +565,7 @@ def check_output_name(name, what: str = "name") -> None:
     (``"../escape"``: files outside ``dir``) is refused before anything runs."""
     if not isinstance(name, str) or not name.strip():
         raise ParameterError(f"{what} must be a non-empty file name; got {name!r}")
-    separators = {"/", "\\", "\0", os.sep} | ({os.altsep} if os.altsep else set())
-    if any(c in name for c in separators) or name in (".", ".."):
+    if not is_plain_file_name(name):
         raise ParameterError(f"{what} must be a plain file name without a path separator or '..' (the files are "
                              f"<dir>/<name>.h5, .csv, .png; put sub-directories in the output dir); got {name!r}")
 

@@ -197,22 +197,12 @@ def run(
         (flushed; the checkpoint stays at the start of the failing chunk) and the error's
         ``result`` attribute is the :class:`RunResult` up to there, its ``state`` that checkpoint.
     """
-    check_integer("n_steps", n_steps, 0)
-    check_integer("save_every", save_every, 1)
-    if n_steps % save_every:
-        raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
-    check_integer("frames_per_chunk", frames_per_chunk, 1)
-    check_integer("max_reallocations", max_reallocations, 0)
-
-    check_params = getattr(state, "check_params", None)
-    if check_params is not None and not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params)):
-        check_params(params)  # before anything is written: a refused run leaves ``output`` as it was
+    check_run(state, params, n_steps, save_every=save_every, frames_per_chunk=frames_per_chunk,
+              max_reallocations=max_reallocations, fresh=resume is None)
     if resume is not None:
         from particlejax.core.io import read_checkpoint_into
 
         state = read_checkpoint_into(resume, state)
-    elif not _health_ok(state):
-        raise SimulationError(f"initial state is not finite: {_first_bad(state.health())} contains NaN or Inf")
     done = int(state.step_count)
     if done > n_steps:
         raise ParameterError(f"the state is already at step {done}, beyond n_steps={n_steps}")
@@ -296,6 +286,24 @@ def run(
     if bar is not None:
         bar.close()
     return _result(state, frames, steps_list, times_list, reallocations, t_start, compile_time)
+
+
+def check_run(state, params, n_steps: int, *, save_every: int = 100, frames_per_chunk: int = 10,
+              max_reallocations: int = 8, fresh: bool = True) -> None:
+    """The checks :func:`run` makes before it writes anything: the step counts, the state's ``check_params`` on
+    concrete ``params``, and (``fresh``: not resumed) a finite initial state.  A caller that opens its output
+    itself (``H5MDWriter`` mode "w" truncates an existing file) calls this first."""
+    check_integer("n_steps", n_steps, 0)
+    check_integer("save_every", save_every, 1)
+    if n_steps % save_every:
+        raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
+    check_integer("frames_per_chunk", frames_per_chunk, 1)
+    check_integer("max_reallocations", max_reallocations, 0)
+    check_params = getattr(state, "check_params", None)
+    if check_params is not None and not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params)):
+        check_params(params)  # before anything is written: a refused run leaves ``output`` as it was
+    if fresh and not _health_ok(state):
+        raise SimulationError(f"initial state is not finite: {_first_bad(state.health())} contains NaN or Inf")
 
 
 def _result(state, frames, steps_list, times_list, reallocations, t_start, compile_time) -> RunResult:

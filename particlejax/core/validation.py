@@ -69,6 +69,12 @@ def check_positive(name: str, value: Any) -> None:
     check_range(name, value, 0.0, None, low_inclusive=False)
 
 
+def is_plain_file_name(name: Any) -> bool:
+    """A non-empty file name without a directory part (no ``/``, ``\\`` or NUL, not ``.`` or ``..``): what a writer
+    may put into its output directory (a directory part failed late, or wrote outside it)."""
+    return isinstance(name, str) and bool(name.strip()) and not any(c in name for c in "/\\\0") and name not in (".", "..")
+
+
 def _show(arr: np.ndarray) -> str:
     flat = np.ravel(arr)
     if flat.size == 1:

@@ -83,7 +83,8 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError, SimulationError, check_integer
+from particlejax.core import ParameterError
+from particlejax.core.validation import is_plain_file_name
 
 
 class SceneError(ParameterError):
@@ -350,7 +351,7 @@ def _output_name(path: str, name: str, suffixes: tuple[str, ...], allowed: str) 
     """A file name in the output directory with a suffix from ``suffixes``: checked before the run, because a
     bad name failed only after it (matplotlib, h5py), and h5md = png overwrote the trajectory with the picture
     (the two suffix sets are disjoint, and neither holds the trajectory's .xdmf sidecar)."""
-    if name in ("", ".", "..") or Path(name).name != name or "\\" in name:
+    if not is_plain_file_name(name):
         raise SceneError(f"{path} must be a file name ending in {allowed}, written into the output directory "
                          f"(no directories); got {name!r}")
     if Path(name).suffix.lower() not in suffixes or not Path(name).stem:
@@ -506,19 +507,12 @@ def run_scene(scene: Scene, out_dir: str | Path, progress: bool | None = None) -
     """Run a checked scene, writing the H5MD trajectory and a PNG picture into ``out_dir``."""
     from particlejax.core.io import H5MDWriter
     from particlejax.core.plotting import particles_png
-    from particlejax.core.runner import run
+    from particlejax.core.runner import check_run, run
     from particlejax.dem import step
 
     state = scene.state
-    # every check the runner makes before the writer is opened: H5MDWriter truncates an earlier trajectory
-    state.check_params(scene.params)
-    check_integer("scene.steps", scene.steps, 1)
-    check_integer("scene.save_every", scene.save_every, 1)
-    if scene.steps % scene.save_every:
-        raise SceneError(f"scene.save_every must divide scene.steps ({scene.steps}); got {scene.save_every}")
-    bad = [name for name, value in state.health().items() if not np.all(np.isfinite(np.asarray(value)))]
-    if bad:
-        raise SimulationError(f"initial state is not finite: {bad[0]} contains NaN or Inf")
+    # every check the runner makes, before the writer is opened: H5MDWriter truncates an earlier trajectory
+    check_run(state, scene.params, scene.steps, save_every=scene.save_every)
     h5md, png = _output_names(scene.h5md, scene.png)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
