@@ -263,6 +263,21 @@ def test_geometry_masks_and_profile_are_checked(kw, match):
         lbm.make_geometry((5, 6), walls=("bottom", "top"), **kw)
 
 
+def test_moving_nodes_must_be_solid():
+    """A moving mask given without its solid mask was dropped (moving &= solid): the "moving obstacle" stood
+    still and the run gave a plain channel.  Refused, naming the first such node; moving nodes that are solid,
+    or on a wall, are kept."""
+    block = np.zeros((5, 6), bool)
+    block[2, 3] = True
+    with pytest.raises(ParameterError, match=r"moving nodes must be solid .*1 node\(s\) of the moving mask .*\(y, x\) = \(2, 3\); pass them in solid too"):
+        lbm.make_geometry((5, 6), walls=("bottom", "top"), moving=block)
+    kept = lbm.make_geometry((5, 6), walls=("bottom", "top"), solid=block, moving=block)
+    assert kept.has_moving and bool(kept.moving[2, 3]) and int(kept.moving.sum()) == 1
+    on_wall = np.zeros((5, 6), bool)
+    on_wall[0, :] = True  # the bottom wall's row moving (a belt)
+    assert int(lbm.make_geometry((5, 6), walls=("bottom", "top"), moving=on_wall).moving.sum()) == 6
+
+
 @pytest.mark.parametrize("kw, match", [
     (dict(density=np.ones((7, 8))), r"density must be a scalar or broadcast to the lattice shape \(6, 8\) \(ny, nx\); got shape \(7, 8\)"),
     (dict(density_2=np.ones(6), shan_chen="two"), r"density_2 must be a scalar or broadcast to the lattice shape \(6, 8\) \(ny, nx\); got shape \(6,\)"),

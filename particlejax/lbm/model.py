@@ -284,6 +284,12 @@ def make_geometry(
             raise ParameterError(f"walls/lid must be among {SIDES}; got {side!r}")
         sl = _side_slice(side)
         mask[sl] = True
+    stray = mov & ~mask
+    if stray.any():  # they used to be dropped silently: a moving obstacle given without its solid mask stood still
+        y, x = np.argwhere(stray)[0]
+        raise ParameterError(f"moving nodes must be solid (bounce-back nodes whose wall moves): {int(stray.sum())} node(s) of "
+                             f"the moving mask are neither in solid nor on walls/lid, the first at (y, x) = ({y}, {x}); "
+                             "pass them in solid too")
     if lid:
         lid_mask = np.zeros((ny, nx), bool)
         # the whole side moves, corners included: a fluid node next to a corner then
@@ -291,7 +297,6 @@ def make_geometry(
         # mass balance (with resting corners the lid would pump mass in or out)
         lid_mask[_side_slice(lid)] = True
         mov |= lid_mask
-    mov &= mask
     for name, side in (("velocity_side", velocity_side), ("pressure_side", pressure_side)):
         if side is not None and side not in SIDES:
             raise ParameterError(f"{name} must be None or one of {SIDES}; got {side!r}")
