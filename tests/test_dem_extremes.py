@@ -477,6 +477,33 @@ def test_run_refuses_parameters_of_the_other_contact_law():
     state.check_params(linear)
 
 
+def test_step_refuses_parameters_of_the_other_contact_law_when_called_directly():
+    """The runner's check_params is not the only door: dem.step (jitted or not, XLA or native) and
+    clumps.clump_step called by hand with the other law's parameters ran the other physics silently (a
+    Linear-built pair stepped with HertzMindlin felt Hertz forces).  The law and the damping mode are static,
+    so the step refuses them at trace time."""
+    from particlejax.dem import clumps
+
+    linear = dem.LinearContact.create(normal_stiffness=1e4)
+    hertz = dem.HertzMindlin.create(shear_modulus=1e6, poisson_ratio=0.3)
+    two = [[0.0, 0.0, 0.0], [0.195, 0.0, 0.0]]  # overlapping: the two laws give different forces
+    state = dem.init(two, 0.1, linear, dt=1e-5)
+    for stepper in (dem.step, jax.jit(dem.step)):
+        with pytest.raises(ParameterError, match=r"built for the linear contact law \(LinearContact, .*the parameters are HertzMindlin"):
+            stepper(state, hertz)
+        with pytest.raises(ParameterError, match=r"built for the linear contact law"):
+            stepper(state, dem.DEMParams(hertz))
+    with pytest.raises(ParameterError, match=r"built for the Hertz-Mindlin contact law"):
+        dem.step(dem.init(two, 0.1, hertz, dt=1e-5), linear)
+    per_mass = dem.LinearContact.create(normal_stiffness=1e4, normal_damping=5.0, damping="per_unit_mass")
+    with pytest.raises(ParameterError, match=r"created with damping='per_unit_mass', but the state was built with damping='ratio'"):
+        dem.step(state, per_mass)
+    assert float(dem.step(state, linear).velocity[0, 0]) < 0  # the matching law still steps (pushed apart)
+    clump = clumps.init_clumps([[0.0, 0.0, 0.0]], [[-0.1, 0.0, 0.0], [0.1, 0.0, 0.0]], 0.1, linear, dt=1e-5,
+                               density=2500.0, method="pebbles")
+    with pytest.raises(ParameterError, match=r"built for the linear contact law"):
+        clumps.clump_step(clump, hertz)
+
 def test_contact_parameters_must_be_scalars():
     """friction=[0.1, 0.2] for a 3-particle scene ran silently (broadcast over neighbour slots), [0.1, 0.2, 0.3]
     raised a raw broadcasting error, normal_stiffness=[1e4, 2e4, 3e4] a raw TypeError in init and "abc" a raw

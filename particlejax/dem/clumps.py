@@ -55,7 +55,7 @@ import numpy as np
 from particlejax.core import ParameterError, check_positive, check_range, pytree_dataclass
 from particlejax.dem.init import init
 from particlejax.dem.params import split
-from particlejax.dem.state import DEMState, remap_history
+from particlejax.dem.state import DEMState, check_static_params, remap_history
 from particlejax.dem.step import compute_forces
 
 
@@ -506,6 +506,7 @@ def clump_step(state: ClumpState, params) -> ClumpState:
     """One leapfrog step of rigid clumps (module doc)."""
     peb = state.pebbles
     config = peb.config
+    check_static_params(config, params)  # the other law's parameters would run the other physics
     dim = config.dim
     dt = peb.dt
     c = state.n_clumps

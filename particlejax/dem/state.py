@@ -245,20 +245,7 @@ class DEMState:
             return
         config = self.config
         contact, rolling, _ = split(params)
-        # the law is static: the step dispatches on the parameters' type, so the other law's parameters ran the
-        # other physics under this state's config (and the native kernel failed on the missing fields)
-        laws = {"linear": ("linear", "LinearContact"), "hertz": ("Hertz-Mindlin", "HertzMindlin")}
-        given = "linear" if isinstance(contact, LinearContact) else "hertz" if isinstance(contact, HertzMindlin) else None
-        if given is not None and given != config.contact:
-            (built_law, built_cls), (law, cls) = laws[config.contact], laws[given]
-            raise ParameterError(f"the state was built for the {built_law} contact law ({built_cls}, config.contact = "
-                                 f"{config.contact!r}), but the parameters are {cls} ({law}); pass {built_cls} parameters, "
-                                 f"or build the state by dem.init with the {cls} parameters")
-        declared = getattr(contact, "damping", None)
-        if declared is not None and declared != config.damping:  # before the values are range-checked in the wrong mode
-            raise ParameterError(f"the contact parameters were created with damping={declared!r}, but the state was built "
-                                 f"with damping={config.damping!r}: the damping values would be misread; create them with "
-                                 f"damping={config.damping!r} or build the state with theirs")
+        check_static_params(config, params)
         validate(params, config.damping, config.dim)
         built = "dem.init with these parameters"
 
@@ -318,3 +305,30 @@ def remap_history(history: jax.Array, old_idx: jax.Array, new_idx: jax.Array) ->
     match = (new_idx[:, :, None] == old_idx[:, None, :]) & (new_idx[:, :, None] < n)
     return jnp.einsum("nab,dnb->dna", match.astype(history.dtype), history)
 
+
+def check_static_params(config: "DEMConfig", params: Any) -> None:
+    """Refuse the other contact law's parameters, or the other damping mode's, for a state built with ``config``.
+
+    Both are static (the parameters' type and their ``damping`` field), so this runs at trace time too: ``dem.step``
+    and ``clumps.clump_step`` call it, not only the runner's :meth:`DEMState.check_params`.  Other parameter pytrees
+    (a custom step's) pass."""
+    from particlejax.core import ParameterError
+    from particlejax.dem.params import DEMParams, HertzMindlin, LinearContact, split
+
+    if not isinstance(params, (LinearContact, HertzMindlin, DEMParams)):
+        return
+    contact = split(params)[0]
+    # the law is static: the step dispatches on the parameters' type, so the other law's parameters ran the
+    # other physics under this state's config (and the native kernel failed on the missing fields)
+    laws = {"linear": ("linear", "LinearContact"), "hertz": ("Hertz-Mindlin", "HertzMindlin")}
+    given = "linear" if isinstance(contact, LinearContact) else "hertz" if isinstance(contact, HertzMindlin) else None
+    if given is not None and given != config.contact:
+        (built_law, built_cls), (law, cls) = laws[config.contact], laws[given]
+        raise ParameterError(f"the state was built for the {built_law} contact law ({built_cls}, config.contact = "
+                             f"{config.contact!r}), but the parameters are {cls} ({law}); pass {built_cls} parameters, "
+                             f"or build the state by dem.init with the {cls} parameters")
+    declared = getattr(contact, "damping", None)
+    if declared is not None and declared != config.damping:  # before the values are range-checked in the wrong mode
+        raise ParameterError(f"the contact parameters were created with damping={declared!r}, but the state was built "
+                             f"with damping={config.damping!r}: the damping values would be misread; create them with "
+                             f"damping={config.damping!r} or build the state with theirs")

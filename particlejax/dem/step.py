@@ -20,7 +20,7 @@ from particlejax.core.runner import scan_steps
 from particlejax.core.validation import ParameterError, check_integer
 from particlejax.dem.contact import cadd, cdot, contact_response_c, cmoment, cscale, csub, cspin_velocity, dot, stiffness
 from particlejax.dem.params import ContactParams, HertzMindlin, LinearContact, RollingResistance, split
-from particlejax.dem.state import DEMConfig, DEMState, remap_history
+from particlejax.dem.state import DEMConfig, DEMState, check_static_params, remap_history
 
 
 def _minimum_image(dx: jax.Array, config: DEMConfig) -> jax.Array:
@@ -319,6 +319,7 @@ def step(state: DEMState, params) -> DEMState:
     """Advance one time step (seed eq. 9-24; gravity with a = F/m + g, not eq. 15's -g)."""
     config = state.config
     _require_state_scope(state)
+    check_static_params(config, params)  # the other law's parameters would run the other physics
     if config.backend == "native":
         from particlejax.dem.native import native_step
 
