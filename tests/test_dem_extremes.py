@@ -556,6 +556,17 @@ def test_init_refuses_malformed_arguments_naming_them():
     assert dem.init(two, 0.1, params, dt=1e-5, max_initial_overlap=math.inf, min_neighbours=np.int64(1)).n_particles == 2
 
 
+def test_init_refuses_an_origin_without_a_box_in_free_space():
+    """origin is box's corner; given alone in free space it was silently ignored (the neighbour grid spanned the
+    particles' bounding box, not the region the user named)."""
+    params = dem.LinearContact.create(normal_stiffness=1e4)
+    two = [[0.0, 0.0, 0.0], [0.25, 0.0, 0.0]]
+    with pytest.raises(ParameterError, match=r"origin is the corner of box .* no box was given, so it would be ignored"):
+        dem.init(two, 0.1, params, dt=1e-5, origin=[-1.0, -1.0, -1.0])
+    state = dem.init(two, 0.1, params, dt=1e-5, origin=[-1.0, -1.0, -1.0], box=[2.0, 2.0, 2.0])
+    assert state.n_particles == 2
+
+
 def test_box_walls_refuse_an_inverted_box():
     """upper < lower made walls facing outwards, and init then blamed the particles ("overlaps wall")."""
     with pytest.raises(ParameterError, match=r"box_walls needs upper > lower on every axis; got lower \[1.0, 0.0, 0.0\], upper \[0.0, 1.0, 1.0\]"):

@@ -115,7 +115,8 @@ def init(
         fixed rows, ``state.fixed_axes`` the (N, dim) mask (None when no row is partly fixed).
       walls: plane walls (:func:`make_walls`, :func:`box_walls`).
       box, origin: periodic box (side lengths) or the region of the neighbour grid in free
-        space; default: bounding box of the particles and walls.
+        space, and its lower corner (default 0; origin without box is refused in free space);
+        default: bounding box of the particles and walls.
       periodic: periodic boundaries (jax-md periodic space) on ``box``.
       rotation, friction: trace rotation / shear history; default: shear history when
         mu > 0, rotation when something exerts moments (mu > 0, rolling resistance or bond
@@ -263,6 +264,10 @@ def init(
                     f"(first: index {int(np.argmax(outside))} at {pos_np[np.argmax(outside)]})"
                 )
         else:
+            if origin is not None:  # it used to be ignored silently
+                raise ParameterError("origin is the corner of box (the neighbour grid's region in free space), but no box "
+                                     "was given, so it would be ignored (the grid spans the particles' and walls' bounding "
+                                     "box): pass box=... with it, or drop origin")
             origin_arr = lo
             box_arr = np.maximum(hi - lo, 1e-12)
         disp = nbr.FREE_DISPLACEMENT
