@@ -518,14 +518,28 @@ def test_contact_parameters_must_be_scalars():
         dem.HertzMindlin.create(shear_modulus=1e6, poisson_ratio=[0.3, 0.3])
     with pytest.raises(ParameterError, match=r"gravity must be a vector of 2 or 3 components; got shape \(\)"):
         dem.LinearContact.create(normal_stiffness=1e4, gravity=-9.81)
+    # rolling resistance and bond values too (an array raised a raw broadcasting ValueError in init or the step;
+    # ParallelBond.create also raised a TracerArrayConversionError under vmap over the strengths)
+    with pytest.raises(ParameterError, match=r"rolling_friction must be a scalar \(one value for every contact\); got shape \(2,\)"):
+        dem.RollingResistance.create([0.1, 0.2])
+    with pytest.raises(ParameterError, match=r"rolling_stiffness_factor must be a number; got 'x'"):
+        dem.RollingResistance.create(0.1, "x")
+    with pytest.raises(ParameterError, match=r"bond tensile_strength must be a scalar .* got shape \(2,\)"):
+        dem.ParallelBond.create(2e4, 8e3, tensile_strength=[1e3, 2e3])
+    with pytest.raises(ParameterError, match=r"bond radius_multiplier must be a scalar .* got shape \(1,\)"):
+        dem.ParallelBond.create(2e4, 8e3, radius_multiplier=[1.0])
     plain = dem.LinearContact.create(normal_stiffness=1e4)
     state = dem.init([[0.0, 0.0, 0.0], [0.25, 0.0, 0.0], [0.6, 0.0, 0.0]], 0.1, plain, dt=1e-5)
+    with pytest.raises(ParameterError, match=r"rolling_friction must be a scalar"):  # what run calls first
+        state.check_params(dem.DEMParams(plain, rolling=dataclasses.replace(dem.RollingResistance.create(0.1),
+                                                                            rolling_friction=jnp.zeros(3))))
     with pytest.raises(ParameterError, match=r"shear_damping must be a scalar .* got shape \(3,\)"):
         state.check_params(dataclasses.replace(plain, shear_damping=jnp.zeros(3)))  # what run calls first
     # traced values pass: grad and vmap over the constructor's arguments still work
     assert float(jax.grad(lambda k: dem.LinearContact.create(normal_stiffness=k).normal_stiffness)(1e4)) == 1.0
     stacked = jax.vmap(lambda mu: dem.LinearContact.create(normal_stiffness=1e4, friction=mu).friction)(jnp.asarray([0.1, 0.2]))
     assert stacked.shape == (2,)
+    assert jax.vmap(lambda s: dem.ParallelBond.create(2e4, 8e3, tensile_strength=s).tensile_strength)(jnp.ones(2)).shape == (2,)
 
 
 def test_init_refuses_malformed_arguments_naming_them():

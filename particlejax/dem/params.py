@@ -222,6 +222,7 @@ class RollingResistance:
 
     @staticmethod
     def create(rolling_friction, rolling_stiffness_factor=1.0) -> "RollingResistance":
+        _check_scalars(rolling_friction=rolling_friction, rolling_stiffness_factor=rolling_stiffness_factor)
         check_range("rolling_friction", rolling_friction, 0.0)
         check_positive("rolling_stiffness_factor", rolling_stiffness_factor)
         return RollingResistance(_as_float(rolling_friction), _as_float(rolling_stiffness_factor))
@@ -257,10 +258,15 @@ class ParallelBond:
     @staticmethod
     def create(normal_stiffness, shear_stiffness, tensile_strength=float("inf"), shear_strength=float("inf"),
                radius_multiplier=1.0) -> "ParallelBond":
+        _check_scalars(**{"bond normal_stiffness": normal_stiffness, "bond shear_stiffness": shear_stiffness,
+                          "bond tensile_strength": tensile_strength, "bond shear_strength": shear_strength,
+                          "bond radius_multiplier": radius_multiplier})
         check_positive("bond normal_stiffness (per area)", normal_stiffness)
         check_range("bond shear_stiffness (per area)", shear_stiffness, 0.0)
         check_positive("bond radius_multiplier", radius_multiplier)
         for name, value in (("bond tensile_strength", tensile_strength), ("bond shear_strength", shear_strength)):
+            if isinstance(value, jax.core.Tracer):  # vmap/grad over the strengths: checked on the concrete values
+                continue
             arr = np.asarray(value, dtype=float)
             if np.any(np.isnan(arr)) or np.any(arr < 0):
                 raise ParameterError(f"{name} must be in [0, inf]; got {value}")
