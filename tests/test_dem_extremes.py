@@ -478,8 +478,8 @@ def test_run_refuses_parameters_of_the_other_contact_law():
 
 
 def test_step_refuses_parameters_of_the_other_contact_law_when_called_directly():
-    """The runner's check_params is not the only door: dem.step (jitted or not, XLA or native) and
-    clumps.clump_step called by hand with the other law's parameters ran the other physics silently (a
+    """The runner's check_params is not the only door: dem.step (jitted or not; the check comes before the
+    native backend's dispatch) and clumps.clump_step called by hand with the other law's parameters ran the other physics silently (a
     Linear-built pair stepped with HertzMindlin felt Hertz forces).  The law and the damping mode are static,
     so the step refuses them at trace time."""
     from particlejax.dem import clumps
@@ -503,6 +503,7 @@ def test_step_refuses_parameters_of_the_other_contact_law_when_called_directly()
                                density=2500.0, method="pebbles")
     with pytest.raises(ParameterError, match=r"built for the linear contact law"):
         clumps.clump_step(clump, hertz)
+
 
 def test_contact_parameters_must_be_scalars():
     """friction=[0.1, 0.2] for a 3-particle scene ran silently (broadcast over neighbour slots), [0.1, 0.2, 0.3]
