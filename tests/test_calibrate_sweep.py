@@ -194,8 +194,11 @@ def test_toml_sweeps_the_fluid_channels_and_refuses_their_unrunnable_points(tmp_
     lbm = {"model": "lbm_channel", "model_options": {"times": [0.025, 0.05]}, "design": {"kind": "grid", "n": 3},
            "parameters": {"viscosity": {"low": 0.7e-6, "high": 1.4e-6, "transform": "log", "unit": "m^2/s"}},
            "output": {"dir": str(out), "plot": False}}
+    _, plan = sweep.run_config(lbm, dry_run=True)
     res, files = sweep.run_config(lbm)
     assert set(files) == {"h5", "csv"} and res.units["viscosity"] == "m^2/s" and res.units["u_0.05s"] == "m/s"
+    assert plan["would write"] == ", ".join(files.values())  # the dry-run plan names the files the sweep wrote
+    assert all(os.path.isfile(f) for f in files.values())
     # a profile u(y) has a peak and a mean, but its last point is only the node next to the top wall
     assert set(res.outputs) == {f"u_{t}s{s}" for t in ("0.025", "0.05") for s in ("", "_max", "_mean")}
     model = fluids.lbm_channel(times=(0.025, 0.05))

@@ -257,6 +257,13 @@ def sweep(
     return res
 
 
+def _final_paths(out_dir, name: str, plot: bool) -> dict[str, str]:
+    """The files a finished sweep leaves: ``<name>.h5``, ``<name>.csv`` and, with ``plot``, ``<name>.png`` (drawn
+    when the sweep has scalar outputs); the one spelling for :meth:`_SweepFiles.finish` and the dry-run plan."""
+    kinds = ("h5", "csv") + (("png",) if plot else ())
+    return {kind: os.path.join(os.fspath(out_dir), f"{name}.{kind}") for kind in kinds}
+
+
 class _SweepFiles:
     """The HDF5 and CSV files of a sweep: ``<name>.partial.h5`` / ``.partial.csv`` grow by each
     :meth:`append` and are flushed (see the module docstring); :meth:`finish` marks them complete and
@@ -312,12 +319,13 @@ class _SweepFiles:
         """Mark the files complete, rename them to their final names and draw ``result``'s PNG; returns the paths."""
         self.h5.attrs["complete"] = True
         self.close()
+        final = _final_paths(self.out_dir, self.name, plot)
         paths = {}
         for kind, partial in self.paths.items():
-            paths[kind] = os.path.join(self.out_dir, f"{self.name}.{kind}")
+            paths[kind] = final[kind]
             os.replace(partial, paths[kind])
         if plot and result.scalar_outputs():
-            paths["png"] = os.path.join(self.out_dir, f"{self.name}.png")
+            paths["png"] = final["png"]
             _plot(result, paths["png"])
         return paths
 
@@ -674,7 +682,7 @@ def run_config(config: Mapping, *, dry_run: bool = False) -> tuple[SweepResult |
     space = _fit_space_to_model(space, model, lambda p: f"[parameters.{p}]")
     if dry_run:
         pts = _checked_points(space, kind, n, seed, None, model.check_values)
-        files = [os.path.join(out_dir, f"{name}.{ext}") for ext in ("h5", "csv") + (("png",) if plot else ())]
+        files = list(_final_paths(out_dir, name, plot).values())
         ranges = {_label(k, {k: space[k].unit}): f"{v.min():.6g} .. {v.max():.6g}" for k, v in pts.items()}
         plan = {"model": model_name, "design": kind, "points": str(len(next(iter(pts.values())))), **ranges,
                 "would write": ", ".join(files)}
