@@ -321,7 +321,11 @@ dir = "{out}"
      r"\[parameters.restitution\] low = 0.5, high = 0.999 leaves the range .*got \[0.999\]"),
     (("n = 2", "n = 2\nkinnd = 1"), r"\[design\]: unknown keys \['kinnd'\] \(allowed: \['kind', 'n', 'chunk_size', 'seed'\]\)"),
     (("[output]", "[output]\nplto = false"), r"\[output\]: unknown keys \['plto'\] \(allowed: \['dir', 'name', 'plot'\]\)"),
-    (("high = 0.9", "hihg = 0.9"), r"parameters.restitution: unknown keys \['hihg'\] \(allowed: \['low', 'high', 'transform', 'unit'\]\)"),
+    (("high = 0.9", "hihg = 0.9"), r"\[parameters.restitution\]: unknown keys \['hihg'\] \(allowed: \['low', 'high', 'transform', 'unit'\]\)"),
+    # the range checks name the TOML table as the other config errors do (they began "restitution: ...")
+    (("high = 0.9", "high = 0.4"), r"\[parameters.restitution\] bounds must satisfy low < high; got low=0.5, high=0.4"),
+    (("high = 0.9", ""), r"\[parameters.restitution\] needs 'low' and 'high' bounds; got keys \['low'\]"),
+    (("high = 0.9", "high = 0.9\ntransform = \"logg\""), r"\[parameters.restitution\] transform must be one of"),
     (("[design]", "[desing]"), r"unknown keys or tables \['desing'\] \(allowed: \['model', 'model_options', 'design'"),
     (("n = 2", "n = 2\nchunk_size = 2.5"), r"\[design\] chunk_size must be an integer >= 1; got 2.5"),
     (("n = 2", "n = 2\nseed = 1.9"), r"\[design\] seed must be an integer >= 0; got 1.9"),

@@ -37,6 +37,22 @@ TRANSFORMS = ("log", "logit", "log_logit", "linear")
 CONFIG_KEYS = ("low", "high", "transform", "unit")  # of a [parameters.<name>] table
 
 
+def _check_definition(where: str, low, high, transform) -> None:
+    """Raise :class:`ParameterError` (starting with ``where``) unless ``transform`` is known and
+    ``[low, high]`` is a valid range for it."""
+    if transform not in TRANSFORMS:
+        raise ParameterError(f"{where} transform must be one of {TRANSFORMS}; got {transform!r}")
+    lo, hi = float(low), float(high)
+    if not (math.isfinite(lo) and (math.isfinite(hi) or transform in ("log", "linear"))):
+        raise ParameterError(f"{where} bounds must be finite (high may be inf for log/linear); got [{lo}, {hi}]")
+    if not lo < hi:
+        raise ParameterError(f"{where} bounds must satisfy low < high; got low={lo}, high={hi}")
+    if transform in ("log", "log_logit") and lo < 0:
+        raise ParameterError(f"{where} a {transform} parameter needs low >= 0; got low={lo}")
+    if transform == "log_logit" and lo == 0:
+        raise ParameterError(f"{where} a log_logit parameter needs low > 0; got low=0")
+
+
 @dataclasses.dataclass(frozen=True)
 class Parameter:
     """One calibrated quantity.
@@ -58,17 +74,7 @@ class Parameter:
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
             raise ParameterError(f"parameter name must be a non-empty string; got {self.name!r}")
-        if self.transform not in TRANSFORMS:
-            raise ParameterError(f"{self.name}: transform must be one of {TRANSFORMS}; got {self.transform!r}")
-        lo, hi = float(self.low), float(self.high)
-        if not (math.isfinite(lo) and (math.isfinite(hi) or self.transform in ("log", "linear"))):
-            raise ParameterError(f"{self.name}: bounds must be finite (high may be inf for log/linear); got [{lo}, {hi}]")
-        if not lo < hi:
-            raise ParameterError(f"{self.name}: bounds must satisfy low < high; got low={lo}, high={hi}")
-        if self.transform in ("log", "log_logit") and lo < 0:
-            raise ParameterError(f"{self.name}: a {self.transform} parameter needs low >= 0; got low={lo}")
-        if self.transform == "log_logit" and lo == 0:
-            raise ParameterError(f"{self.name}: a log_logit parameter needs low > 0; got low=0")
+        _check_definition(f"{self.name}:", self.low, self.high, self.transform)
 
     # -- transforms (jax-traceable) ------------------------------------------------
     def forward(self, z):
@@ -209,19 +215,22 @@ class ParameterSpace:
         """Build from ``{name: {low=, high=, transform=, unit=}}`` (the TOML ``[parameters]`` table)."""
         params = []
         for name, spec in entries.items():
+            where = f"[parameters.{name}]"  # how a TOML config spells the table
             if not isinstance(spec, Mapping):
                 raise ParameterError(f"parameters.{name} must be a table with keys {list(CONFIG_KEYS)} "
-                                     f"([parameters.{name}] with low = ..., high = ...); got {spec!r}")
+                                     f"({where} with low = ..., high = ...); got {spec!r}")
             unknown = sorted(set(spec) - set(CONFIG_KEYS))
             if unknown:
-                raise ParameterError(f"parameters.{name}: unknown keys {unknown} (allowed: {list(CONFIG_KEYS)})")
+                raise ParameterError(f"{where}: unknown keys {unknown} (allowed: {list(CONFIG_KEYS)})")
             if "low" not in spec or "high" not in spec:
-                raise ParameterError(f"parameter {name!r} needs 'low' and 'high' bounds; got keys {sorted(spec)}")
+                raise ParameterError(f"{where} needs 'low' and 'high' bounds; got keys {sorted(spec)}")
             bounds = []
             for key in ("low", "high"):
                 try:
                     bounds.append(float(spec[key]))
                 except (TypeError, ValueError):
-                    raise ParameterError(f"parameters.{name}.{key} must be a number; got {spec[key]!r}") from None
-            params.append(Parameter(name, bounds[0], bounds[1], spec.get("transform", "linear"), spec.get("unit", "")))
+                    raise ParameterError(f"{where} {key} must be a number; got {spec[key]!r}") from None
+            transform = spec.get("transform", "linear")
+            _check_definition(where, bounds[0], bounds[1], transform)
+            params.append(Parameter(name, bounds[0], bounds[1], transform, spec.get("unit", "")))
         return ParameterSpace(params)
