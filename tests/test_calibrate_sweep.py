@@ -73,6 +73,26 @@ def test_chunked_vmapped_sweep_equals_a_python_loop(tmp_path):
     assert (tmp_path / "s.png").exists()
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_the_csv_holds_each_value_as_its_shortest_exact_text(tmp_path, dtype):
+    """The CSV reads back to the HDF5's values in their own dtype, in numpy's shortest form: ``.9g`` wrote a
+    float32 0.1 as 0.100000001 and cut float64 values to 9 digits (0.123456789012 read back as 0.123456789)."""
+    from particlejax.core import precision
+
+    space = spaces.ParameterSpace([spaces.Parameter("a", 0.1, 0.123456789012, "linear")])
+    with precision(dtype):
+        res = sweep.sweep(lambda p: {"twice": 2 * p["a"], "above": p["a"] > 0.11}, space, "grid", 3,
+                          out_dir=tmp_path, name="s", plot=False)
+    rows = [r.split(",") for r in (tmp_path / "s.csv").read_text().splitlines()]
+    assert rows[0] == ["a", "above", "twice"]  # the outputs in jax's (sorted) dict order
+    a, twice = res.params["a"], res.outputs["twice"]  # the design points stay float64, the outputs are the run's
+    assert a.dtype == np.float64 and twice.dtype == np.dtype(dtype)
+    for i, (text_a, text_above, text_twice) in enumerate(rows[1:]):
+        assert np.float64(text_a) == a[i] and twice.dtype.type(text_twice) == twice[i]
+        assert text_twice == str(twice[i]) and text_above == str(int(res.outputs["above"][i]))
+    assert rows[1][0] == "0.1" and rows[3][0] == "0.123456789012"
+
+
 WORKER = textwrap.dedent("""
     import sys, json
     import jax

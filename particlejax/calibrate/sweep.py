@@ -109,6 +109,13 @@ class SweepResult:
         return {k: v for k, v in self.outputs.items() if v.ndim == 1}
 
 
+def _csv_number(value: np.generic) -> str:
+    """The shortest text that reads back as exactly ``value`` in its own dtype (numpy's ``str``): ``0.1`` for a
+    float32 0.1, as many digits as a float64 needs to read back exactly, as ``targets.save_csv`` writes. (``.9g`` wrote float32 0.1 as
+    ``0.100000001`` and cut float64 values to 9 digits.) A boolean is written 0 / 1."""
+    return str(int(value)) if value.dtype == np.bool_ else str(value)
+
+
 def _mesh(devices):
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -306,7 +313,8 @@ class _SweepFiles:
         self.h5.attrs["points_done"] = self.done
         self.h5.flush()
         columns = list(block.params.values()) + list(block.scalar_outputs().values())
-        self.csv.write("".join(",".join(f"{c[i]:.9g}" for c in columns) + "\n" for i in range(n)))
+        columns = [np.asarray(c) for c in columns]
+        self.csv.write("".join(",".join(_csv_number(c[i]) for c in columns) + "\n" for i in range(n)))
         self.csv.flush()
 
     def close(self) -> None:
