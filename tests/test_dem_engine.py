@@ -178,8 +178,12 @@ def test_single_particle_and_all_fixed_scenes_run():
     np.testing.assert_array_equal(out.state.position, fixed.position)
 
 
-def test_interrupted_dem_run_resumes_bit_for_bit(tmp_path, pour_run):
-    from particlejax.core.io import H5MDWriter, read_trajectory
+# killed at step 600, before the run's table reallocations (they replay), and at step 1000, after them: the
+# table was grown to what the positions of step ~900 needed (64 x 4), which replaying reallocated() from the
+# template's positions skipped (2 -> 3 -> 5 -> 8: "checkpoint (64, 4), template (64, 5)")
+@pytest.mark.parametrize("chunks_done", [3, 5])
+def test_interrupted_dem_run_resumes_bit_for_bit(tmp_path, pour_run, chunks_done):
+    from particlejax.core.io import H5MDWriter, read_checkpoint, read_trajectory
 
     params, state, whole = pour_run  # reallocates on the way: resume must cope
     path = tmp_path / "pour.h5"
@@ -193,12 +197,15 @@ def test_interrupted_dem_run_resumes_bit_for_bit(tmp_path, pour_run):
         def write_checkpoint(self, s):
             super().write_checkpoint(s)
             Dying.chunks += 1
-            if Dying.chunks == 4:  # initial state + 3 chunks
+            if Dying.chunks == 1 + chunks_done:  # the initial state + the chunks
                 raise Interrupt
 
     with pytest.raises(Interrupt):
         with Dying(path, dimension=3) as writer:
             run(dem.step, state, params, 1200, **POUR_RUN, output=writer)
+    saved = read_checkpoint(path)
+    width = np.shape(saved["leaves"][saved["paths"].index(".neighbors.idx")])[1]
+    assert (width > state.neighbors.idx.shape[1]) == (chunks_done == 5)  # the case it names
     with H5MDWriter(path, mode="a") as writer:
         resumed = run(dem.step, state, params, 1200, **POUR_RUN, output=writer, resume=str(path))
     np.testing.assert_array_equal(np.asarray(resumed.state.position), np.asarray(whole.state.position))

@@ -94,7 +94,7 @@ def test_neighbor_list_matches_jax_md_and_brute_force():
     assert to_sets(nb.idx) == ref
 
 
-def test_runner_reallocates_on_overflow_and_redoes_chunk():
+def test_runner_reallocates_on_overflow_and_redoes_chunk(tmp_path):
     pos, box = md.fcc_lattice(6, 0.8442)
     params = md.MDParams.create(md.LennardJones.create(), dt=0.005, cutoff=md.Cutoff(2.5, "truncate"))
     good = md.init(pos, box, params, kT=3.0, skin=0.3, capacity_multiplier=1.5, seed=3)
@@ -112,6 +112,20 @@ def test_runner_reallocates_on_overflow_and_redoes_chunk():
     e1 = res_tight.frames["observables/potential_energy"]
     e2 = res_good.frames["observables/potential_energy"]
     np.testing.assert_allclose(e1, e2, rtol=2e-4)
+    # resume: a checkpoint's table width (here one that replaying reallocated() from `tight` does not reach)
+    # is restored exactly, with the list's max_occupancy
+    import dataclasses
+
+    from particlejax.core.io import H5MDWriter, read_checkpoint_into
+
+    nbrs = res_tight.state.neighbors
+    idx = jnp.pad(nbrs.idx, ((0, 0), (0, 7)), constant_values=nbrs.idx.shape[0])
+    wide = replace(res_tight.state, neighbors=dataclasses.replace(nbrs, idx=idx, max_occupancy=idx.shape[1]))
+    with H5MDWriter(tmp_path / "c.h5", dimension=3, xdmf=False) as writer:
+        writer.write_checkpoint(wide)
+    back = read_checkpoint_into(tmp_path / "c.h5", tight)
+    assert back.neighbors.max_occupancy == back.neighbors.idx.shape[1] == idx.shape[1]
+    np.testing.assert_array_equal(np.asarray(back.neighbors.idx), np.asarray(idx))
 
 
 # ---------------------------------------------------------------- potentials

@@ -155,7 +155,19 @@ def test_scenes_built_separately_share_one_compilation():
     assert key(_tiny_dam())[0] != key(_periodic_box([0.1, 0.0]))[0]
 
 
-def test_runner_protocol_and_walls_hold():
+def _widened(state, field, extra):
+    """``state`` with ``extra`` more (empty) columns in its neighbour table ``field``: a width that replaying
+    ``reallocated()`` (x 1.5 each) from the initial table does not reach, as the runner's growth to what the
+    positions of an overflowing chunk needed does not."""
+    import dataclasses
+
+    nbrs = getattr(state, field)
+    idx = jnp.pad(nbrs.idx, ((0, 0), (0, extra)), constant_values=nbrs.idx.shape[0])
+    return replace(state, **{field: dataclasses.replace(nbrs, idx=idx, max_occupancy=idx.shape[1])})
+
+
+def test_runner_protocol_and_walls_hold(tmp_path):
+    from particlejax.core.io import H5MDWriter, read_checkpoint_into
     from particlejax.core.runner import run
 
     state, params = _tiny_dam()
@@ -168,6 +180,13 @@ def test_runner_protocol_and_walls_hold():
     assert "dt=" in res.state.instability_hint(params)
     grown = res.state.reallocated()
     assert grown.nbrs.max_occupancy > res.state.nbrs.max_occupancy
+    # resume: a checkpoint's table width is restored exactly, from the initial state as the template
+    wide = _widened(grown, "nbrs", 7)
+    with H5MDWriter(tmp_path / "c.h5", dimension=2, xdmf=False) as writer:
+        writer.write_checkpoint(wide)
+    back = read_checkpoint_into(tmp_path / "c.h5", state)
+    assert back.nbrs.max_occupancy == wide.nbrs.max_occupancy == back.nbrs.idx.shape[1]
+    np.testing.assert_array_equal(np.asarray(back.nbrs.idx), np.asarray(wide.nbrs.idx))
 
 
 def test_float32_default_and_float64_scope():

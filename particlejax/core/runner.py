@@ -67,6 +67,9 @@ class RunnableState(Protocol):
     # Optional: ``check_params(self, params)`` raises ParameterError for parameters this state cannot run
     # with (a physics term set in ``params`` that the state was built without, a dt above the critical
     # step of these params); :func:`run` calls it before the first step when ``params`` are concrete.
+    # Optional: ``fit_checkpoint(self, shapes)`` returns this state with its grown buffers at the shapes of a
+    # checkpoint's leaves (``run(resume=...)``: :func:`particlejax.core.io.read_checkpoint_into`); without it
+    # ``reallocated()`` is replayed until the shapes match.
     # Optional: ``health_checks``, a class attribute naming the health entries that are
     # pass/fail flags (finite = pass) rather than physical quantities, so the error
     # says "check failed" instead of "became NaN/Inf".

@@ -268,6 +268,12 @@ class ClumpState:
     def overflowed(self) -> jax.Array:
         return self.pebbles.overflowed()
 
+    def fit_checkpoint(self, shapes):
+        """Resume: this state with its neighbour buffers at a checkpoint's widths (:func:`core.io.fit_buffer_widths`)."""
+        from particlejax.core.io import fit_buffer_widths
+
+        return fit_buffer_widths(self, shapes)
+
     def reallocated(self, overflowed: "ClumpState | None" = None) -> "ClumpState":
         grown = self.pebbles.reallocated(None if overflowed is None else overflowed.pebbles)
         return dataclasses.replace(self, pebbles=dataclasses.replace(grown, neighbors=_mask_neighbors(grown.neighbors, self.body)))

@@ -180,6 +180,12 @@ class DEMState:
             out = out | self.meshes.overflow
         return out
 
+    def fit_checkpoint(self, shapes):
+        """Resume: this state with its neighbour buffers at a checkpoint's widths (:func:`core.io.fit_buffer_widths`)."""
+        from particlejax.core.io import fit_buffer_widths
+
+        return fit_buffer_widths(self, shapes)
+
     def reallocated(self, overflowed: "DEMState | None" = None) -> "DEMState":
         """A copy with larger neighbour buffers (history carried over by neighbour id).
 

@@ -191,6 +191,12 @@ class MDState:
     def overflowed(self):
         return self.overflow
 
+    def fit_checkpoint(self, shapes):
+        """Resume: this state with its neighbour buffers at a checkpoint's widths (:func:`core.io.fit_buffer_widths`)."""
+        from particlejax.core.io import fit_buffer_widths
+
+        return fit_buffer_widths(self, shapes)
+
     def reallocated(self):
         return reallocate(self, capacity_multiplier=self.capacity_multiplier * 1.5)
 

@@ -224,6 +224,12 @@ class State:
     def overflowed(self) -> jax.Array:
         return jnp.asarray(self.nbrs.did_buffer_overflow, bool)
 
+    def fit_checkpoint(self, shapes):
+        """Resume: this state with its neighbour buffers at a checkpoint's widths (:func:`core.io.fit_buffer_widths`)."""
+        from particlejax.core.io import fit_buffer_widths
+
+        return fit_buffer_widths(self, shapes)
+
     def reallocated(self) -> "State":
         check_precision(self)
         nbrs = _grow(self.neighbor_fns, self.nbrs, self.position)
