@@ -199,6 +199,69 @@ def test_bad_input_names_the_parameter(tmp_path):
             w.append_frames([0], [0.0], {"position": np.zeros((1, 3, 2))})
 
 
+def _frame(step, n_particles=3, **extra):
+    return [step], [0.1 * step], {"position": np.zeros((1, n_particles, 2)), "observables/e": np.array([1.0 * step]), **extra}
+
+
+@pytest.mark.parametrize("bad, match", [
+    # 'observables/e' sorts before 'position': it was written, and the file then refused the corrected frame
+    # ("observables/e already ends at step 1") and read back one observable frame more than steps
+    (_frame(1, n_particles=4), r"per-frame shape \(4, 2\) but the file holds \(3, 2\)"),
+    (_frame(1, **{"box/edges": np.ones((1, 3))}), r"frames\['box/edges'\] must have shape \(1, 2\) or \(1, 2, 2\)"),
+    (_frame(1, **{"box/edges": np.array([[1.0, np.nan]])}), r"frames\['box/edges'\] must be finite"),
+    (([0.4], [0.1], _frame(1)[2]), r"steps must be integers; got \[0.4\]"),  # was stored as step 0
+    (([1], [np.nan], _frame(1)[2]), r"times must be finite"),
+    (([1], [-0.5], _frame(1)[2]), r"times must not decrease: .* already ends at time 0, got time -0.5"),
+    (([1, 2], [0.2, 0.1], {"position": np.zeros((2, 3, 2)), "observables/e": np.zeros(2)}), r"times must not decrease within a call"),
+])
+def test_a_refused_append_leaves_the_file_as_it_was(tmp_path, bad, match):
+    from particlejax.core.io import read_trajectory
+
+    path = tmp_path / "t.h5"
+    with H5MDWriter(path, dimension=2, xdmf=False) as w:
+        w.append_frames(*_frame(0))
+        with pytest.raises(ParameterError, match=match):
+            w.append_frames(*bad)
+        w.append_frames(*_frame(1))  # the corrected frame is taken
+    traj = read_trajectory(path)
+    assert traj["step"].tolist() == [0, 1] and traj["observables"]["e"].tolist() == [0.0, 1.0]
+    with h5py.File(path) as f:
+        assert "box/edges" not in f["particles/all/box"]  # the refused edges left no element behind
+
+
+def test_box_edges_that_would_not_line_up_with_the_frames_are_refused(tmp_path):
+    path = tmp_path / "t.h5"
+    with H5MDWriter(path, dimension=2, xdmf=False) as w:
+        w.append_frames(*_frame(0))
+        w.append_frames(*_frame(1))
+    # edges added on reopening: their rows started at step 2, and readers gave frame 0 the box of step 2
+    with pytest.raises(ParameterError, match=r"box_edges given, but .* holds frames of '.*' without box edges"):
+        H5MDWriter(path, mode="a", box_edges=[1.0, 1.0])
+    with H5MDWriter(path, mode="a", xdmf=False) as w:  # a 'box/edges' frame key arriving late, likewise
+        with pytest.raises(ParameterError, match=r"frames\['box/edges'\] is new, but the file already holds 2 frames"):
+            w.append_frames(*_frame(2, **{"box/edges": np.ones((1, 2))}))
+
+
+@pytest.mark.parametrize("key, match", [
+    ("box", r"'box' is the H5MD box group"),
+    ("position/x", r"frames\['position/x'\] would be stored inside the element 'position'"),  # read_trajectory never saw it
+])
+def test_frame_keys_that_collide_with_elements_are_refused(tmp_path, key, match):
+    with H5MDWriter(tmp_path / "t.h5", dimension=2, xdmf=False) as w:
+        with pytest.raises(ParameterError, match=match):
+            w.append_frames([0], [0.0], {"position": np.zeros((1, 3, 2)), key: np.zeros((1, 3, 2))})
+
+
+def test_a_1d_file_closes_without_an_xdmf_sidecar(tmp_path):
+    """XDMF has no 1-D geometry: closing a 1-D writer raised "XDMF geometry needs 2D or 3D positions"."""
+    from particlejax.core.io import read_trajectory
+
+    with H5MDWriter(tmp_path / "line.h5", dimension=1) as w:
+        w.append_frames([0, 1], [0.0, 0.1], {"position": np.zeros((2, 5, 1))})
+    assert read_trajectory(tmp_path / "line.h5")["position"].shape == (2, 5, 1)
+    assert not (tmp_path / "line.xdmf").exists()
+
+
 # --------------------------------------------------------------------------- incremental writes
 
 

@@ -68,20 +68,42 @@ _MAX_REALLOCATIONS = 8
 _OPEN_WRITERS: "weakref.WeakValueDictionary[str, H5MDWriter]" = weakref.WeakValueDictionary()
 
 
-def check_frame_steps(steps: np.ndarray, times: np.ndarray, path: str | None = None, last_step: int | None = None) -> None:
-    """The step rule of the runner's writers (H5MDWriter, lbm.io.GridWriter): ``times`` one per step, steps
-    strictly increasing within a call and after ``last_step``, the file's last (a rerun from step 0 without
-    ``resume`` would store every step twice)."""
+def frame_steps(steps: Any) -> np.ndarray:
+    """``steps`` as a 1-D int64 array, refusing values that are not whole numbers (``astype`` would store
+    step 0.4 as 0 and 1.6 as 1)."""
+    raw = np.asarray(steps).reshape(-1)
+    if raw.dtype.kind not in "iu":
+        try:
+            values = raw.astype(np.float64)
+        except (TypeError, ValueError):
+            raise ParameterError(f"steps must be integers; got {raw.tolist()[:4]}") from None
+        if not np.all(np.isfinite(values) & (values == np.round(values))):
+            raise ParameterError(f"steps must be integers; got {raw.tolist()[:4]}")
+    return raw.astype(np.int64)
+
+
+def check_frame_steps(steps: np.ndarray, times: np.ndarray, path: str | None = None, last_step: int | None = None,
+                      last_time: float | None = None) -> None:
+    """The step rule of the runner's writers (H5MDWriter, lbm.io.GridWriter): ``times`` one per step, finite
+    and not decreasing (H5MD: monotonically increasing; equal times are allowed because a float32 clock can
+    stall over a step), steps strictly increasing within a call and after ``last_step``, the file's last
+    (a rerun from step 0 without ``resume`` would store every step twice), times not before ``last_time``."""
     n = steps.shape[0]
     if times.shape != (n,):
         raise ParameterError(f"times must have shape ({n},) like steps; got {times.shape}")
+    if not np.all(np.isfinite(times)):
+        raise ParameterError(f"times must be finite; got {times.tolist()[:4]}")
     if np.any(np.diff(steps) <= 0):
         raise ParameterError(f"steps must increase strictly within a call; got {steps.tolist()}")
+    if np.any(np.diff(times) < 0):
+        raise ParameterError(f"times must not decrease within a call; got {times.tolist()}")
     if n and last_step is not None and steps[0] <= last_step:
         raise ParameterError(
             f"frames must be appended in increasing step order: {path} already ends at step {last_step}, got step "
             f"{int(steps[0])} (resume with run(..., resume=...) or open the file with mode='w' to start over)"
         )
+    if n and last_time is not None and times[0] < last_time:
+        raise ParameterError(f"times must not decrease: {path} already ends at time {last_time:g}, got time {times[0]:g}")
 
 
 def _version() -> str:
@@ -117,7 +139,8 @@ class H5MDWriter:
         "time" (every time dataset) and "length" (position and box edges unless
         given explicitly), e.g. ``{"length": "nm", "time": "ps", "velocity": "nm ps-1"}``.
       compression: h5py compression filter for the value datasets ("gzip", "lzf" or None).
-      xdmf: write the XDMF sidecar (``<path stem>.xdmf``) on :meth:`close`.
+      xdmf: write the XDMF sidecar (``<path stem>.xdmf``) on :meth:`close` (2D and 3D; XDMF has no
+        1-D geometry, so a 1-D file gets none).
       author: the ``/h5md/author`` name.
     """
 
@@ -209,6 +232,12 @@ class H5MDWriter:
                 )
         if box_edges is not None:
             self.box_edges = _check_edges(box_edges, self.dimension, self.periodic)
+            framed = [k for k, e in _elements(f, self.group).items() if e["step"].shape[0]]
+            if "edges" not in box and framed:
+                f.close()
+                raise ParameterError(
+                    f"box_edges given, but {self.path} holds frames of {framed[0]!r} without box edges: their rows "
+                    "would belong to other steps; resume without box_edges (as the interrupted run was written)")
         elif "edges" in box and "value" in box["edges"] and box["edges/value"].shape[0]:
             self.box_edges = np.asarray(box["edges/value"][-1])
         else:
@@ -232,8 +261,11 @@ class H5MDWriter:
     def append_frames(self, steps: Any, times: Any, frames: Mapping[str, Any]) -> None:
         """Append F frames: ``steps`` (F,) ints, ``times`` (F,), ``frames[key]`` (F, ...) arrays."""
         f = self._require_open()
-        steps = np.asarray(steps, dtype=np.int64).reshape(-1)
-        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        steps = frame_steps(steps)
+        try:
+            times = np.asarray(times, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise ParameterError(f"times must be numbers; got {times!r}") from None
         n = steps.shape[0]
         check_frame_steps(steps, times)
         if n == 0:
@@ -241,14 +273,19 @@ class H5MDWriter:
         keys = tuple(sorted(k for k in frames if k != _BOX_EDGES))
         if not keys:
             raise ParameterError("frames must hold at least one quantity (e.g. 'position')")
-        if self._keys is None:
-            self._keys = keys
-        elif keys != self._keys:
+        if self._keys is not None and keys != self._keys:
             raise ParameterError(
                 f"frame keys changed: the file holds {list(self._keys)}, this call gives {list(keys)}; every frame must save the same quantities"
             )
         values: dict[str, np.ndarray] = {}
         for key in keys:
+            if key == "box" or key.startswith("box/"):
+                raise ParameterError(f"frames[{key!r}]: 'box' is the H5MD box group; its only time-dependent "
+                                     "element is 'box/edges' (the box edges per frame)")
+            inside = [k for k in keys if key.startswith(k + "/")]
+            if inside:  # it would be written inside that element's group, where no reader looks
+                raise ParameterError(f"frames[{key!r}] would be stored inside the element {inside[0]!r}; "
+                                     "give it a name of its own")
             arr = np.asarray(frames[key])
             if arr.dtype == np.bool_:
                 arr = arr.astype(np.uint8)  # H5MD has no bool; 0/1 keeps XDMF and other readers happy
@@ -263,9 +300,14 @@ class H5MDWriter:
                                      f"dimension {self.dimension}: make the writer with dimension={arr.shape[2]}")
             values[key] = arr
         if _BOX_EDGES in frames:
-            values[_BOX_EDGES] = np.asarray(frames[_BOX_EDGES], dtype=np.float64)
+            values[_BOX_EDGES] = _check_edge_frames(frames[_BOX_EDGES], n, self.dimension)
         elif self.box_edges is not None:
             values[_BOX_EDGES] = np.broadcast_to(self.box_edges, (n, *self.box_edges.shape))
+        # every check before the first write: a refused call leaves the file as it was (it used to write the
+        # elements sorted before the bad one, and the file then refused every later frame as a repeated step)
+        for key, arr in values.items():
+            self._check_element(f, key, steps, times, arr)
+        self._keys = keys
         for key, arr in values.items():
             self._append_element(f, key, steps, times, arr)
 
@@ -314,7 +356,7 @@ class H5MDWriter:
             self._file.flush()
 
     def close(self) -> None:
-        """Flush, write the XDMF sidecar (if enabled and there are positions) and close."""
+        """Flush, write the XDMF sidecar (if enabled and there are 2D or 3D positions) and close."""
         if self._file is None:
             return
         f = self._file
@@ -323,7 +365,7 @@ class H5MDWriter:
         f.close()
         self._file = None
         _OPEN_WRITERS.pop(os.path.realpath(self.path), None)
-        if self.xdmf and has_positions:
+        if self.xdmf and has_positions and self.dimension in (2, 3):  # XDMF has no 1-D geometry
             write_xdmf(self.path, group=self.group)
 
     def __enter__(self) -> "H5MDWriter":
@@ -362,6 +404,31 @@ class H5MDWriter:
             return f"observables/{name}"
         return f"particles/{self.group}/{key}"
 
+    def _check_element(self, f: h5py.File, key: str, steps, times, arr: np.ndarray) -> None:
+        """Refuse frames that the element ``key`` cannot take: another per-frame shape, steps or times not past
+        its last, or a new element in a file whose other elements already hold frames (its rows would belong
+        to other steps: a reader pairs row k of every element)."""
+        path = self._element_path(key)
+        if path not in f:
+            held = {name: element["step"].shape[0] for name, element in _elements(f, self.group).items()}
+            held = {name: count for name, count in held.items() if count}
+            if held:
+                name, count = next(iter(held.items()))
+                raise ParameterError(
+                    f"frames[{key!r}] is new, but the file already holds {count} frames of {name!r} without it: "
+                    "every frame of a file must save the same quantities (box_edges included); write to a new file")
+            return
+        element = f[path]
+        value = element["value"]
+        if value.shape[1:] != arr.shape[1:]:
+            raise ParameterError(
+                f"frames[{key!r}] has per-frame shape {arr.shape[1:]} but the file holds {value.shape[1:]} "
+                "(the number of particles must stay fixed in one file)"
+            )
+        old = value.shape[0]
+        check_frame_steps(steps, times, path, int(element["step"][old - 1]) if old else None,
+                          float(element["time"][old - 1]) if old else None)
+
     def _append_element(self, f: h5py.File, key: str, steps, times, arr: np.ndarray) -> None:
         path = self._element_path(key)
         n = steps.shape[0]
@@ -385,14 +452,7 @@ class H5MDWriter:
             if unit is not None:
                 value.attrs["unit"] = unit
         element = f[path]
-        value = element["value"]
-        if value.shape[1:] != arr.shape[1:]:
-            raise ParameterError(
-                f"frames[{key!r}] has per-frame shape {arr.shape[1:]} but the file holds {value.shape[1:]} "
-                "(the number of particles must stay fixed in one file)"
-            )
-        old = value.shape[0]
-        check_frame_steps(steps, times, path, int(element["step"][old - 1]) if old else None)
+        old = element["value"].shape[0]
         for name, data in (("step", steps), ("time", times), ("value", arr)):
             element[name].resize(old + n, axis=0)
             element[name][old : old + n] = data
@@ -438,6 +498,21 @@ def _check_edges(box_edges, dimension: int, periodic: tuple[bool, ...]) -> np.nd
     diagonal = edges if edges.ndim == 1 else np.linalg.norm(edges, axis=1)
     if not np.all(np.isfinite(edges)) or np.any(diagonal <= 0):
         raise ParameterError(f"box_edges must be finite with edge lengths in (0, inf); got {edges.tolist()}")
+    return edges
+
+
+def _check_edge_frames(value, n: int, dimension: int) -> np.ndarray:
+    """A ``"box/edges"`` frame key: ``(F, D)`` edge lengths or ``(F, D, D)`` edge vectors, finite, lengths > 0."""
+    try:
+        edges = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ParameterError(f"frames['box/edges'] must be numbers; got {value!r}") from None
+    if edges.shape not in ((n, dimension), (n, dimension, dimension)):
+        raise ParameterError(f"frames['box/edges'] must have shape ({n}, {dimension}) or ({n}, {dimension}, {dimension}) "
+                             f"(one row of edges per frame); got {edges.shape}")
+    lengths = edges if edges.ndim == 2 else np.linalg.norm(edges, axis=2)
+    if not np.all(np.isfinite(edges)) or np.any(lengths <= 0):
+        raise ParameterError(f"frames['box/edges'] must be finite with edge lengths in (0, inf); got {edges.tolist()[:2]}")
     return edges
 
 
