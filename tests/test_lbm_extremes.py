@@ -220,6 +220,55 @@ def test_grid_writer_append_drops_frames_after_the_checkpoint(tmp_path):
     assert len(fields["velocity"]) == 4
 
 
+def test_grid_writer_append_keeps_the_files_dx_and_dt(tmp_path):
+    """Mode "a" took dx = dt = 1 by default and overwrote the file's: a resumed run's times were in lattice
+    units after physical ones (steps 0, 100, 200 at times 0, 0.1, 200)."""
+    from particlejax.lbm.io import GridWriter, read_fields
+
+    path = tmp_path / "g.h5"
+    field = {"density": np.ones((2, 3, 4))}
+    with GridWriter(path, dx=0.01, dt=0.001) as out:
+        out.append_frames([0, 100], [0, 100], field)
+    with GridWriter(path, mode="a") as out:
+        assert (out.dx, out.dt) == (0.01, 0.001)
+        out.append_frames([200], [200], {"density": np.ones((1, 3, 4))})
+    np.testing.assert_allclose(read_fields(path)["time"], [0.0, 0.1, 0.2])
+    with pytest.raises(ParameterError, match=r"dt=0.002 differs from the dt = 0.001 of .*g.h5"):
+        GridWriter(path, mode="a", dt=0.002)
+    with GridWriter(path, mode="a", dx=0.01, dt=0.001):  # repeating the file's values is fine
+        pass
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(dx=np.inf), r"dx must be finite and in \(0, inf\); got inf"),  # was accepted
+    (dict(dt="1"), r"dt must be a number in \(0, inf\); got '1'"),  # a raw TypeError
+    (dict(dx=None, dt=0.0), r"dt must be in \(0, inf\); got 0"),
+])
+def test_grid_writer_refuses_bad_spacing_and_step(tmp_path, kw, match):
+    from particlejax.lbm.io import GridWriter
+
+    with pytest.raises(ParameterError, match=match):
+        GridWriter(tmp_path / "g.h5", **kw)
+
+
+def test_grid_writer_refuses_a_changed_field_set(tmp_path):
+    """The datasets got different lengths, and the XDMF frame k read other frames' rows."""
+    from particlejax.lbm.io import GridWriter, read_fields
+
+    path = tmp_path / "g.h5"
+    both = {"density": np.ones((1, 3, 4)), "velocity": np.zeros((1, 3, 4, 2))}
+    with GridWriter(path) as out:
+        out.append_frames([0], [0], both)
+        with pytest.raises(ParameterError, match=r"frame fields changed: the file holds \['density', 'velocity'\]"):
+            out.append_frames([1], [1], {"density": np.ones((1, 3, 4))})
+    with GridWriter(path, mode="a") as out:  # the set is read back from the file
+        with pytest.raises(ParameterError, match=r"frame fields changed"):
+            out.append_frames([1], [1], {"velocity": np.zeros((1, 3, 4, 2))})
+        out.append_frames([1], [1], both)
+    fields = read_fields(path)
+    assert len(fields["step"]) == len(fields["density"]) == len(fields["velocity"]) == 2
+
+
 @pytest.mark.parametrize("name, value", [
     ("body_force", (np.nan, 0.0)),
     ("gravity", (np.inf, 0.0)),

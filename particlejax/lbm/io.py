@@ -19,6 +19,7 @@ rewritten on every ``flush``, so a file from a killed run still opens.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -26,29 +27,43 @@ from typing import Any
 import h5py
 import numpy as np
 
-from particlejax.core import ParameterError
-from particlejax.core.io import check_frame_steps
+from particlejax.core import ParameterError, check_range
+from particlejax.core.io import check_frame_steps, frame_steps
 
 
 class GridWriter:
     """HDF5 writer of (ny, nx) lattice fields with an XDMF sidecar.
 
-    dx, dt: physical node spacing and time step (1 for lattice units); the
-    XDMF geometry and times use them.  geometry: optional
+    dx, dt: physical node spacing and time step (default 1: lattice units); the
+    XDMF geometry and times use them.  In mode "a" they default to the file's,
+    and a value given must repeat it.  geometry: optional
     :class:`particlejax.lbm.Geometry` whose solid mask is stored.
     """
 
-    def __init__(self, path: str | os.PathLike, *, dx: float = 1.0, dt: float = 1.0, geometry=None, mode: str = "w"):
+    def __init__(self, path: str | os.PathLike, *, dx: float | None = None, dt: float | None = None, geometry=None,
+                 mode: str = "w"):
         if mode not in ("w", "a"):
             raise ParameterError(f"mode must be 'w' or 'a'; got {mode!r}")
-        if not (dx > 0 and dt > 0):
-            raise ParameterError(f"dx and dt must be in (0, inf); got dx={dx}, dt={dt}")
+        for name, value in (("dx", dx), ("dt", dt)):
+            if value is None:
+                continue
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise ParameterError(f"{name} must be a number in (0, inf); got {value!r}")
+            check_range(name, value, 0.0, math.inf, low_inclusive=False, high_inclusive=False)
         self.path = os.fspath(path)
-        self.dx, self.dt = float(dx), float(dt)
         try:
             self._file = h5py.File(self.path, mode)
         except OSError as exc:
             raise ParameterError(f"cannot open {self.path!r} for writing: {exc}") from exc
+        # mode "a" keeps the file's spacing and step (the default 1.0 overwrote them: a resumed run's times were
+        # in lattice units after physical ones); a value given must repeat the file's
+        for name, value in (("dx", dx), ("dt", dt)):
+            stored = self._file.attrs.get(name)
+            if stored is not None and value is not None and float(stored) != float(value):
+                self._file.close()
+                raise ParameterError(f"{name}={value:g} differs from the {name} = {float(stored):g} of {self.path}, which "
+                                     f"is being appended to (leave {name} out to keep the file's)")
+            setattr(self, name, float(value if value is not None else (stored if stored is not None else 1.0)))
         self._file.attrs["dx"] = self.dx
         self._file.attrs["dt"] = self.dt
         self._fields = self._file.require_group("fields")
@@ -58,8 +73,11 @@ class GridWriter:
                 del g["solid"]
             g.create_dataset("solid", data=np.asarray(geometry.solid, np.uint8))
         self._shape: tuple[int, int] | None = None
+        self._names: tuple[str, ...] | None = None  # the fields every frame saves (fixed by the first frames)
         if mode == "a":
             self._drop_frames_after_checkpoint()
+            if "step" in self._fields and self._fields["step"].shape[0]:
+                self._names = tuple(sorted(k for k in self._fields if k not in ("step", "time")))
 
     def _drop_frames_after_checkpoint(self) -> None:
         """Resuming: frames past the last checkpoint are rewritten by the resumed run, so drop them (as H5MDWriter does)."""
@@ -85,13 +103,23 @@ class GridWriter:
         Everything is checked before anything is written, so a refused call leaves the file as it was.
         """
         self._require_open()
-        steps = np.atleast_1d(np.asarray(steps, np.int64))
-        times = np.atleast_1d(np.asarray(times, np.float64)) * self.dt
+        steps = frame_steps(steps)
+        try:
+            times = np.atleast_1d(np.asarray(times, np.float64)) * self.dt
+        except (TypeError, ValueError):
+            raise ParameterError(f"times must be numbers; got {times!r}") from None
         n = len(steps)
         f = self._fields
-        check_frame_steps(steps, times, self.path, int(f["step"][-1]) if "step" in f and f["step"].shape[0] else None)
+        held = "step" in f and f["step"].shape[0]
+        check_frame_steps(steps, times, self.path, int(f["step"][-1]) if held else None,
+                          float(f["time"][-1]) if held else None)
         if n == 0:
             return
+        names = tuple(sorted(frames))
+        if self._names is not None and names != self._names:
+            # the datasets would get different lengths, and the XDMF frame k would read other frames' rows
+            raise ParameterError(f"frame fields changed: the file holds {list(self._names)}, this call gives "
+                                 f"{list(names)}; every frame must save the same fields")
         columns = {"step": steps, "time": times}
         for name, value in frames.items():
             arr = np.asarray(value)
@@ -102,6 +130,7 @@ class GridWriter:
             if name in f and f[name].shape[1:] != arr.shape[1:]:
                 raise ParameterError(f"frame field {name!r} changed shape from {f[name].shape[1:]} to {arr.shape[1:]}")
             columns[name] = arr
+        self._names = names
         for name, arr in columns.items():
             if arr.ndim >= 3 and self._shape is None:
                 self._shape = tuple(arr.shape[1:3])
