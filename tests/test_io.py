@@ -252,6 +252,42 @@ def test_frame_keys_that_collide_with_elements_are_refused(tmp_path, key, match)
             w.append_frames([0], [0.0], {"position": np.zeros((1, 3, 2)), key: np.zeros((1, 3, 2))})
 
 
+@pytest.mark.parametrize("kw, match", [
+    (dict(author=None), r"author must be a non-empty string; got None"),  # raw TypeError, file emptied
+    (dict(attrs={"": 1.0}), r"attrs keys must be non-empty strings; got ''"),  # raw RuntimeError, file emptied
+    (dict(attrs={"scene": {"": 1.0}}), r"attrs\['scene'\] keys must be non-empty strings"),
+    (dict(units=["nm"]), r"units must map frame keys .* got \['nm'\]"),  # was read as {'n': 'm'}
+    (dict(units={"length": 1e-9}), r"units must map frame keys"),
+    (dict(box_edges="abc"), r"box_edges must be numbers"),  # raw ValueError
+])
+def test_bad_writer_arguments_leave_an_existing_file_as_it_was(tmp_path, kw, match):
+    from particlejax.core.io import read_trajectory
+
+    path = tmp_path / "t.h5"
+    with H5MDWriter(path, dimension=2, xdmf=False) as w:
+        w.append_frames(*_frame(0))
+    with pytest.raises(ParameterError, match=match):
+        H5MDWriter(path, dimension=2, xdmf=False, **kw)
+    assert read_trajectory(path)["step"].tolist() == [0]
+
+
+def test_empty_frames_and_a_checkpoint_without_a_step_are_refused(tmp_path):
+    from particlejax.core.io import read_trajectory
+
+    path = tmp_path / "t.h5"
+    with H5MDWriter(path, dimension=2, xdmf=False) as w:
+        with pytest.raises(ParameterError, match=r"frames\['position'\] has an empty axis \(shape \(1, 0, 2\)\)"):
+            w.append_frames([0], [0.0], {"position": np.zeros((1, 0, 2))})  # h5py's raw chunk-shape ValueError
+        w.append_frames(*_frame(0))
+        w.append_frames(*_frame(1))
+        # stored as step -1, it made the next mode-"a" open drop every frame
+        with pytest.raises(ParameterError, match=r"write_checkpoint needs a state with a concrete integer step_count"):
+            w.write_checkpoint({"position": np.zeros((3, 2))})
+    with H5MDWriter(path, mode="a", xdmf=False):
+        pass
+    assert read_trajectory(path)["step"].tolist() == [0, 1]
+
+
 def test_a_1d_file_closes_without_an_xdmf_sidecar(tmp_path):
     """XDMF has no 1-D geometry: closing a 1-D writer raised "XDMF geometry needs 2D or 3D positions"."""
     from particlejax.core.io import read_trajectory

@@ -165,6 +165,13 @@ class H5MDWriter:
             raise ParameterError(f"group must be a non-empty name without '/'; got {group!r}")
         if compression not in (None, "gzip", "lzf"):
             raise ParameterError(f"compression must be None, 'gzip' or 'lzf'; got {compression!r}")
+        # checked before mode "w" truncates an existing file (these raised raw h5py errors after it)
+        if not isinstance(author, str) or not author:
+            raise ParameterError(f"author must be a non-empty string; got {author!r}")
+        if units is not None and (not isinstance(units, Mapping) or not all(
+                isinstance(k, str) and k and isinstance(v, str) for k, v in units.items())):
+            raise ParameterError(f"units must map frame keys ('time', 'length', 'velocity', ...) to unit strings, "
+                                 f"e.g. {{'length': 'nm'}}; got {units!r}")
         self.path = os.fspath(path)
         self.group = group
         self.compression = compression
@@ -291,6 +298,9 @@ class H5MDWriter:
                 arr = arr.astype(np.uint8)  # H5MD has no bool; 0/1 keeps XDMF and other readers happy
             if arr.ndim == 0 or arr.shape[0] != n:
                 raise ParameterError(f"frames[{key!r}] must have {n} frames on axis 0 like steps; got shape {arr.shape}")
+            if 0 in arr.shape[1:]:  # h5py refused its chunk shape with a raw ValueError
+                raise ParameterError(f"frames[{key!r}] has an empty axis (shape {arr.shape}): a frame needs at least "
+                                     "one particle and one component")
             if not key.startswith(_OBSERVABLE_PREFIX) and arr.ndim < 2:
                 raise ParameterError(
                     f"frames[{key!r}] has shape {arr.shape}: per-particle quantities need (F, N, ...); name scalars 'observables/{key}'"
@@ -315,7 +325,11 @@ class H5MDWriter:
         """Store the full state pytree (all leaves) as the resume point, replacing the previous one."""
         f = self._require_open()
         flat, _ = jax.tree_util.tree_flatten_with_path(state)
-        step = _scalar(getattr(state, "step_count", -1), int)
+        try:
+            step = int(np.asarray(state.step_count))
+        except Exception:  # reopening in mode "a" keeps the frames up to this step: -1 dropped them all
+            raise ParameterError("write_checkpoint needs a state with a concrete integer step_count (the step it "
+                                 f"resumes from); got {getattr(state, 'step_count', 'no step_count')!r}") from None
         time = _scalar(getattr(state, "time", math.nan), float)
         f.flush()  # the frames appended before this checkpoint reach the file first
         root = f.require_group("checkpoint")
@@ -492,7 +506,11 @@ def _check_edges(box_edges, dimension: int, periodic: tuple[bool, ...]) -> np.nd
         if any(periodic):
             raise ParameterError("box_edges is required when any axis is periodic (the period is the box edge)")
         return None
-    edges = np.asarray(box_edges, dtype=np.float64)
+    try:
+        edges = np.asarray(box_edges, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ParameterError(f"box_edges must be numbers, shape ({dimension},) or ({dimension}, {dimension}); "
+                             f"got {box_edges!r}") from None
     if edges.shape not in ((dimension,), (dimension, dimension)):
         raise ParameterError(f"box_edges must have shape ({dimension},) or ({dimension}, {dimension}); got {edges.shape}")
     diagonal = edges if edges.ndim == 1 else np.linalg.norm(edges, axis=1)
@@ -564,6 +582,15 @@ def _parameters_json(attrs) -> str | None:
         return None
     if not isinstance(attrs, Mapping):
         raise ParameterError(f"attrs must be a dict of parameters; got {type(attrs).__name__}")
+
+    def check_names(table: Mapping, where: str) -> None:  # HDF5 has no empty attribute name
+        for key, value in table.items():
+            if not isinstance(key, (str, int)) or isinstance(key, bool) or key == "":
+                raise ParameterError(f"attrs{where} keys must be non-empty strings; got {key!r}")
+            if isinstance(value, Mapping):
+                check_names(value, f"{where}[{key!r}]")
+
+    check_names(attrs, "")
     try:
         return json.dumps(attrs, default=_json_default, sort_keys=True)
     except (TypeError, ValueError) as err:
