@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -21,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from particlejax.core import ParameterError, pytree_dataclass, static_field
+from particlejax.core import ParameterError, SimulationError, pytree_dataclass, static_field
 from particlejax.core.io import H5MDWriter, read_checkpoint, read_checkpoint_into, read_trajectory, write_xdmf
 from particlejax.core.runner import run
 
@@ -286,6 +287,28 @@ def test_empty_frames_and_a_checkpoint_without_a_step_are_refused(tmp_path):
     with H5MDWriter(path, mode="a", xdmf=False):
         pass
     assert read_trajectory(path)["step"].tolist() == [0, 1]
+
+
+def _blowing_up_step(state, params):
+    """The ballistic fake, whose velocity turns NaN from step 27 on, and whose NaN positions set the overflow
+    flag, as NaN coordinates do in a cell list."""
+    moved = ballistic_step(state, params)
+    velocity = jnp.where(moved.step_count >= 27, jnp.nan, moved.velocity)
+    position = state.position + params.dt * velocity
+    overflow = moved.overflow | ~jnp.all(jnp.isfinite(position))
+    return dataclasses.replace(moved, velocity=velocity, position=position, overflow=overflow)
+
+
+def test_a_blow_up_that_also_overflows_is_reported_as_the_blow_up(tmp_path):
+    """It was reallocated until max_reallocations and reported as "overflowed 9 times", without the
+    chunk's good frames and without ``.result``; now the chunk is redone once with larger buffers (a missed
+    contact can end in NaN), and the NaN it still reaches is reported like any blow-up."""
+    path = tmp_path / "t.h5"
+    with H5MDWriter(path, dimension=3, xdmf=False) as writer, pytest.raises(SimulationError) as err:
+        run(_blowing_up_step, make_state(), make_params(), 60, save_every=5, frames_per_chunk=2, output=writer)
+    assert re.search(r"(position|velocity) became NaN/Inf at step 27", str(err.value)), str(err.value)
+    assert err.value.result.frames["position"].shape[0] == 6  # steps 0 .. 25
+    assert read_trajectory(path)["step"].tolist() == [0, 5, 10, 15, 20, 25]
 
 
 def test_a_1d_file_closes_without_an_xdmf_sidecar(tmp_path):

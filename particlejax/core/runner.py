@@ -243,6 +243,7 @@ def run(
     reallocations = 0
     compile_time = 0.0
     t_start = _time.perf_counter()
+    bad_redo = False  # this chunk overflowed with a non-finite health entry and is being redone
     while done < n_steps:
         n_frames = min(per_chunk, (n_steps - done) // save_every)
         start = state
@@ -250,8 +251,16 @@ def run(
         state, chunk_frames = _chunk(step, start, params, n_frames, save_every)
         jax.block_until_ready(state)
         elapsed = _time.perf_counter() - t0
-        if bool(state.overflowed()):
-            # A buffer missed entries somewhere in this chunk: everything after is suspect.
+        overflowed = bool(state.overflowed())
+        if overflowed and bad_redo and _first_bad(state.health()) is not None:
+            # the chunk was redone with larger buffers and still blew up: NaN coordinates trip the overflow
+            # flags too, so report the blow-up (with the good frames and .result) rather than reallocating
+            # until max_reallocations and calling it an overflow
+            overflowed = False
+        if overflowed:
+            # A buffer missed entries somewhere in this chunk: everything after is suspect (a missed contact
+            # can itself end in NaN, so a first NaN with an overflow is redone with larger buffers).
+            bad_redo = _first_bad(state.health()) is not None
             reallocations += 1
             if reallocations > max_reallocations:
                 raise SimulationError(
@@ -283,6 +292,7 @@ def run(
         if compile_time == 0.0:
             compile_time = elapsed
         store(steps_arr, times_arr, host, checkpoint=state)
+        bad_redo = False
         done += n_frames * save_every
         if bar is not None:
             bar.update(n_frames * save_every)
