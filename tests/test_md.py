@@ -271,6 +271,39 @@ def test_thermostats_reach_target_temperature(integrator):
         assert np.isfinite(float(md.nose_hoover_invariant(res.state, params)))
 
 
+@pytest.mark.parametrize("integrator, names", [("nose_hoover", ("tau", "kT")), ("langevin", ("gamma", "kT"))])
+def test_thermostat_parameter_gradients_match_finite_differences(integrator, names):
+    """d KE / d (tau, kT) and d KE / d (gamma, kT) through a 20-step thermostatted rollout, float64, against
+    central differences (a one-link chain: the same gradient path in a smaller program).  tau is taken from the
+    params at every step: jax-md's chain masses came from the tau frozen at init, so a changed tau was a no-op
+    (the same trajectory, a gradient of exactly 0)."""
+    import dataclasses
+
+    with precision("float64"):
+        pos, box = _liquid(3, 0.8442, 0.05)
+        base = md.MDParams.create(md.LennardJones.create(), dt=0.004, cutoff=md.Cutoff(2.5, "shift"),
+                                  integrator=integrator, kT=1.0, gamma=2.0, tau=0.1, chain_length=1)
+        state = md.init(pos, box, base, kT=2.0, skin=None)
+
+        def loss(values):
+            changed = dataclasses.replace(base, **{n: jnp.asarray(v) for n, v in zip(names, values)})
+            return md.kinetic_energy(rollout(md.step, state, changed, 20, save_every=10).state)
+
+        x0 = [float(getattr(base, n)) for n in names]
+        grads = jax.grad(loss)(x0)
+        for i, name in enumerate(names):
+            h = 1e-5 * x0[i]
+            fd = _fd(lambda v: float(loss([v if j == i else x for j, x in enumerate(x0)])), x0[i], h)
+            assert abs(float(grads[i])) > 1e-3 * float(loss(x0)), name  # the parameter acts (tau's was exactly 0)
+            assert float(grads[i]) == pytest.approx(fd, rel=1e-5), name
+        if integrator == "nose_hoover":  # stepping a state with a changed tau is stepping one built with it
+            changed = dataclasses.replace(base, tau=jnp.asarray(0.5))
+            fresh = md.init(pos, box, changed, kT=2.0, skin=None)
+            a = rollout(md.step, state, changed, 20, save_every=10).state
+            b = rollout(md.step, fresh, changed, 20, save_every=10).state
+            np.testing.assert_array_equal(np.asarray(a.velocity), np.asarray(b.velocity))
+
+
 def test_states_from_separate_inits_share_one_compilation():
     # The neighbour updater is a static field compared by value (PeriodicDisplacement), not a cached object.
     pos, box = md.fcc_lattice(4, 0.8442)

@@ -650,7 +650,11 @@ def step(state: MDState, params: MDParams) -> MDState:
         state = _kick(state, 0.5 * dt)
     else:  # nose_hoover
         thermostat = _thermostat(params)
-        chain = thermostat.update_mass(state.chain, params.kT)
+        # jax-md rebuilds the chain masses Q = kT tau^2 from the chain's own tau: give it the params' (the tau
+        # frozen at init made a changed params.tau a no-op, with a zero gradient). Strongly typed: jax-md
+        # squares it with a float32 2, which turns a weakly typed tau (jnp.asarray(0.1)) into float32.
+        tau = jnp.asarray(params.tau, state.velocity.dtype)
+        chain = thermostat.update_mass(state.chain.set(tau=tau), jnp.asarray(params.kT, state.velocity.dtype))
         p, chain = thermostat.half_step(state.velocity * state.mass[:, None], chain, params.kT)
         state = replace(state, velocity=p / state.mass[:, None])
         state = _kick(state, 0.5 * dt)
