@@ -4,6 +4,7 @@ Each case either works to a stated accuracy or fails with an error that names th
 All runs use the same 256-atom fcc box and chunk shape, so they share one compilation.
 """
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -175,6 +176,39 @@ def test_run_refuses_a_cutoff_beyond_the_neighbour_list_and_invalid_dynamics():
         bad = dataclasses.replace(short, **{name: -getattr(short, name)})
         with pytest.raises(ParameterError, match=rf"{name} must be in \(0, inf\)"):
             run(md.step, state, bad, 10, save_every=10, progress=False)
+
+
+@pytest.mark.parametrize("make, match", [
+    # argon in angstrom with the default cut-off: every pair cut at 2.5 A < sigma, an ideal gas (U = 0, W = 0)
+    (lambda: md.MDParams.create(md.LennardJones.create(0.0104, sigma=3.4)),
+     r"cutoff.r_cut = 2.5 is below the potential minimum r_min = 3.81637 of the LennardJones term \(sigma up to "
+     r"3.4\): r_cut is a distance, not a multiple of sigma; LAMMPS's usual 2.5 sigma is md.Cutoff\(8.5\)"),
+    (lambda: md.MDParams.create(md.Mie.create(sigma=2.0, n=10.0, m=5.0), cutoff=md.Cutoff(2.0)), r"r_min = 2.2974 of the Mie term .* the WCA cut md.Cutoff\(2.29739671, 'shift'\)"),
+    (lambda: md.MDParams.create(md.LennardJones.create(), cutoff=3.0), r"cutoff must be an md.Cutoff .*; got 3.0"),  # raw AttributeError in init
+    (lambda: md.MDParams.create(md.LennardJones.create(), cutoff=0.0), r"cutoff must be an md.Cutoff .*; got 0.0"),  # was the default
+    (lambda: md.MDParams.create(md.LennardJones.create(), dt=[0.005, 0.004, 0.003]), r"dt must be a scalar; got shape \(3,\)"),
+])
+def test_params_that_would_run_other_physics_are_refused(make, match):
+    with pytest.raises(ParameterError, match=match):
+        make()
+
+
+def test_run_refuses_params_the_all_pairs_state_cannot_image_and_per_particle_values():
+    """An all-pairs state (skin=None) run with a longer r_cut than its box allows gave U/N = -6.924 for -7.109
+    (init refuses the same params); a kT of shape (N,) ran each particle at its own temperature; NaN
+    velocities were taken at init."""
+    import dataclasses
+
+    wca = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(2 ** (1 / 6), "shift"), integrator="langevin")
+    state = md.init(POS108, BOX108, wca, kT=1.0, skin=None)  # the WCA cut at the minimum is allowed
+    for changed, match in ((dict(cutoff=md.Cutoff(4.0)), r"cutoff.r_cut = 4 needs every box edge >= 2 r_cut = 8"),
+                           (dict(kT=jnp.ones(N108)), r"kT must be a scalar; got shape \(108,\)")):
+        with pytest.raises(ParameterError, match=match):
+            run(md.step, state, dataclasses.replace(wca, **changed), 10, save_every=10, progress=False)
+    velocity = np.zeros((N108, 3))
+    velocity[5, 1] = np.nan
+    with pytest.raises(ParameterError, match=r"velocity must be finite"):
+        md.init(POS108, BOX108, wca, velocity=velocity, skin=None)
 
 
 def test_non_finite_or_misshapen_inputs_are_refused_naming_the_parameter():

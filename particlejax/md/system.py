@@ -29,6 +29,7 @@ from jax_md import simulate as jmd_simulate
 from particlejax.core import ParameterError, check_integer, check_positive, check_range, pytree_dataclass, replace, static_field
 from particlejax.core import neighbors as _neighbors
 from particlejax.core.precision import require_scope
+from particlejax.md import potentials as pot
 from particlejax.md.potentials import Cutoff, Pairs, cutoff_energy, tail_corrections
 
 INTEGRATORS = ("nve", "langevin", "nose_hoover")
@@ -51,16 +52,51 @@ class MDParams:
     def create(terms, dt=0.005, *, cutoff=None, integrator="nve", kT=1.0, gamma=1.0, tau=0.5, chain_length=3) -> "MDParams":
         if integrator not in INTEGRATORS:
             raise ParameterError(f"integrator must be one of {INTEGRATORS}; got {integrator!r}")
-        check_positive("dt", dt)
-        check_positive("kT", kT)
-        check_positive("gamma", gamma)
-        check_positive("tau", tau)
+        for name, value in (("dt", dt), ("kT", kT), ("gamma", gamma), ("tau", tau)):
+            _check_positive_scalar(name, value)
         if not (isinstance(chain_length, int) and chain_length >= 1):
             raise ParameterError(f"chain_length must be an integer >= 1; got {chain_length!r}")
         if not isinstance(terms, (tuple, list)):
             terms = (terms,)
+        cutoff = Cutoff() if cutoff is None else cutoff  # (`cutoff or Cutoff()` turned cutoff=0.0 into the default)
+        _check_cutoff(tuple(terms), cutoff)
         f = jnp.zeros(()).dtype
-        return MDParams(tuple(terms), jnp.asarray(dt, f), jnp.asarray(kT, f), jnp.asarray(gamma, f), jnp.asarray(tau, f), cutoff or Cutoff(), integrator, chain_length)
+        return MDParams(tuple(terms), jnp.asarray(dt, f), jnp.asarray(kT, f), jnp.asarray(gamma, f), jnp.asarray(tau, f), cutoff, integrator, chain_length)
+
+
+def _check_positive_scalar(name: str, value) -> None:
+    """``value`` > 0 and a scalar (an array dt gave each axis its own time step, an (N,) kT each particle its
+    own temperature): batches of parameters go through ``jax.vmap``."""
+    check_positive(name, value)
+    if not isinstance(value, jax.core.Tracer) and np.ndim(value) != 0:
+        raise ParameterError(f"{name} must be a scalar; got shape {np.shape(value)} (sweep several values with jax.vmap)")
+
+
+def _check_cutoff(terms: tuple, cutoff) -> None:
+    """``cutoff`` an :class:`~particlejax.md.potentials.Cutoff`, whose ``r_cut`` reaches the potential minimum
+    of every Lennard-Jones and Mie term.  ``r_cut`` is a distance (the default 2.5 is 2.5 sigma only for
+    sigma = 1; jax-md scales its cut-offs by sigma, LAMMPS's lj/cut takes a distance): argon's sigma = 3.4 A
+    with the default cut every pair at 2.5 A, inside the repulsive core, and ran an ideal gas without a word.
+    The WCA cut at the minimum itself is allowed."""
+    if not isinstance(cutoff, Cutoff):
+        raise ParameterError(f"cutoff must be an md.Cutoff (e.g. md.Cutoff(3.0) or md.Cutoff(2.5, 'shift')); got {cutoff!r}")
+    if cutoff.mode == "none":
+        return
+    for term in terms:
+        if not isinstance(term, (pot.LennardJones, pot.Mie)):
+            continue
+        try:
+            sigma = np.asarray(term.sigma, float)
+            n, m = (12.0, 6.0) if isinstance(term, pot.LennardJones) else (np.asarray(term.n, float), np.asarray(term.m, float))
+        except Exception:  # traced (jax.grad over sigma): checked where concrete values enter
+            continue
+        r_min = float(np.max(pot.mie_minimum(n, m, sigma)))
+        if cutoff.r_cut < r_min * (1.0 - 1e-6):
+            largest = float(np.max(sigma))
+            raise ParameterError(
+                f"cutoff.r_cut = {cutoff.r_cut:g} is below the potential minimum r_min = {r_min:g} of the "
+                f"{type(term).__name__} term (sigma up to {largest:g}): r_cut is a distance, not a multiple of "
+                f"sigma; LAMMPS's usual 2.5 sigma is md.Cutoff({2.5 * largest:g}), the WCA cut md.Cutoff({r_min:.9g}, 'shift')")
 
 
 def _pairs_dense(idx, species, n_species):
@@ -184,8 +220,16 @@ class MDState:
                 raise ParameterError(
                     f"cutoff.r_cut = {params.cutoff.r_cut:g} exceeds the r_cut = {self.r_cut:g} this state's neighbour "
                     f"list was built for (pairs beyond it would be missing; allowed: r_cut <= {self.r_cut:g}); {remedy}")
+        if self.neighbors.update_fn is _brute_update and params.cutoff.mode != "none":
+            # all pairs through one periodic image: init checks its own r_cut, a longer one must fit too
+            edges = np.broadcast_to(np.asarray(self.box, float), (3,))
+            if np.any(edges < 2.0 * params.cutoff.r_cut):
+                raise ParameterError(
+                    f"cutoff.r_cut = {params.cutoff.r_cut:g} needs every box edge >= 2 r_cut = {2.0 * params.cutoff.r_cut:g} "
+                    f"for the minimum-image convention; got box edges {edges.tolist()}")
         for name in ("dt", "kT", "gamma", "tau"):  # as MDParams.create, for params changed by dataclasses.replace
-            check_positive(name, getattr(params, name))
+            _check_positive_scalar(name, getattr(params, name))
+        _check_cutoff(params.terms, params.cutoff)
         _check_term_shapes(params.terms, self.position.shape[0], self.n_species)
 
     def overflowed(self):
@@ -476,6 +520,7 @@ def init(
     velocity = jnp.asarray(velocity, f)
     if velocity.shape != (N, 3):
         raise ParameterError(f"velocity must have shape (N, 3) = ({N}, 3); got {velocity.shape}")
+    check_range("velocity", velocity)  # finite (a NaN gave T = NaN until the runner's first check)
     if params.cutoff.mode != "none":
         # minimum image: a pair may interact through one periodic image only
         reach = float(params.cutoff.r_cut) + (0.0 if skin is None else float(skin))
