@@ -129,6 +129,23 @@ def test_runner_reallocates_on_overflow_and_redoes_chunk(tmp_path):
 
 
 # ---------------------------------------------------------------- potentials
+def test_the_public_energy_functions_infer_the_species_and_check_the_terms():
+    """md.energy / forces_energy_virial defaulted to n_species = 1, which read every pair from the (0, 0) entry
+    (-0.3203 for a 0-1 pair at r = sigma_01 = 1.5, where U = 0), took 2 charges for 3 particles (JAX clamps the
+    gather) and raised a raw TypeError for a scalar box."""
+    sig, eps = md.lorentz_berthelot([1.0, 2.0], [1.0, 1.0])
+    params = md.MDParams.create(md.LennardJones.create(eps, sig), cutoff=md.Cutoff(4.0))
+    R, box, species, idx = jnp.array([[0.0, 0, 0], [1.5, 0, 0]]), 10.0, jnp.array([0, 1]), md.brute_force_idx(2)
+    assert float(md.energy(R, idx, box, species, params)) == pytest.approx(0.0, abs=1e-6)
+    assert float(md.forces_energy_virial(R, idx, box, species, params)[1]) == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(ParameterError, match=r"species must be in \[0, 0\] \(n_species = 1\)"):
+        md.energy(R, idx, box, species, params, n_species=1)
+    charges = md.MDParams.create(md.Coulomb.create([1.0, -1.0]), cutoff=md.Cutoff(4.0))
+    R3 = jnp.array([[0.0, 0, 0], [1.5, 0, 0], [0, 1.5, 0]])
+    with pytest.raises(ParameterError, match=r"Coulomb charge must have one value per particle, shape \(N,\) = \(3,\)"):
+        md.energy(R3, md.brute_force_idx(3), box, jnp.zeros(3, int), charges)
+
+
 def test_lorentz_berthelot_two_species_energy():
     with precision("float64"):
         sig, eps = md.lorentz_berthelot([1.0, 1.4], [1.0, 0.5])

@@ -118,7 +118,7 @@ def test_run_refuses_params_the_state_was_not_initialised_for():
 def test_per_particle_and_species_parameters_must_match_n_and_n_species():
     none = md.Cutoff(2.5, "none")
     with pytest.raises(ParameterError, match=r"Coulomb charge .*shape \(N,\) = \(108,\); got shape \(2,\)"):
-        md.init(POS108, BOX108, md.MDParams.create(md.Coulomb.create([1.0, -1.0]), cutoff=none), kT=1.0)
+        md.init(POS108, BOX108, md.MDParams.create(md.Coulomb.create([1.0, -1.0], method="cut"), cutoff=none), kT=1.0)
     with pytest.raises(ParameterError, match=r"SoftenedGravity mass .*\(108,\); got shape \(5,\)"):
         md.init(POS108, BOX108, md.MDParams.create(md.SoftenedGravity.create(np.ones(5)), cutoff=none), kT=1.0)
     sig, eps = md.lorentz_berthelot([1.0, 1.2], [1.0, 0.5])
@@ -187,10 +187,33 @@ def test_run_refuses_a_cutoff_beyond_the_neighbour_list_and_invalid_dynamics():
     (lambda: md.MDParams.create(md.LennardJones.create(), cutoff=3.0), r"cutoff must be an md.Cutoff .*; got 3.0"),  # raw AttributeError in init
     (lambda: md.MDParams.create(md.LennardJones.create(), cutoff=0.0), r"cutoff must be an md.Cutoff .*; got 0.0"),  # was the default
     (lambda: md.MDParams.create(md.LennardJones.create(), dt=[0.005, 0.004, 0.003]), r"dt must be a scalar; got shape \(3,\)"),
+    # shifted_force, reaction_field and cut all gave the bare 1/r sum
+    (lambda: md.MDParams.create(md.Coulomb.create([1.0, -1.0], method="reaction_field"), cutoff=md.Cutoff(2.5, "none")),
+     r"Coulomb method 'reaction_field' needs a cut-off, but the cut-off mode is 'none'"),
+    (lambda: md.lorentz_berthelot([1.0, 1.2], [1.0, 0.8, 0.5]), r"sigma and epsilon must have one value per species each, "
+                                                              r"of one length; got shapes \(2,\) and \(3,\)"),
 ])
 def test_params_that_would_run_other_physics_are_refused(make, match):
     with pytest.raises(ParameterError, match=match):
         make()
+
+
+def test_potentials_are_built_under_grad_and_vmap():
+    """LennardJones, Mie and Morse .create raised TracerArrayConversionError under jax.grad / jax.vmap (their
+    symmetry and n > m checks converted the tracer); a calibration builds its terms from traced values."""
+    import jax
+
+    def energy(eps, n):
+        lj = md.LennardJones.create(epsilon=eps)
+        mie = md.Mie.create(epsilon=eps, n=n, m=6.0)
+        r2 = jnp.asarray(1.3)
+        pair = md.Pairs(jnp.zeros(()), jnp.zeros(()), jnp.zeros((), int), jnp.zeros((), int), 1)
+        return lj.pair_energy(r2, pair) + mie.pair_energy(r2, pair)
+
+    assert np.isfinite(float(jax.grad(energy, argnums=(0, 1))(1.0, 12.0)[1]))
+    assert jax.vmap(energy)(jnp.array([1.0, 2.0]), jnp.array([12.0, 10.0])).shape == (2,)
+    morse = jax.vmap(lambda d: md.Morse.create(well_depth=d).well_depth)(jnp.array([1.0, 2.0]))
+    assert morse.shape[0] == 2
 
 
 def test_run_refuses_params_the_all_pairs_state_cannot_image_and_per_particle_values():

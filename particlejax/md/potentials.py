@@ -54,7 +54,8 @@ def _as_matrix(name: str, value, n_species: int | None = None) -> jax.Array:
         arr = arr.reshape(1, 1) if n_species is None else jnp.full((n_species, n_species), arr)
     if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
         raise ParameterError(f"{name} must be a scalar or a square (species x species) matrix; got shape {arr.shape}")
-    if not np.allclose(np.asarray(arr), np.asarray(arr).T):
+    if not isinstance(arr, jax.core.Tracer) and not np.allclose(np.asarray(arr), np.asarray(arr).T):
+        # (a traced matrix, built inside jax.grad or jax.vmap, cannot be inspected: checked where values are concrete)
         raise ParameterError(f"{name} must be a symmetric species matrix ({name}[a, b] == {name}[b, a])")
     return arr
 
@@ -75,6 +76,9 @@ def lorentz_berthelot(sigma, epsilon):
     epsilon = jnp.atleast_1d(jnp.asarray(epsilon))
     check_positive("sigma", sigma)
     check_positive("epsilon", epsilon)
+    if sigma.shape != epsilon.shape or sigma.ndim != 1:  # (2, 2) and (3, 3) matrices came back, one value unused
+        raise ParameterError(f"sigma and epsilon must have one value per species each, of one length; got "
+                             f"shapes {sigma.shape} and {epsilon.shape}")
     return 0.5 * (sigma[:, None] + sigma[None, :]), jnp.sqrt(epsilon[:, None] * epsilon[None, :])
 
 
@@ -128,6 +132,8 @@ class Mie:
         # The tail integral and the prefactor need m > 3 (finite long-range correction) and n > m.
         check_range("m (attractive exponent)", m, 3.0, None, low_inclusive=False)
         check_range("n (repulsive exponent)", n, 3.0, None, low_inclusive=False)
+        if isinstance(n, jax.core.Tracer) or isinstance(m, jax.core.Tracer):
+            return Mie(_as_matrix("epsilon", epsilon), _as_matrix("sigma", sigma), _as_matrix("n", n), _as_matrix("m", m))
         n_arr, m_arr = np.asarray(n, float), np.asarray(m, float)
         if np.any(n_arr <= m_arr):
             raise ParameterError(f"n (repulsive exponent) must be > m (attractive exponent); got n={n!r}, m={m!r}")

@@ -81,6 +81,11 @@ def _check_cutoff(terms: tuple, cutoff) -> None:
     if not isinstance(cutoff, Cutoff):
         raise ParameterError(f"cutoff must be an md.Cutoff (e.g. md.Cutoff(3.0) or md.Cutoff(2.5, 'shift')); got {cutoff!r}")
     if cutoff.mode == "none":
+        for term in terms:  # the shifted-force and reaction-field forms are defined by r_cut: without one, bare 1/r
+            if isinstance(term, pot.Coulomb) and term.method != "cut":
+                raise ParameterError(f"Coulomb method {term.method!r} needs a cut-off, but the cut-off mode is 'none' "
+                                     "(every pair by bare 1/r); use md.Coulomb.create(..., method='cut') for that, or "
+                                     "a cut-off mode other than 'none'")
         return
     for term in terms:
         if not isinstance(term, (pot.LennardJones, pot.Mie)):
@@ -137,15 +142,42 @@ def brute_force_idx(N: int) -> jax.Array:
     return jnp.asarray(j[keep].reshape(N, N - 1), jnp.int32)
 
 
-def energy(R, idx, box, species, params: MDParams, n_species: int = 1):
-    """Total potential energy ``1/2 sum_i sum_{j in idx[i]} U(r_ij)`` (no tail correction)."""
+def _checked_inputs(R, box, species, params: MDParams, n_species: int | None):
+    """The box as (3,) edges, and ``n_species`` (from concrete ``species`` when None: the default of 1 read
+    every pair's parameters from the (0, 0) entry of the species matrices); the terms' shapes checked as
+    :func:`init` does (JAX clamps an out-of-range gather: 2 charges for 3 particles gave a number)."""
+    box = jnp.broadcast_to(jnp.asarray(box, jnp.result_type(R)), (3,))
+    try:
+        concrete = np.asarray(species)
+    except Exception:  # traced species: the caller (md.step) passes n_species
+        concrete = None
+    if n_species is None:
+        if concrete is None:
+            raise ParameterError("n_species must be given when species is traced (md.step passes state.n_species)")
+        n_species = int(np.max(concrete)) + 1 if concrete.size else 1
+    check_integer("n_species", n_species, 1)
+    if concrete is not None and concrete.size and (np.min(concrete) < 0 or np.max(concrete) >= n_species):
+        raise ParameterError(f"species must be in [0, {n_species - 1}] (n_species = {n_species}); "
+                             f"got values in [{int(np.min(concrete))}, {int(np.max(concrete))}]")
+    _check_term_shapes(params.terms, R.shape[0], n_species)
+    return box, n_species
+
+
+def energy(R, idx, box, species, params: MDParams, n_species: int | None = None):
+    """Total potential energy ``1/2 sum_i sum_{j in idx[i]} U(r_ij)`` (no tail correction).
+
+    ``box``: a scalar or (3,) edges.  ``n_species`` defaults to ``max(species) + 1`` (concrete species)."""
+    box, n_species = _checked_inputs(R, box, species, params, n_species)
     pairs, mask = _pairs_dense(idx, species, n_species)
     _, r2 = _pair_r2(R, idx, box)
     return _energy_of_r2(r2, pairs, mask, params)
 
 
-def forces_energy_virial(R, idx, box, species, params: MDParams, n_species: int = 1):
-    """(forces (N,3), potential energy, virial W = sum_{i<j} r_ij . f_ij), forces by autodiff in r^2."""
+def forces_energy_virial(R, idx, box, species, params: MDParams, n_species: int | None = None):
+    """(forces (N,3), potential energy, virial W = sum_{i<j} r_ij . f_ij), forces by autodiff in r^2.
+
+    ``box`` and ``n_species`` as in :func:`energy`."""
+    box, n_species = _checked_inputs(R, box, species, params, n_species)
     pairs, mask = _pairs_dense(idx, species, n_species)
     dR, r2 = _pair_r2(R, idx, box)
     e, g = jax.value_and_grad(_energy_of_r2)(r2, pairs, mask, params)  # g = 1/2 dU/d(r^2) per listed pair
