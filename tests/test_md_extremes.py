@@ -11,6 +11,7 @@ import pytest
 from particlejax import md
 from particlejax.core import ParameterError, SimulationError
 from particlejax.core.runner import run
+from particlejax.md import verification
 
 POS, BOX = md.fcc_lattice(4, 0.8442)  # 256 atoms, box 6.72 >= 2 (rc + skin)
 
@@ -196,6 +197,22 @@ def test_run_refuses_a_cutoff_beyond_the_neighbour_list_and_invalid_dynamics():
 def test_params_that_would_run_other_physics_are_refused(make, match):
     with pytest.raises(ParameterError, match=match):
         make()
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda: md.suggested_dt(md.MDParams.create(md.LennardJones.create()), mass=-1.0), r"mass must be in \(0, inf\)"),  # math domain error
+    (lambda: md.suggested_dt(md.MDParams.create(md.LennardJones.create()), kT=float("nan")), r"kT must be finite"),  # a NaN step
+    (lambda: md.mie_minimum(12.0, 12.0), r"the Mie exponents need n > m > 0"),  # ZeroDivisionError
+    (lambda: md.mie_prefactor(6.0, 12.0), r"the Mie exponents need n > m > 0 \(n repulsive, m attractive\); got n=6.0, m=12.0"),  # NaN
+    (lambda: md.fcc_lattice(2.7, 0.8), r"cells must be an integer >= 1; got 2.7"),  # 2 cells
+    (lambda: md.fcc_lattice((4, 4, 0), 0.8), r"cells must be an integer >= 1; got 0"),  # an empty lattice
+    (lambda: verification.nve_drift(20.0), r"t_sim / dt must be at least 1 step; got t_sim = 5, dt = 20"),  # IndexError
+    (lambda: verification.nve_drift(0.0), r"dt must be in \(0, inf\)"),  # ZeroDivisionError
+    (lambda: verification.nist_error(n_prod=0), r"n_prod must be an integer >= 1; got 0"),  # unpacking ValueError
+])
+def test_md_helpers_refuse_out_of_range_arguments(call, match):
+    with pytest.raises(ParameterError, match=match):
+        call()
 
 
 def test_potentials_are_built_under_grad_and_vmap():

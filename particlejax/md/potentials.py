@@ -62,9 +62,19 @@ def _as_matrix(name: str, value, n_species: int | None = None) -> jax.Array:
 
 def mie_prefactor(n, m):
     """alpha of seed eq. 49: ``(n/(n-m)) (n/m)^(m/(n-m))`` = ``1/(n-m) (n^n/m^m)^(1/(n-m))``; 4 for 12-6."""
+    _check_exponents(n, m)
     n = jnp.asarray(n)
     m = jnp.asarray(m)
     return jnp.exp((n * jnp.log(n) - m * jnp.log(m)) / (n - m) - jnp.log(n - m))
+
+
+def _check_exponents(n, m) -> None:
+    """Concrete exponents need n > m > 0 (n = m gave NaN, or a ZeroDivisionError in mie_minimum)."""
+    if isinstance(n, jax.core.Tracer) or isinstance(m, jax.core.Tracer):
+        return
+    n_arr, m_arr = np.asarray(n, float), np.asarray(m, float)
+    if not np.all(np.isfinite(n_arr) & np.isfinite(m_arr) & (m_arr > 0) & (n_arr > m_arr)):
+        raise ParameterError(f"the Mie exponents need n > m > 0 (n repulsive, m attractive); got n={n!r}, m={m!r}")
 
 
 def lorentz_berthelot(sigma, epsilon):
@@ -324,4 +334,5 @@ def _leading_block(a, n: int):
 
 def mie_minimum(n, m, sigma=1.0):
     """Position of the minimum of eq. 49: ``(n/m)^(1/(n-m)) sigma``."""
+    _check_exponents(n, m)
     return (n / m) ** (1.0 / (n - m)) * sigma

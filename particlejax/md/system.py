@@ -346,6 +346,9 @@ def suggested_dt(params, kT: float | None = None, mass: float = 1.0) -> float:
     collision frequency grows like ``E^((n+2)/(2n))`` (= kT^(7/12) for n = 12), so the step shrinks by
     that factor.  Without such terms (Coulomb, gravity, Morse only) it returns ``params.dt / 4``.
     """
+    if kT is not None:
+        check_positive("kT", kT)
+    check_positive("mass", mass)  # (NaN gave a NaN step, 0 a step of 0, -1 a raw math domain error)
     kT = float(params.kT) if kT is None else float(kT)
     best = None
     for t in params.terms:
@@ -787,7 +790,10 @@ def radial_distribution(positions, box, r_max: float, n_bins: int = 100):
 
 def fcc_lattice(cells, density: float):
     """fcc positions (4 cells^3, 3) and box edge for a reduced number density (LAMMPS ``lattice fcc rho``)."""
-    cells = np.broadcast_to(np.asarray(cells, int), (3,))
+    counts = list(np.broadcast_to(np.asarray(cells, dtype=object), (3,)))
+    for count in counts:  # (2.7 became 2 cells, 0 an empty lattice)
+        check_integer("cells", count.item() if isinstance(count, np.generic) else count, 1)
+    cells = np.asarray(counts, int)
     check_positive("density", density)
     a = (4.0 / density) ** (1.0 / 3.0)
     basis = np.array([[0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5], [0, 0.5, 0.5]])

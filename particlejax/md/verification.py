@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError, precision
+from particlejax.core import ParameterError, check_integer, check_positive, precision
 from particlejax.core.verify import Case, Row
 from particlejax.md import potentials as pot
 from particlejax.md import system
@@ -199,6 +199,9 @@ def nist_run(density, kT, n_cells, n_equil, n_prod, every=10, seed=1, dtype="flo
     """
     import time as _time
 
+    check_integer("n_equil", n_equil, 0)
+    check_integer("n_prod", n_prod, 1)  # (0 raised a raw unpacking ValueError)
+    check_integer("every", every, 1)
     if skin is None:
         skin = 1.0 if density < 0.1 else 0.4
     # whole chunks of samples (one compilation): rounded up
@@ -271,7 +274,11 @@ def nve_drift(dt, r_cut=2.5, dtype="float32", *, n_cells=4, t_sim=5.0, mode="tru
     """
     import time as _time
 
+    check_positive("dt", dt)
+    check_positive("t_sim", t_sim)
     n_steps = int(round(t_sim / dt))
+    if n_steps < 1:  # (dt = 20 or t_sim = 0 raised a raw IndexError)
+        raise ParameterError(f"t_sim / dt must be at least 1 step; got t_sim = {t_sim:g}, dt = {dt:g}")
     every = max(1, n_steps // 200)
     n_steps = (n_steps // every) * every
     with precision(dtype):
