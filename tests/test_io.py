@@ -311,6 +311,15 @@ def test_a_blow_up_that_also_overflows_is_reported_as_the_blow_up(tmp_path):
     assert read_trajectory(path)["step"].tolist() == [0, 5, 10, 15, 20, 25]
 
 
+def test_a_file_of_observables_only_reads_back_with_its_steps(tmp_path):
+    """Without a per-particle element, step and time came back empty while the observables held 3 frames."""
+    with H5MDWriter(tmp_path / "o.h5", dimension=2, xdmf=False) as w:
+        w.append_frames([0, 10, 20], [0.0, 0.5, 1.0], {"observables/energy": np.array([1.0, 2.0, 3.0])})
+    traj = read_trajectory(tmp_path / "o.h5")
+    assert traj["step"].tolist() == [0, 10, 20] and traj["time"].tolist() == [0.0, 0.5, 1.0]
+    assert traj["observables"]["energy"].tolist() == [1.0, 2.0, 3.0]
+
+
 def test_a_1d_file_closes_without_an_xdmf_sidecar(tmp_path):
     """XDMF has no 1-D geometry: closing a 1-D writer raised "XDMF geometry needs 2D or 3D positions"."""
     from particlejax.core.io import read_trajectory

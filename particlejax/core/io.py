@@ -851,7 +851,10 @@ def read_trajectory(path: str | os.PathLike, group: str = "all") -> dict[str, An
             raise ParameterError(f"{path} has no particle group {group!r}; groups: {list(f.get('particles', {}))}")
         elements = _elements(f, group)
         out: dict[str, Any] = {"observables": {}}
+        # the frames' steps: of the positions, else of any per-particle element, else of an observable (a file of
+        # scalar series only read back with no steps)
         main = "position" if "position" in elements else next((k for k in sorted(elements) if not k.startswith(_OBSERVABLE_PREFIX)), None)
+        main = main if main is not None else next(iter(sorted(elements)), None)
         if main is not None:
             out["step"] = elements[main]["step"][:]
             out["time"] = elements[main]["time"][:]
