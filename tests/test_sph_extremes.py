@@ -129,6 +129,16 @@ def _box_scene():
     (dict(gamma=-7.0), r"gamma must be in \(0, inf\); got -7"),
     (dict(initial_density=0.0), r"initial_density must be in \(0, inf\); got 0"),
     (dict(initial_density=lambda x: -np.ones(len(x))), r"initial_density must be in \(0, inf\)"),
+    # total_energy divided by gamma - 1: NaN (Tait) or inf (polytropic)
+    (dict(gamma=1.0), r"gamma must not be 1 with eos='tait' .* eos='linear' is Tait's gamma = 1 limit"),
+    (dict(gamma=1.0, eos="polytropic"), r"gamma must not be 1 with eos='polytropic'"),
+    # the kernel-sum density replaced it without a word
+    (dict(initial_density=1234.0, density="summation"), r"initial_density is used with density='continuity' only"),
+    # the XSPH velocity and the TVF acceleration shared one array: xsph_epsilon = 0 moved particles 2000x further
+    (dict(xsph=True, transport_pressure=1000.0), r"xsph and transport_velocity cannot be combined"),
+    # ignored by p = K rho^gamma, with a zero gradient
+    (dict(eos="polytropic", background_pressure=500.0), r"background_pressure must be 0 with eos='polytropic'"),
+    (dict(delta=2.0), r"delta must be in \[0, 1\]; got 2"),  # diverged to |v| ~ 1e5 without a NaN
 ])
 def test_bad_gamma_and_initial_density_are_refused(kw, match):
     with pytest.raises(ParameterError, match=match):
@@ -168,6 +178,20 @@ def test_make_params_passes_traced_values_through():
     from particlejax.sph import make_params
 
     assert float(jax.grad(lambda nu: 2.0 * make_params(2, viscosity=nu).viscosity)(0.5)) == 2.0
+
+
+def test_building_under_grad_is_refused_with_the_way_to_differentiate():
+    """np.asarray of the traced value raised TracerArrayConversionError."""
+    import jax
+
+    with pytest.raises(ParameterError, match=r"Scene.build needs concrete parameter values; got traced \['sound_speed'\]"):
+        jax.grad(lambda c0: _box_scene().build(sound_speed=c0, dt=1e-4)[0].density.sum())(50.0)
+
+
+def test_run_refuses_a_background_pressure_the_polytropic_state_ignores():
+    state, params = _box_scene().build(sound_speed=50.0, dt=1e-4, eos="polytropic", gamma=2.0)
+    with pytest.raises(ParameterError, match=r"background_pressure must be 0 with eos='polytropic'"):
+        state.check_params(replace(params, background_pressure=np.asarray(500.0, np.float32)))
 
 
 @pytest.mark.parametrize("name, value, match", [

@@ -104,7 +104,7 @@ PARAM_RANGES = {
     "reference_density": (0.0, None, False),
     "alpha": (0.0, None, True),
     "viscosity": (0.0, None, True),  # ν < 0 pumps energy in
-    "delta": (0.0, None, True),
+    "delta": (0.0, 1.0, True),  # δ-SPH diffusion: δ = 2 diverged without a NaN (DualSPHysics uses 0.1)
     "gravity": (None, None, True),
     "background_pressure": (None, None, True),
     "transport_pressure": (0.0, None, True),  # p_b < 0 would pull particles into clumps, not regularise them
@@ -241,6 +241,7 @@ class State:
         check_precision(self, params)
         cfg = self.config
         check_param_values(params, cfg.dim, scalar=True)
+        check_eos_params(cfg.eos, params)
         for name, flag, switch in _SWITCHED_TERMS:
             value = getattr(params, name, None)
             if value is None or getattr(cfg, flag):
@@ -305,6 +306,22 @@ class State:
 WALL_ENTRY_FRACTION = 0.25  # a fluid particle this close (in dx) to a wall particle has entered the wall
 
 # (parameter, Config flag, Scene.build switch): terms compiled in only when switched on at build time
+def check_eos_params(eos: str, params) -> None:
+    """A nonzero ``background_pressure`` with the polytropic EOS (``p = K rho^gamma`` has no such term: it was
+    ignored, with a zero gradient) is refused; traced values pass."""
+    if eos != "polytropic":
+        return
+    try:
+        value = np.asarray(params.background_pressure)
+    except Exception:  # traced
+        return
+    if np.any(value != 0):
+        from particlejax.core import ParameterError
+
+        raise ParameterError(f"background_pressure must be 0 with eos='polytropic' (p = K rho^gamma has no background "
+                             f"term: the value would be ignored); got {_show_value(value)}")
+
+
 _SWITCHED_TERMS = (
     ("alpha", "artificial_viscosity", "artificial_viscosity"),
     ("viscosity", "laminar_viscosity", "laminar_viscosity"),

@@ -25,6 +25,7 @@ from particlejax.sph.model import (
     Config,
     State,
     _Fns,
+    check_eos_params,
     check_param_values,
     initialise_forces,
     make_params,
@@ -333,8 +334,20 @@ class Scene:
             raise ParameterError(f"wall must be one of {WALL_MODES}; got {wall!r}")
         if not sum(len(f) for f in self._fluid):
             raise ParameterError("the scene has no fluid particles (n_fluid must be >= 1): call add_fluid_block with lower < upper first")
+        traced = sorted(k for k, v in param_values.items() if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(v)))
+        if traced:  # (np.asarray of a tracer raised TracerArrayConversionError further down)
+            raise ParameterError(
+                f"Scene.build needs concrete parameter values; got traced {traced} (build inside jax.grad/vmap). Build "
+                "once with concrete values and pass traced parameters to step / rollout (sph.make_params or "
+                "dataclasses.replace on the built params)")
         if eos != "linear":
             check_positive("gamma", gamma)
+            if gamma == 1:  # total_energy's internal energy divides by gamma - 1 (NaN / inf)
+                raise ParameterError(f"gamma must not be 1 with eos={eos!r} (its internal energy divides by gamma - 1); "
+                                     "eos='linear' is Tait's gamma = 1 limit")
+        if initial_density is not None and density != "continuity":
+            raise ParameterError(f"initial_density is used with density='continuity' only; with density={density!r} "
+                                 "the density is the kernel sum of the positions (the value would be ignored)")
         check_range("cfl", cfl, 0.0, 1.0, low_inclusive=False)
         check_range("skin_factor", skin_factor, 0.0, None)  # NaN gave an empty neighbour list: no interactions
         if expected_max_velocity is not None:
@@ -343,6 +356,7 @@ class Scene:
         params = make_params(dim, **param_values)
         # the ranges of model.PARAM_RANGES (make_params checked them), and one state: scalars, gravity (dim,)
         check_param_values(params, dim, scalar=True)
+        check_eos_params(eos, params)
         pv = {k: np.asarray(getattr(params, k)) for k in ("dt", "sound_speed", "reference_density", "alpha", "viscosity", "delta", "gravity", "xsph_epsilon", "transport_pressure", "gravitational_constant", "softening", "polytropic_constant", "confinement", "damping")}
         on = lambda flag, value: bool(np.any(value != 0)) if flag is None else bool(flag)  # noqa: E731
         artificial_viscosity = on(artificial_viscosity, pv["alpha"])
@@ -350,6 +364,10 @@ class Scene:
         delta_sph = on(delta_sph, pv["delta"])
         xsph = on(xsph, pv["xsph_epsilon"])
         transport_velocity = on(transport_velocity, pv["transport_pressure"])
+        if xsph and transport_velocity:
+            # the XSPH velocity and the TVF acceleration share one correction array and would be added in the
+            # wrong units (xsph_epsilon = 0 moved particles 2000x further per step)
+            raise ParameterError("xsph and transport_velocity cannot be combined: use one velocity correction")
         gravity = on(use_gravity, pv["gravity"])
         self_gravity = on(self_gravity, pv["gravitational_constant"])
         confinement = on(use_confinement, pv["confinement"])
