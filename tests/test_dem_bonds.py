@@ -31,6 +31,14 @@ def _params(dim, tensile=SIGMA_C, shear=TAU_C, gravity=None, local_damping=0.0):
     return dem.DEMParams(contact, bond=bond)
 
 
+def test_bond_parameters_on_a_state_without_bonds_are_refused():
+    """They were accepted and ignored: the particles moved apart freely."""
+    params = _params(3)
+    state = dem.init(np.array([[0.0, 0, 0], [2 * R, 0, 0]]), R, params, dt=DT, rotation=True, box=[6.0] * 3, origin=[-3.0] * 3)
+    with pytest.raises(ParameterError, match=r"the parameters carry a ParallelBond, but the state has no bonds, so it would be ignored.*bond_contacts"):
+        run(dem.step, state, params, 10, save_every=10)
+
+
 def _pair(dim, params, velocity_2, spin_1=None, spin_2=None, fixed=(True, True), local_damping=False, dt=DT):
     x = np.zeros((2, dim))
     x[1, 0] = 2 * R

@@ -206,6 +206,27 @@ def test_clump_dropped_on_a_tessellated_mesh_floor_equals_the_plane_drop():
     assert int(jnp.sum(mesh.active_contact_count(end.pebbles))) == 2
 
 
+def test_a_clump_run_refuses_params_the_state_would_ignore_or_cannot_step():
+    """ClumpState had no check_params, so run(clump_step, ...) checked nothing: a friction of 0.8 on a state built
+    without friction ran frictionless (bit-identical), and a stiffness of 1e9 ran until it blew up."""
+    import dataclasses
+
+    contact = dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0, -9.81))
+    state = clumps.init_clumps([[0.0, 0.0, 0.52]], [[-0.5, 0, 0], [0.5, 0, 0]], 0.5, contact, dt=1e-3, method="pebbles",
+                               walls=dem.make_walls([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]]), box=[4.0, 4.0, 4.0],
+                               origin=[-2.0, -2.0, -1.0])
+    for changed, match in ((dict(friction=np.float32(0.8)), r"friction = 0.8 in the parameters, but the state was built without friction"),
+                           (dict(local_damping=np.float32(0.7)), r"local_damping = 0.7 .* built without local damping"),
+                           (dict(normal_stiffness=np.float32(1e9)), r"with the parameters of this run: dt = 0.001 is at or above the clumps' critical time step")):
+        with pytest.raises(ParameterError, match=match):
+            run(clumps.clump_step, state, dataclasses.replace(contact, **changed), 10, save_every=10)
+    state.check_params(contact)  # its own parameters pass
+    lax = clumps.init_clumps([[0.0, 0.0, 0.52]], [[-0.5, 0, 0], [0.5, 0, 0]], 0.5, contact, dt=1e-3, method="pebbles",
+                             walls=dem.make_walls([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]]), box=[4.0, 4.0, 4.0],
+                             origin=[-2.0, -2.0, -1.0], allow_unstable_dt=True)
+    lax.check_params(dataclasses.replace(contact, normal_stiffness=np.float32(1e9)))  # as init_clumps was told
+
+
 def test_clump_time_step_refuses_unstable_dt_and_is_conservative():
     """The clump estimate (timestep.clump_critical_time_step) for an undamped dumbbell resting on a floor: refused
     at and above it (and above half of it, linear law); a run at 0.95 of it is stable, one at twice it blows up

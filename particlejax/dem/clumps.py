@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError, check_positive, check_range, pytree_dataclass
+from particlejax.core import ParameterError, check_positive, check_range, pytree_dataclass, static_field
 from particlejax.dem.init import init
 from particlejax.dem.params import split
 from particlejax.dem.state import DEMState, check_static_params, remap_history
@@ -242,6 +242,8 @@ class ClumpState:
     mass: jax.Array
     inertia: jax.Array
     volume: jax.Array
+    # init_clumps(allow_unstable_dt=True): the clump time step was not checked, so check_params does not check it
+    allow_unstable_dt: bool = static_field(False)
 
     @property
     def n_clumps(self) -> int:
@@ -273,6 +275,23 @@ class ClumpState:
         from particlejax.core.io import fit_buffer_widths
 
         return fit_buffer_widths(self, shapes)
+
+    def check_params(self, params: Any) -> None:
+        """The runner's hook (``run`` calls it on concrete params): the pebbles' checks (the law and damping mode
+        built in, the ranges, a friction, local damping, rolling resistance or bond the state was built without
+        and would ignore), and the clumps' time step (:func:`check_clump_time_step`) in place of the spheres'.
+        Without it ``run(clump_step, ...)`` checked nothing: a friction of 0.8 on a state built without friction
+        ran frictionless, and a stiffness the time step could not carry ran until it blew up."""
+        from particlejax.dem.params import DEMParams, HertzMindlin, LinearContact
+
+        self.pebbles.check_params(params)  # built with allow_unstable_dt: no sphere time-step check there
+        if self.allow_unstable_dt or not isinstance(params, (LinearContact, HertzMindlin, DEMParams)):
+            return
+        density = float(np.median(np.asarray(self.mass) / np.asarray(self.volume)))  # for the Hertz estimate
+        try:
+            check_clump_time_step(self, params, density)
+        except ParameterError as err:
+            raise ParameterError(f"with the parameters of this run: {err}") from None
 
     def reallocated(self, overflowed: "ClumpState | None" = None) -> "ClumpState":
         grown = self.pebbles.reallocated(None if overflowed is None else overflowed.pebbles)
@@ -399,7 +418,8 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
     state = ClumpState(pebbles=pebbles, body=jnp.asarray(body, jnp.int32), offset=jnp.asarray(offset, f),
                        position=jnp.asarray(position, f), velocity=jnp.asarray(velocity, f),
                        orientation=jnp.asarray(orientation, f), angular_momentum=jnp.asarray(ang_mom, f),
-                       mass=jnp.asarray(mass, f), inertia=jnp.asarray(inertia, f), volume=jnp.asarray(solid, f))
+                       mass=jnp.asarray(mass, f), inertia=jnp.asarray(inertia, f), volume=jnp.asarray(solid, f),
+                       allow_unstable_dt=allow_unstable_dt)
     check_clump_time_step(state, params, density, allow_unstable_dt)
     return state
 

@@ -250,7 +250,7 @@ class DEMState:
         if not isinstance(params, (LinearContact, HertzMindlin, DEMParams)):
             return
         config = self.config
-        contact, rolling, _ = split(params)
+        contact, rolling, bond = split(params)
         check_static_params(config, params)
         validate(params, config.damping, config.dim)
         built = "dem.init with these parameters"
@@ -269,6 +269,10 @@ class DEMState:
         if rolling is not None and not config.rolling:
             raise ParameterError("the parameters carry rolling resistance, but the state keeps no rolling history, so it "
                                  f"would be ignored; build the state by {built} (DEMParams with rolling=...)")
+        if bond is not None and self.bonds is None:
+            raise ParameterError("the parameters carry a ParallelBond, but the state has no bonds, so it would be "
+                                 "ignored (the particles move apart freely); bond the contacts first "
+                                 "(dem.bonds.bond_contacts(state, params))")
         if not self.allow_unstable_dt:
             from particlejax.dem.init import check_time_step
 
