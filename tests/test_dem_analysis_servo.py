@@ -62,3 +62,10 @@ def test_servo_refuses_unstable_settings(compacted):
     assert np.isfinite(float(stable.servo.gain[0]))
     with pytest.raises(ParameterError, match="target_stress must be in"):
         add_servo(state, contact, -1.0)
+    # a raw IndexError (7), numpy's (0.5), the last wall silently (-1), a raw broadcasting error (a (2,) gain)
+    for walls in ([7], [0.5], [-1]):
+        with pytest.raises(ParameterError, match=r"walls must hold wall indices, integers in \[0, 3\]"):
+            add_servo(state, contact, TARGET, walls=walls)
+    with pytest.raises(ParameterError, match=r"servo gain must be a scalar .*; got shape \(2,\)"):
+        add_servo(state, contact, TARGET, gain=np.array([1e-9, 1e-9]))
+    assert np.asarray(add_servo(state, contact, TARGET, walls=np.array([0, 2])).servo.active).tolist() == [True, False, True, False]

@@ -183,7 +183,12 @@ def add_servo(state: DEMState, params, target_stress, *, walls=None, relaxation:
         raise ParameterError(f"target_stress must be a scalar, one value per axis ({dim}) or per wall ({n_walls}); got shape {target.shape}")
     check_range("target_stress", target, 0.0)
     active = np.zeros(n_walls, bool)
-    active[list(range(n_walls)) if walls is None else list(walls)] = True
+    chosen = list(range(n_walls)) if walls is None else list(np.atleast_1d(np.asarray(walls, dtype=object)))
+    for index in chosen:  # (7 raised a raw IndexError, 0.5 numpy's, and -1 put the last wall under control)
+        value = index.item() if isinstance(index, np.generic) else index
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < n_walls:
+            raise ParameterError(f"walls must hold wall indices, integers in [0, {n_walls - 1}]; got {index!r}")
+    active[chosen] = True
     if max_speed is None:
         max_speed = 0.05 * float(np.min(np.asarray(state.radius))) / float(state.dt)
     check_positive("max_speed", max_speed)
@@ -194,6 +199,8 @@ def add_servo(state: DEMState, params, target_stress, *, walls=None, relaxation:
     g = np.full(n_walls, np.inf)
     if gain is not None:
         check_positive("servo gain", gain)
+        if np.ndim(gain) != 0:  # (a (2,) gain for 6 walls raised a raw broadcasting ValueError)
+            raise ParameterError(f"servo gain must be a scalar (m/(s Pa), every servo wall); got shape {np.shape(gain)}")
         k = np.asarray(k_sum)
         with np.errstate(divide="ignore"):
             limit = np.where(k > 0, area / (k * float(state.dt)), np.inf)
