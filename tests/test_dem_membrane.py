@@ -212,3 +212,6 @@ def test_grad_of_membrane_deflection_wrt_pressure_matches_fd():
         fd = (f_plus - f_minus) / (2 * h)
         assert float(fd) > 0  # pushed towards the sample side (+x)
         np.testing.assert_allclose(float(grad), float(fd), rtol=1e-5)
+        # stiffness_scale = 0 (allowed) stores no moment: the elastic energy is 0, not 0 / (k_n I = 0) = NaN
+        soft = dataclasses.replace(state, membrane=dataclasses.replace(m, stiffness_scale=jnp.zeros_like(m.stiffness_scale)))
+        assert float(dem.energy(soft, params)["elastic"]) == 0.0

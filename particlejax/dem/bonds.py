@@ -195,9 +195,11 @@ def bond_energy(state: DEMState, bond: ParallelBond) -> jax.Array:
     scale = stiffness_factor(state)
     k_n = bond.normal_stiffness * scale
     k_s = jnp.where(bond.shear_stiffness * scale > 0, bond.shear_stiffness * scale, 1.0)
+    # the bending divisor likewise: a membrane of stiffness_scale 0 has k_n = 0 and no moment (0 / 0 was NaN)
+    k_bend = jnp.where(k_n > 0, k_n, 1.0)
     e = 0.5 * k_n * area * (dist - b.rest_distance) ** 2
     e = e + 0.5 * dot(b.shear_force, b.shear_force) / (k_s * area)
-    e = e + 0.5 * dot(b.bend_moment, b.bend_moment) / (k_n * inertia)
+    e = e + 0.5 * dot(b.bend_moment, b.bend_moment) / (k_bend * inertia)
     if state.config.dim == 3:
         e = e + 0.5 * b.twist_moment**2 / (k_s * polar)
     return jnp.sum(jnp.where(b.intact, e, 0.0))
