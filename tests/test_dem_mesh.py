@@ -320,6 +320,9 @@ def test_candidate_overflow_grows_the_list_and_redoes_the_chunk():
         ([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]], [[0, 1, 2]], "finite"),
         ([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]], "degenerate"),
         ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 3]], "indices"),
+        # a 5 nm quad passed the area check, then trimesh's vertex merge (1e-8 absolute) collapsed it to a point
+        (5e-9 * np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]), [[0, 1, 2], [0, 2, 3]],
+         r"degenerate once trimesh merged its vertices closer than ~1e-8"),
     ],
 )
 def test_bad_meshes_are_refused(vertices, triangles, word):

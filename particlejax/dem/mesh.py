@@ -244,20 +244,27 @@ def mesh_wall(vertices, triangles, *, velocity=None, angular_velocity=None, cent
         raise ParameterError(f"{name}: vertices must be finite; vertex {bad} is {v[bad]}")
     if t.min() < 0 or t.max() >= v.shape[0]:
         raise ParameterError(f"{name}: triangle vertex indices must lie in [0, {v.shape[0] - 1}]; got [{t.min()}, {t.max()}]")
-    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
-    area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    longest = np.max(np.stack([np.sum((b - a) ** 2, 1), np.sum((c - b) ** 2, 1), np.sum((a - c) ** 2, 1)]), axis=0)
-    degenerate = area2 <= min_area_fraction * np.maximum(longest, np.finfo(float).tiny)
-    if np.any(degenerate):
-        k = int(np.argmax(degenerate))
-        raise ParameterError(
-            f"{name}: triangle {k} (vertices {t[k].tolist()}) is degenerate (area {0.5 * area2[k]:.3g}; allowed: "
-            f"area > {min_area_fraction:g} x longest edge^2 / 2); remove zero-area faces (trimesh: "
-            "mesh.update_faces(mesh.nondegenerate_faces()))")
+    def check_areas(v, t, after_merge=""):
+        a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+        area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        longest = np.max(np.stack([np.sum((b - a) ** 2, 1), np.sum((c - b) ** 2, 1), np.sum((a - c) ** 2, 1)]), axis=0)
+        degenerate = area2 <= min_area_fraction * np.maximum(longest, np.finfo(float).tiny)
+        if np.any(degenerate):
+            k = int(np.argmax(degenerate))
+            raise ParameterError(
+                f"{name}: triangle {k} (vertices {t[k].tolist()}) is degenerate{after_merge} (area {0.5 * area2[k]:.3g}; "
+                f"allowed: area > {min_area_fraction:g} x longest edge^2 / 2); remove zero-area faces (trimesh: "
+                "mesh.update_faces(mesh.nondegenerate_faces()))")
+
+    check_areas(v, t)
     import trimesh
 
     merged = trimesh.Trimesh(vertices=v, faces=t, process=False)
     merged.merge_vertices()
+    # trimesh merges vertices closer than ~1e-8 (absolute): a mesh that fine (5 nm in SI units) collapsed to a point
+    check_areas(np.asarray(merged.vertices, float), np.asarray(merged.faces, np.int64),
+                " once trimesh merged its vertices closer than ~1e-8 (its absolute tolerance: give the coordinates in "
+                "larger units, e.g. micrometres instead of metres)")
     vel = _vector3("velocity", velocity, (0.0, 0.0, 0.0))
     omega = _vector3("angular_velocity", angular_velocity, (0.0, 0.0, 0.0))
     centre_arr = _vector3("centre", centre, np.asarray(merged.vertices).mean(axis=0))
