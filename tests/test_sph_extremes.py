@@ -180,6 +180,20 @@ def test_make_params_passes_traced_values_through():
     assert float(jax.grad(lambda nu: 2.0 * make_params(2, viscosity=nu).viscosity)(0.5)) == 2.0
 
 
+def test_fluid_beyond_a_periodic_domain_is_refused_and_an_odd_length_warns():
+    """A block longer than the periodic domain wrapped onto itself (78 particles where the box holds 60) and was
+    NaN after one step; a length of 10.5 dx left a gap at the seam (kernel-sum density 851 against 1010)."""
+    def scene(block_x, domain_x):
+        sc = Scene(0.1, 2, periodic=[True, False], domain=([0.0, 0.0], [domain_x, 1.0]))
+        return sc.add_fluid_block([0, 0], [block_x, 0.6]).add_tank([0, 0], [domain_x, 1.0])
+
+    with pytest.raises(ParameterError, match=r"fluid particle 60 at \[1.05, 0.05\] lies outside the periodic domain on axis 0"):
+        scene(1.3, 1.0).build(sound_speed=50.0, gravity=[0.0, -9.81], dt=1e-4)
+    with pytest.warns(UserWarning, match=r"the periodic length 1.05 on axis 0 is 10.5 dx, not a whole number"):
+        scene(1.05, 1.05).build(sound_speed=50.0, gravity=[0.0, -9.81], dt=1e-4)
+    assert scene(1.0, 1.0).build(sound_speed=50.0, gravity=[0.0, -9.81], dt=1e-4)[0].config.n_fluid == 60
+
+
 def test_building_under_grad_is_refused_with_the_way_to_differentiate():
     """np.asarray of the traced value raised TracerArrayConversionError."""
     import jax

@@ -379,6 +379,7 @@ class Scene:
         walls = np.concatenate(self._walls) if self._walls else np.zeros((0, dim))
         walls = _dedupe(walls, self.dx)
         self._check_fluid_outside_walls(fluid, walls)
+        self._check_fluid_in_periodic_domain(fluid)
         self._check_fluid_apart(fluid)
 
         # Time-step limits at the start (c0-based CFL; gravity force limit).
@@ -514,6 +515,27 @@ class Scene:
         state = jax.jit(initialise_forces)(state, params)
         self.origin = origin
         return state, params
+
+    def _check_fluid_in_periodic_domain(self, fluid: np.ndarray) -> None:
+        """On a periodic axis the fluid must lie in ``[lower, upper)``: a block longer than the domain wrapped onto
+        itself (78 particles where the box holds 60) and was NaN after one step.  A length that is not a whole
+        number of dx leaves a gap (or a crowd) at the seam, so it warns."""
+        if not any(self.periodic):
+            return
+        lower, upper = self.domain
+        for axis in (i for i in range(self.dim) if self.periodic[i]):
+            outside = (fluid[:, axis] < lower[axis] - 1e-9 * self.dx) | (fluid[:, axis] >= upper[axis] - 1e-9 * self.dx)
+            if np.any(outside):
+                k = int(np.argmax(outside))
+                raise ParameterError(
+                    f"fluid particle {k} at {fluid[k].tolist()} lies outside the periodic domain on axis {axis} "
+                    f"([{lower[axis]:g}, {upper[axis]:g})): on a periodic axis the fluid blocks must fit in the domain")
+            cells = (upper[axis] - lower[axis]) / self.dx
+            if abs(cells - round(cells)) > 1e-6 * max(cells, 1.0):
+                warnings.warn(
+                    f"the periodic length {upper[axis] - lower[axis]:g} on axis {axis} is {cells:.4g} dx, not a whole "
+                    f"number: the lattice leaves a gap at the seam (the density there is off); use a multiple of dx",
+                    UserWarning, stacklevel=3)
 
     def _check_resolution(self):
         """Each fluid block needs MIN_PARTICLES_ACROSS particles across its thinnest side (non-periodic axes).
