@@ -33,7 +33,6 @@ and reproduces the uninterrupted trajectory bit for bit.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -739,40 +738,6 @@ def _restore_leaf(data: np.ndarray, dtype: str, weak: bool, impl: str | None):
     return jnp.asarray(data, dtype=target)
 
 
-def fit_buffer_widths(template: Any, shapes: list[tuple[int, ...]]) -> Any:
-    """``template`` with its buffers at the widths ``shapes`` of a checkpoint's leaves (flattening order).
-
-    A leaf whose saved shape differs from the template's in the last axis only (a neighbour table
-    ``(N, width)``, a mesh candidate table, the contact history kept per slot) becomes zeros of the
-    saved shape, and every neighbour list's static ``max_occupancy`` is set to its table's width.
-    Other differences (another particle count) are left for the caller's shape check to report.
-    The values do not matter: the saved leaves replace them.  This is what ``fit_checkpoint`` of the
-    DEM, clump, SPH and MD states does.  Replaying ``reallocated()`` from the template could not find
-    the width: the runner grew the tables to what the positions of the overflowing chunk needed.
-    """
-    leaves, treedef = jax.tree_util.tree_flatten(template)
-
-    def fitted(leaf, shape):
-        have, dtype = tuple(np.shape(leaf)), getattr(leaf, "dtype", None)
-        if dtype is None or jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
-            return leaf
-        if len(have) == len(shape) and have and have[:-1] == shape[:-1] and have[-1] != shape[-1]:
-            return jnp.zeros(shape, leaf.dtype)
-        return leaf
-
-    state = jax.tree_util.tree_unflatten(treedef, [fitted(l, s) for l, s in zip(leaves, shapes)])
-
-    def is_table(node):  # a jax-md NeighborList (duck-typed: importing jax_md here costs seconds)
-        return hasattr(node, "max_occupancy") and hasattr(node, "idx") and dataclasses.is_dataclass(node)
-
-    def widened(node):
-        if is_table(node) and node.idx is not None and np.ndim(node.idx) == 2:
-            return dataclasses.replace(node, max_occupancy=int(np.shape(node.idx)[1]))
-        return node
-
-    return jax.tree_util.tree_map(widened, state, is_leaf=is_table)
-
-
 def read_checkpoint_into(path: str | os.PathLike, template: Any) -> Any:
     """Rebuild a state from the checkpoint in ``path`` with the structure of ``template``.
 
@@ -780,7 +745,7 @@ def read_checkpoint_into(path: str | os.PathLike, template: Any) -> Any:
     its static fields and tree structure are used, its leaf values are not.  When
     the interrupted run had grown a buffer (neighbour-list capacity), the saved
     leaves are larger than the template's. A state with a ``fit_checkpoint(shapes)``
-    method (the DEM, clump, SPH and MD states: :func:`fit_buffer_widths`) is given
+    method (the DEM, clump, SPH and MD states: :func:`particlejax.core.pytree.fit_buffer_widths`) is given
     the saved shapes once; any other has ``template.reallocated()`` called (up to
     8 times) until the shapes agree.
     """

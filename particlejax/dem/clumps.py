@@ -53,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import ParameterError, check_positive, check_range, pytree_dataclass, static_field
+from particlejax.core.pytree import fit_buffer_widths
 from particlejax.dem.init import init
 from particlejax.dem.params import split
 from particlejax.dem.state import DEMState, check_static_params, remap_history
@@ -270,11 +271,7 @@ class ClumpState:
     def overflowed(self) -> jax.Array:
         return self.pebbles.overflowed()
 
-    def fit_checkpoint(self, shapes):
-        """Resume: this state with its neighbour buffers at a checkpoint's widths (:func:`core.io.fit_buffer_widths`)."""
-        from particlejax.core.io import fit_buffer_widths
-
-        return fit_buffer_widths(self, shapes)
+    fit_checkpoint = fit_buffer_widths  # resume: its neighbour buffers at a checkpoint's widths
 
     def check_params(self, params: Any) -> None:
         """The runner's hook (``run`` calls it on concrete params): the pebbles' checks (the law and damping mode

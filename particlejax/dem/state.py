@@ -21,6 +21,7 @@ import numpy as np
 from jax_md import partition
 
 from particlejax.core import pytree_dataclass, static_field
+from particlejax.core.pytree import fit_buffer_widths
 from particlejax.core import neighbors as nbr
 
 
@@ -180,11 +181,7 @@ class DEMState:
             out = out | self.meshes.overflow
         return out
 
-    def fit_checkpoint(self, shapes):
-        """Resume: this state with its neighbour buffers at a checkpoint's widths (:func:`core.io.fit_buffer_widths`)."""
-        from particlejax.core.io import fit_buffer_widths
-
-        return fit_buffer_widths(self, shapes)
+    fit_checkpoint = fit_buffer_widths  # resume: its neighbour buffers at a checkpoint's widths
 
     def reallocated(self, overflowed: "DEMState | None" = None) -> "DEMState":
         """A copy with larger neighbour buffers (history carried over by neighbour id).

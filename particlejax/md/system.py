@@ -28,6 +28,7 @@ from jax_md import simulate as jmd_simulate
 
 from particlejax.core import ParameterError, check_integer, check_positive, check_range, pytree_dataclass, replace, static_field
 from particlejax.core import neighbors as _neighbors
+from particlejax.core.pytree import fit_buffer_widths
 from particlejax.core.precision import require_scope
 from particlejax.md import potentials as pot
 from particlejax.md.potentials import Cutoff, Pairs, cutoff_energy, tail_corrections
@@ -267,11 +268,7 @@ class MDState:
     def overflowed(self):
         return self.overflow
 
-    def fit_checkpoint(self, shapes):
-        """Resume: this state with its neighbour buffers at a checkpoint's widths (:func:`core.io.fit_buffer_widths`)."""
-        from particlejax.core.io import fit_buffer_widths
-
-        return fit_buffer_widths(self, shapes)
+    fit_checkpoint = fit_buffer_widths  # resume: its neighbour buffers at a checkpoint's widths
 
     def reallocated(self):
         return reallocate(self, capacity_multiplier=self.capacity_multiplier * 1.5)

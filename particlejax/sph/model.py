@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import pytree_dataclass, static_field, replace
+from particlejax.core.pytree import fit_buffer_widths
 from particlejax.core.precision import require_param_dtypes, require_scope, safe_sqrt
 from particlejax.sph.kernels import Kernel
 
@@ -224,11 +225,7 @@ class State:
     def overflowed(self) -> jax.Array:
         return jnp.asarray(self.nbrs.did_buffer_overflow, bool)
 
-    def fit_checkpoint(self, shapes):
-        """Resume: this state with its neighbour buffers at a checkpoint's widths (:func:`core.io.fit_buffer_widths`)."""
-        from particlejax.core.io import fit_buffer_widths
-
-        return fit_buffer_widths(self, shapes)
+    fit_checkpoint = fit_buffer_widths  # resume: its neighbour buffers at a checkpoint's widths
 
     def reallocated(self) -> "State":
         check_precision(self)
