@@ -252,15 +252,14 @@ def run(
         jax.block_until_ready(state)
         elapsed = _time.perf_counter() - t0
         overflowed = bool(state.overflowed())
-        if overflowed and bad_redo and _first_bad(state.health()) is not None:
-            # the chunk was redone with larger buffers and still blew up: NaN coordinates trip the overflow
-            # flags too, so report the blow-up (with the good frames and .result) rather than reallocating
-            # until max_reallocations and calling it an overflow
-            overflowed = False
-        if overflowed:
+        non_finite = overflowed and _first_bad(state.health()) is not None
+        # A chunk redone with larger buffers that still overflows and is non-finite blew up: NaN coordinates trip
+        # the overflow flags too, so it goes on to the blow-up report below (with the good frames and .result)
+        # rather than being reallocated until max_reallocations and called an overflow.
+        if overflowed and not (bad_redo and non_finite):
             # A buffer missed entries somewhere in this chunk: everything after is suspect (a missed contact
             # can itself end in NaN, so a first NaN with an overflow is redone with larger buffers).
-            bad_redo = _first_bad(state.health()) is not None
+            bad_redo = non_finite
             reallocations += 1
             if reallocations > max_reallocations:
                 raise SimulationError(
