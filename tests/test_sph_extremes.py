@@ -4,6 +4,7 @@ a particle driven into a wall.  Each either works to a stated accuracy or fails 
 import math
 import warnings
 
+import jax
 import numpy as np
 import pytest
 
@@ -46,6 +47,37 @@ def test_mach_above_the_limit_warns_with_the_required_sound_speed():
 def test_supersonic_is_refused():
     with pytest.raises(ParameterError, match=r"sound_speed must be in \[44\.29, inf\).*Mach 1\.5"):
         _column(math.sqrt(2 * 9.81) / 1.5)
+
+
+def test_parameters_baked_in_at_build_must_keep_their_values():
+    """The masses (rho0 dx^dim) and the hydrostatic start (c0, g) are computed by Scene.build: a run with other
+    values of those was half applied (c0 50 -> 100 gave 36.8 kPa against rho g H = 9.8 kPa), so it is refused."""
+    state, params = _column(50.0)
+    assert state.build_values.keys() == {"reference_density", "sound_speed", "gravity", "expected_speed"}
+    for name, value, shown in (("sound_speed", np.float32(100.0), "50"), ("reference_density", np.float32(1100.0), "1000"),
+                               ("gravity", np.array([0.0, -5.0], np.float32), r"\[ *0\. +-9\.81\]")):
+        with pytest.raises(ParameterError, match=rf"{name} must be {shown} for this state, the value Scene\.build "
+                                                 rf"computed .* from; got {name}=.*Build the scene again"):
+            run(step, state, replace(params, **{name: value}), 2, save_every=1)
+    state.check_params(replace(params, sound_speed=np.float32(50.0), alpha=np.float32(0.2)))  # unchanged / not baked
+    # the values are leaves, not static fields: a scene rebuilt with another c0 reuses the compiled step
+    assert jax.tree_util.tree_structure(state) == jax.tree_util.tree_structure(_column(60.0)[0])
+    # without gravity's hydrostatic start c0 is not baked in, but rho0 is (masses, walls) ...
+    sc = Scene(0.1, 2, h_factor=1.3).add_fluid_block([0, 0], [0.5, 1.0]).add_tank([0, 0], [1.5, 1.5])
+    state, params = sc.build(sound_speed=20.0, reference_density=1000.0, alpha=0.05, dt=1e-3, expected_max_velocity=1.0)
+    assert state.build_values.keys() == {"reference_density", "expected_speed"}
+    state.check_params(replace(params, sound_speed=np.float32(40.0)))
+    # ... and a lowered one gets Scene.build's Mach check
+    with pytest.warns(UserWarning, match=r"sound_speed=5 is below 10x the expected maximum velocity 1.*Mach 0\.2"):
+        state.check_params(replace(params, sound_speed=np.float32(5.0)))
+    with pytest.raises(ParameterError, match=r"sound_speed must be in \[10, inf\).*Mach 1\.25 >= 1"):
+        state.check_params(replace(params, sound_speed=np.float32(0.8)))
+    # given masses, summation density and no walls: rho0 enters the EOS only and may change
+    sc = Scene(0.1, 2, h_factor=1.3).add_fluid_block([0, 0], [0.5, 0.5])
+    state, params = sc.build(sound_speed=20.0, reference_density=1000.0, density="summation", particle_mass=10.0,
+                             dt=1e-3, expected_max_velocity=1.0)
+    assert state.build_values.keys() == {"expected_speed"}
+    state.check_params(replace(params, reference_density=np.float32(900.0)))
 
 
 # --------------------------------------------------------------------------- a particle entering a wall

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -204,6 +205,10 @@ class State:
     # (n_fluid,) with continuity density: S_a = Σ_b m_b W_ab (self term included) at `position`, from the last pass
     # (initialise_forces recomputes it, as it does the accelerations, after positions are edited); (0,) with summation.
     kernel_sum: jax.Array
+    # What Scene.build used, for check_params: the parameters it baked into the arrays above (the masses ρ0 dx^dim
+    # and the start densities: ρ0; c0 and g for the hydrostatic Tait start) and "expected_speed" (its Mach check).
+    # Leaves, not Config fields, so that scenes built with other values share the compiled step.
+    build_values: dict
     config: Config = static_field()
     neighbor_fns: _Fns = static_field()
 
@@ -239,6 +244,7 @@ class State:
         cfg = self.config
         check_param_values(params, cfg.dim, scalar=True)
         check_eos_params(cfg.eos, params)
+        _check_build_values(self, params)
         for name, flag, switch in _SWITCHED_TERMS:
             value = getattr(params, name, None)
             if value is None or getattr(cfg, flag):
@@ -317,6 +323,61 @@ def check_eos_params(eos: str, params) -> None:
 
         raise ParameterError(f"background_pressure must be 0 with eos='polytropic' (p = K rho^gamma has no background "
                              f"term: the value would be ignored); got {_show_value(value)}")
+
+
+_BAKED_INTO = {
+    "reference_density": "the particle masses (rho0 dx^dim) and the start densities",
+    "sound_speed": "the hydrostatic start densities (Tait, B = rho0 c0^2 / gamma)",
+    "gravity": "the hydrostatic start densities (p = rho0 |g| (H - y))",
+}
+
+
+def _check_build_values(state: "State", params) -> None:
+    """A concrete parameter that Scene.build baked into the state's arrays must keep its build value: replacing c0
+    after a hydrostatic start (50 -> 100) gave a peak pressure of 36.8 kPa against rho g H = 9.8 kPa, and a new rho0
+    left the masses at the old one.  Traced values pass (a gradient is taken at the given state).  Then the Mach
+    number of a concrete sound speed against the build's expected speed (Scene.build's check)."""
+    from particlejax.core import ParameterError
+
+    for name, built in state.build_values.items():
+        if name not in _BAKED_INTO:
+            continue
+        try:
+            value, built = np.asarray(getattr(params, name), float), np.asarray(built, float)
+        except Exception:  # traced
+            continue
+        if not np.allclose(value, built, rtol=1e-6, atol=0.0):
+            raise ParameterError(
+                f"{name} must be {_show_value(built)} for this state, the value Scene.build computed {_BAKED_INTO[name]} "
+                f"from; got {name}={_show_value(value)}. Build the scene again with the new {name} to change it")
+    if "expected_speed" in state.build_values:
+        try:
+            c0 = float(np.min(np.asarray(params.sound_speed, float)))
+            speed = float(np.asarray(state.build_values["expected_speed"]))
+        except Exception:  # traced
+            return
+        check_mach(c0, speed, stacklevel=4)
+
+
+def check_mach(c0: float, expected_speed: float, stacklevel: int = 2) -> None:
+    """Weakly compressible SPH needs Mach = v / c0 <= 0.1 (δρ/ρ ~ Ma²): refuse Ma >= 1, warn above 0.1."""
+    mach = expected_speed / c0
+    if mach >= 1.0:
+        from particlejax.core import ParameterError
+
+        # Supersonic: the weakly compressible model does not apply at all.
+        raise ParameterError(
+            f"sound_speed must be in [{10 * expected_speed:.4g}, inf) (10x the expected maximum velocity "
+            f"{expected_speed:.4g}, Mach <= 0.1); got sound_speed={c0:.4g}, Mach {mach:.3g} >= 1, "
+            "outside the weakly compressible regime"
+        )
+    if mach > 0.1 * (1 + 1e-6):
+        warnings.warn(
+            f"sound_speed={c0:.4g} is below 10x the expected maximum velocity {expected_speed:.4g} "
+            f"(Mach {mach:.3g} > 0.1): density errors (compressibility, δρ/ρ ~ Ma²) will exceed ~1%; "
+            f"use sound_speed >= {10 * expected_speed:.4g}",
+            stacklevel=stacklevel,
+        )
 
 
 _SWITCHED_TERMS = (

@@ -26,6 +26,7 @@ from particlejax.sph.model import (
     State,
     _Fns,
     check_eos_params,
+    check_mach,
     check_param_values,
     initialise_forces,
     make_params,
@@ -392,21 +393,7 @@ class Scene:
             height = float(np.ptp(fluid[:, -1]) + self.dx)
             expected_max_velocity = max(math.sqrt(2 * g * height), float(np.max(np.linalg.norm(fluid_v, axis=1), initial=0.0)))
         if expected_max_velocity > 0 and eos != "polytropic":
-            mach = expected_max_velocity / c0
-            if mach >= 1.0:
-                # Supersonic: the weakly compressible model (δρ/ρ ~ Ma²) does not apply at all.
-                raise ParameterError(
-                    f"sound_speed must be in [{10 * expected_max_velocity:.4g}, inf) (10x the expected maximum velocity "
-                    f"{expected_max_velocity:.4g}, Mach <= 0.1); got sound_speed={c0:.4g}, Mach {mach:.3g} >= 1, "
-                    "outside the weakly compressible regime"
-                )
-            if mach > 0.1 * (1 + 1e-6):
-                warnings.warn(
-                    f"sound_speed={c0:.4g} is below 10x the expected maximum velocity {expected_max_velocity:.4g} "
-                    f"(Mach {mach:.3g} > 0.1): density errors (compressibility, δρ/ρ ~ Ma²) will exceed ~1%; "
-                    f"use sound_speed >= {10 * expected_max_velocity:.4g}",
-                    stacklevel=2,
-                )
+            check_mach(c0, expected_max_velocity, stacklevel=3)
 
         # Domain: periodic axes from `domain`, others the particle extent padded by two cut-offs.
         pts = np.concatenate([fluid, walls])
@@ -509,6 +496,8 @@ class Scene:
             dt_last=jnp.zeros((), dtype),
             closest_wall=jnp.full((cfg.n_fluid,), jnp.inf, dtype),
             kernel_sum=jnp.zeros((cfg.n_fluid if cfg.density == "continuity" else 0,), dtype),  # set by initialise_forces
+            build_values=_build_values(pv, density, eos, gravity, dtype, walls=len(walls) > 0, initial_density=initial_density,
+                                       particle_mass=particle_mass, expected_speed=expected_max_velocity),
             config=cfg,
             neighbor_fns=holder,
         )
@@ -585,6 +574,21 @@ class Scene:
                 f"fluid particles must be at least dx/2={0.5 * self.dx:g} from wall particles (particles inside walls): "
                 f"{int(bad.sum())} fluid particles are closer, e.g. at {fluid[bad][0]}"
             )
+
+
+def _build_values(pv, density, eos, gravity, dtype, *, walls, initial_density, particle_mass, expected_speed) -> dict:
+    """``State.build_values``: the parameters ``Scene.build`` bakes into the state's arrays (rho0 sets the default
+    masses, the wall masses and the default continuity start density; c0 and g the hydrostatic Tait start), and the
+    expected speed of its Mach check (not with the polytropic EOS, as there)."""
+    baked = []
+    if particle_mass is None or walls or (density == "continuity" and initial_density is None):
+        baked.append("reference_density")
+    if gravity and density == "continuity" and eos == "tait" and initial_density is None:
+        baked += ["sound_speed", "gravity"]
+    values = {name: jnp.asarray(pv[name], dtype) for name in baked}
+    if expected_speed > 0 and eos != "polytropic":
+        values["expected_speed"] = jnp.asarray(expected_speed, dtype)
+    return values
 
 
 def _check_finite_rows(name, arr):
