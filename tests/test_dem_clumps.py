@@ -279,13 +279,14 @@ def test_gradient_of_the_rebound_height_matches_finite_differences():
         state = clumps.init_clumps([[0.0, 0.07]], [[-r, 0], [r, 0]], r, base, dt=5e-5, density=1000.0, orientation=0.2,
                                    velocity=[[0.0, -1.0]], walls=floor, method="pebbles", box=[1.0, 1.0], origin=[-0.5, -0.1])
 
+        @jax.jit  # one program for the value, one for the gradient
         def height(k):
             params = dataclasses_replace(base, normal_stiffness=k)
             out = rollout(clumps.clump_step, state, params, 400, save_every=400)
             return out.state.position[0, 1] + 0.1 * out.state.orientation[0]
 
         k0 = 2e4
-        grad = float(jax.grad(height)(jnp.asarray(k0)))
+        grad = float(jax.jit(jax.grad(height))(jnp.asarray(k0)))
         h = 1e-4 * k0
         fd = (float(height(jnp.asarray(k0 + h))) - float(height(jnp.asarray(k0 - h)))) / (2 * h)
         assert abs(grad) > 0

@@ -240,12 +240,13 @@ def test_grad_wrt_epsilon_sigma_through_nve_rollout():
         base = md.MDParams.create(md.LennardJones.create(), dt=0.004, cutoff=md.Cutoff(2.5, "shift"))
         state = md.init(pos, box, base, kT=1.0, skin=None)
 
+        @jax.jit  # one program for the value, one for the gradient
         def loss(eps, sig):
             p = md.MDParams.create(md.LennardJones(jnp.reshape(eps, (1, 1)), jnp.reshape(sig, (1, 1))), dt=0.004, cutoff=md.Cutoff(2.5, "shift"))
             out = rollout(md.step, state, p, 20, save_every=10)
             return md.kinetic_energy(out.state)
 
-        g_eps, g_sig = jax.grad(loss, argnums=(0, 1))(1.0, 1.0)
+        g_eps, g_sig = jax.jit(jax.grad(loss, argnums=(0, 1)))(1.0, 1.0)
         assert float(g_eps) == pytest.approx(_fd(lambda e: float(loss(e, 1.0)), 1.0, 1e-5), rel=1e-5)
         assert float(g_sig) == pytest.approx(_fd(lambda s: float(loss(1.0, s)), 1.0, 1e-5), rel=1e-5)
 
@@ -259,6 +260,7 @@ def test_grad_wrt_mie_exponents_and_charges():
         sp = jnp.zeros(N, jnp.int32)
         q0 = jnp.asarray(np.random.default_rng(1).normal(0, 0.5, N))
 
+        @jax.jit
         def u(n, m, q):
             mie = md.Mie(jnp.ones((1, 1)), jnp.ones((1, 1)), jnp.reshape(n, (1, 1)), jnp.reshape(m, (1, 1)))
             cou = md.Coulomb(q, jnp.asarray(1.0), jnp.asarray(78.5), "shifted_force")
@@ -266,7 +268,7 @@ def test_grad_wrt_mie_exponents_and_charges():
             f, e, _ = system.forces_energy_virial(R, idx, boxj, sp, p)
             return e + 0.1 * jnp.sum(f[0] ** 2)  # energy and a force: second-order autodiff too
 
-        gn, gm, gq = jax.grad(u, argnums=(0, 1, 2))(12.0, 6.0, q0)
+        gn, gm, gq = jax.jit(jax.grad(u, argnums=(0, 1, 2)))(12.0, 6.0, q0)
         assert float(gn) == pytest.approx(_fd(lambda n: float(u(n, 6.0, q0)), 12.0, 1e-5), rel=1e-6)
         assert float(gm) == pytest.approx(_fd(lambda m: float(u(12.0, m, q0)), 6.0, 1e-5), rel=1e-6)
         e3 = jnp.zeros(N).at[3].set(1.0)
@@ -302,12 +304,13 @@ def test_thermostat_parameter_gradients_match_finite_differences(integrator, nam
                                   integrator=integrator, kT=1.0, gamma=2.0, tau=0.1, chain_length=1)
         state = md.init(pos, box, base, kT=2.0, skin=None)
 
+        @jax.jit  # one program for the value and one for the gradient (eager, the pieces compiled one by one)
         def loss(values):
             changed = dataclasses.replace(base, **{n: jnp.asarray(v) for n, v in zip(names, values)})
             return md.kinetic_energy(rollout(md.step, state, changed, 20, save_every=10).state)
 
         x0 = [float(getattr(base, n)) for n in names]
-        grads = jax.grad(loss)(x0)
+        grads = jax.jit(jax.grad(loss))(x0)
         for i, name in enumerate(names):
             h = 1e-5 * x0[i]
             fd = _fd(lambda v: float(loss([v if j == i else x for j, x in enumerate(x0)])), x0[i], h)
