@@ -385,6 +385,36 @@ def test_bad_templates_are_refused():
         clumps.init_clumps(centres, two, [0.5, -0.1], contact, dt=1e-3, template=[0, 1])
 
 
+
+def test_malformed_clump_arrays_are_refused_naming_them():
+    """Shapes and non-finite values: numpy's reshape, broadcast and int(nan) errors (or NaN masses) before."""
+    contact = dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0, 0.0))
+    dumbbell = [[-0.5, 0, 0], [0.5, 0, 0]]
+    centres = [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]
+    kw = dict(dt=1e-3, box=[8, 8, 8], origin=[-4, -4, -4])
+    cases = [
+        (dict(template_offsets=[[-0.5, 0, 0], [np.nan, 0, 0]]), r"template_offsets must be finite; row 1 is \[nan, 0.0, 0.0\]"),
+        (dict(position=[[0.0, 0.0, 0.0], [np.inf, 0.0, 0.0]]), r"position must be finite; row 1"),
+        (dict(position=np.zeros((2, 4))), r"position must have shape \(C, 2\) or \(C, 3\)"),
+        (dict(orientation=[[1.0, 0, 0, 0]]), r"orientation must have shape \(2, 4\) \(one unit quaternion.*got shape \(1, 4\)"),
+        (dict(velocity=[[1.0, 0.0]]), r"velocity must have shape \(2, 3\) \(one velocity per clump\); got shape \(1, 2\)"),
+        (dict(velocity=[[np.nan, 0, 0], [0, 0, 0]]), r"velocity must be finite; row 0"),
+        (dict(angular_velocity=[0.0, 1.0]), r"angular_velocity must have shape \(2, 3\)"),
+    ]
+    for change, message in cases:
+        args = dict(position=centres, template_offsets=dumbbell)
+        args.update(change)
+        with pytest.raises(ParameterError, match=message):
+            clumps.init_clumps(args.pop("position"), args.pop("template_offsets"), 0.25, contact, **args, **kw)
+    with pytest.raises(ParameterError, match=r"orientation must have shape \(2,\) \(one angle or one per clump\)"):
+        clumps.init_clumps([[0.0, 0.0], [3.0, 0.0]], [[-0.5, 0], [0.5, 0]], 0.25, dem.LinearContact.create(
+            normal_stiffness=1e4, gravity=(0.0, 0.0)), dt=1e-3, orientation=[0.1, 0.2, 0.3], box=[8, 8], origin=[-4, -4])
+    with pytest.raises(ParameterError, match=r"offsets must be finite; row 0 is \[nan, 0.0\]"):
+        clumps.clump_properties([[np.nan, 0.0], [1.0, 0.0]], 0.5)
+    with pytest.raises(ParameterError, match=r"radii must have shape \(2,\) \(one radius or one per pebble\); got shape \(3,\)"):
+        clumps.clump_properties([[0.0, 0.0], [1.0, 0.0]], [0.5, 0.5, 0.5])
+
+
 # -- servo walls and bonds in clump_step ------------------------------------------
 
 

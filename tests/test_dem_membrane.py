@@ -77,6 +77,12 @@ def test_bad_input_raises():
         mem.chain(1, (0, 0), (0, 1))
     with pytest.raises(ParameterError, match="ends"):
         _confined_sample(2e5, nx=2, ny=3, ends="glued")
+    state, _ = _confined_sample(2e5, nx=2, ny=3)
+    with pytest.raises(ParameterError, match=r"membrane pressure must be in \[0, inf\); got -1"):
+        mem.with_pressure(state, -1.0)
+    assert float(mem.with_pressure(state, 3e5).membrane.pressure) == 3e5
+    with pytest.raises(ParameterError, match="with_pressure needs a state with a membrane"):
+        mem.with_pressure(dataclasses.replace(state, membrane=None), 1e5)
 
 
 R = 0.5e-3  # disc radius of the test sample [m]

@@ -77,9 +77,10 @@ def clump_properties(offsets, radii, density: float = 1.0, *, method: str = "vox
     whose columns are the principal axes (a right-handed frame).
     """
     offsets = np.atleast_2d(np.asarray(offsets, float))
-    radii = np.broadcast_to(np.asarray(radii, float), (len(offsets),)).copy()
-    if offsets.shape[1] not in (2, 3):
-        raise ParameterError(f"offsets must have shape (P, 2) or (P, 3); got {offsets.shape}")
+    if offsets.ndim != 2 or offsets.shape[1] not in (2, 3) or len(offsets) == 0:
+        raise ParameterError(f"offsets must have shape (P, 2) or (P, 3) with P >= 1; got {offsets.shape}")
+    _check_finite("offsets", offsets)
+    radii = _shaped("radii", radii, (len(offsets),), "one radius or one per pebble", broadcast=True)
     check_positive("radii", radii)
     check_positive("density", density)
     if method not in ("voxel", "pebbles"):
@@ -348,6 +349,9 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
       init_kwargs: passed on to :func:`particlejax.dem.init` for the pebbles (walls, local_damping, ...).
     """
     position = np.atleast_2d(np.asarray(position, float))
+    if position.ndim != 2 or position.shape[1] not in (2, 3) or len(position) == 0:
+        raise ParameterError(f"position must have shape (C, 2) or (C, 3) with C >= 1 clumps; got {position.shape}")
+    _check_finite("position", position)
     c, dim = position.shape
     templates = _templates(template_offsets, template_radii, dim)
     template = _template_index(template, c, len(templates))
@@ -360,14 +364,15 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
         inertia = np.stack([props[t]["principal"] for t in template]).reshape(c, 3)
         if orientation is None:
             orientation = np.tile([1.0, 0.0, 0.0, 0.0], (c, 1))
-        orientation = np.asarray(orientation, float).reshape(c, 4)
+        orientation = _shaped("orientation", orientation, (c, 4), "one unit quaternion (w, x, y, z) per clump")
         norms = np.linalg.norm(orientation, axis=1)
         if np.any(np.abs(norms - 1.0) > 1e-6):
             raise ParameterError("orientation must hold unit quaternions (w, x, y, z), |q| = 1")
         rot = np.asarray(quat_to_matrix(jnp.asarray(orientation)))
     else:
         inertia = np.array([props[t]["inertia"] for t in template], float).reshape(c)
-        orientation = np.zeros(c) if orientation is None else np.broadcast_to(np.asarray(orientation, float), (c,)).copy()
+        orientation = np.zeros(c) if orientation is None else _shaped("orientation", orientation, (c,), "one angle or one per clump",
+                                                                     broadcast=True)
         cs, sn = np.cos(orientation), np.sin(orientation)
         rot = np.stack([np.stack([cs, -sn], -1), np.stack([sn, cs], -1)], -2)
     # pebbles clump by clump: body (N,) is sorted, each clump's pebbles in its template's order
@@ -378,9 +383,10 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
     peb_pos = position[body] + arms
     mass = np.array([props[t]["mass"] for t in template], float).reshape(c)
     solid = np.array([props[t]["volume"] for t in template], float).reshape(c)
-    velocity = np.zeros((c, dim)) if velocity is None else np.asarray(velocity, float).reshape(c, dim)
+    velocity = np.zeros((c, dim)) if velocity is None else _shaped("velocity", velocity, (c, dim), "one velocity per clump")
     spin_shape = (c, 3) if dim == 3 else (c,)
-    omega = np.zeros(spin_shape) if angular_velocity is None else np.asarray(angular_velocity, float).reshape(spin_shape)
+    omega = (np.zeros(spin_shape) if angular_velocity is None else
+             _shaped("angular_velocity", angular_velocity, spin_shape, "one angular velocity per clump"))
     if dim == 3:
         # L = R I R^T omega
         ang_mom = np.einsum("cij,cj->ci", rot, inertia * np.einsum("cji,cj->ci", rot, omega))
@@ -443,6 +449,7 @@ def _templates(template_offsets, template_radii, dim: int) -> list[tuple[np.ndar
         if offsets.ndim != 2 or offsets.shape[1] != dim or len(offsets) == 0:
             raise ParameterError(f"{name} must be (P, {dim}) with P >= 1 pebbles, {dim}D like position; "
                                  f"got shape {offsets.shape}")
+        _check_finite(name, offsets)
         try:
             radii = np.broadcast_to(np.asarray(radii, float), (len(offsets),)).copy()
         except ValueError:
@@ -452,6 +459,26 @@ def _templates(template_offsets, template_radii, dim: int) -> list[tuple[np.ndar
             raise ParameterError(f"template_radii{f'[{k}]' if several else ''} must be > 0; got {radii}")
         out.append((offsets, radii))
     return out
+
+
+def _check_finite(name: str, arr: np.ndarray) -> None:
+    """NaN or inf offsets raised a raw numpy error in the voxel integration (``int(nan)``), or went on as NaN."""
+    bad = ~np.isfinite(arr.reshape(len(arr), -1)).all(-1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ParameterError(f"{name} must be finite; row {i} is {arr[i].tolist()}")
+
+
+def _shaped(name: str, value, shape: tuple, what: str, broadcast: bool = False) -> np.ndarray:
+    """``value`` as a finite float array of ``shape`` (reshaped, or broadcast when ``broadcast``), or a
+    ParameterError naming it (numpy's reshape and broadcast errors did not)."""
+    arr = np.asarray(value, float)
+    try:
+        arr = np.broadcast_to(arr, shape).copy() if broadcast else arr.reshape(shape)
+    except ValueError:
+        raise ParameterError(f"{name} must have shape {shape} ({what}); got shape {arr.shape}") from None
+    _check_finite(name, np.atleast_1d(arr))
+    return arr
 
 
 def _template_index(template, c: int, n_templates: int) -> np.ndarray:

@@ -186,7 +186,11 @@ def set_platen_velocity(state: DEMState, wall_velocity) -> DEMState:
 
 
 def with_pressure(state: DEMState, pressure) -> DEMState:
-    """The state with another confining pressure (a leaf: no recompilation)."""
+    """The state with another confining pressure (a leaf: no recompilation); >= 0, as for ``add_membrane``
+    (a negative one, a suction, had been accepted here only)."""
+    if state.membrane is None:
+        raise ParameterError("with_pressure needs a state with a membrane (add_membrane); this state has none")
+    check_range("membrane pressure", pressure, 0.0)
     return dataclasses.replace(state, membrane=dataclasses.replace(
         state.membrane, pressure=jnp.asarray(pressure, state.position.dtype)))
 
