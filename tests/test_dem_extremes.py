@@ -374,6 +374,32 @@ def test_run_refuses_physics_the_state_was_built_without():
     assert int(run(dem.step, state, plain, 10, save_every=10).state.step_count) == 10
 
 
+def test_step_refuses_params_without_a_model_the_state_keeps():
+    """dem.step called directly (no runner check) on a state with rolling history or bonds, given params without that
+    model, and the other helpers that named a missing argument: ParameterError (plain ValueErrors before)."""
+    from particlejax.core import verify
+    from particlejax.dem import clumps
+    from particlejax.dem.timestep import clump_critical_time_step
+
+    plain = dem.LinearContact.create(normal_stiffness=1e4, friction=0.3, gravity=(0.0, 0.0))
+    box = dict(box=[6.0, 6.0], origin=[-3.0, -3.0])
+    rolling = dem.DEMParams(plain, rolling=dem.RollingResistance.create(0.3))
+    state = dem.init([[0.0, 0.0], [1.0, 0.0]], 0.5, rolling, dt=1e-3, **box)
+    with pytest.raises(ParameterError, match=r"no RollingResistance: pass DEMParams\(contact, rolling=...\)"):
+        dem.step(state, plain)
+    bonded = dem.DEMParams(plain, bond=dem.ParallelBond.create(1e3, 1e3))
+    state = dem.bond_contacts(dem.init([[0.0, 0.0], [1.0, 0.0]], 0.5, bonded, dt=1e-3, rotation=True, **box), bonded, gap=0.01)
+    with pytest.raises(ParameterError, match=r"no ParallelBond: pass DEMParams\(contact, bond=...\)"):
+        dem.step(state, plain)
+    hertz = dem.HertzMindlin.create(shear_modulus=1e7, poisson_ratio=0.3, gravity=(0.0, 0.0, 0.0))
+    clump = clumps.init_clumps([[0.0, 0.0, 0.0]], [[0.0, 0.0, 0.0]], 0.05, hertz, dt=1e-6, density=2500.0,
+                               box=[1.0, 1.0, 1.0], origin=[-0.5, -0.5, -0.5])
+    with pytest.raises(ParameterError, match="needs the material density"):
+        clump_critical_time_step(clump, hertz)
+    with pytest.raises(ParameterError, match="method must be one of"):
+        verify.cases_for("fortran")
+
+
 def test_run_checks_the_time_step_against_its_own_parameters():
     """dem.init checks dt against the parameters it is given; a run with stiffer ones could be unstable (a sphere
     dropped on a floor at 2.2x the critical step bounced to 14 m), so run checks again, unless the state was

@@ -18,6 +18,8 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 
+from particlejax.core.validation import ParameterError
+
 METHODS = ("dem", "sph", "lbm", "md", "calibrate")
 
 
@@ -78,7 +80,7 @@ class Case:
 def cases_for(method: str) -> list[Case]:
     """The verification cases of one method (imports ``particlejax.<method>.verification``)."""
     if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
+        raise ParameterError(f"method must be one of {METHODS}; got {method!r}")
     try:
         module = importlib.import_module(f"particlejax.{method}.verification")
     except ModuleNotFoundError as exc:

@@ -712,7 +712,7 @@ def mesh_contacts(state, params, history=None, details: bool = False, rolling=No
     dim = config.dim
     use_rolling = rolling is not None and meshes.rolling is not None
     if rolling is not None and config.rolling and meshes.rolling is None:
-        raise ValueError("the scene has rolling resistance but its meshes keep no rolling history: build the state "
+        raise ParameterError("the scene has rolling resistance but its meshes keep no rolling history: build the state "
                          "with dem.init(..., meshes=...) and DEMParams(rolling=...) (make_mesh_walls(rolling=True))")
     position = state.position
     q, dist2, active, tri_ids, valid = _geometry(meshes, position, state.radius)

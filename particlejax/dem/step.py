@@ -221,7 +221,7 @@ def compute_forces(state: DEMState, params) -> ForceResult:
                              f"with damping={state.config.damping!r}: the damping values would be misread")
     use_rolling = state.config.rolling
     if use_rolling and rolling is None:
-        raise ValueError("the state keeps rolling history (config.rolling) but params has no RollingResistance: pass DEMParams(contact, rolling=...)")
+        raise ParameterError("the state keeps rolling history (config.rolling) but params has no RollingResistance: pass DEMParams(contact, rolling=...)")
     if state.n_particles == 1:
         # One particle has no partner: its scene traces no pair kernel (under vmap, as in a sweep of a bouncing
         # sphere, the pair kernel's neighbour gathers were most of the batched step).
@@ -254,7 +254,7 @@ def compute_forces(state: DEMState, params) -> ForceResult:
         from particlejax.dem.bonds import bond_forces
 
         if bond is None:
-            raise ValueError("the state has bonds but params has no ParallelBond: pass DEMParams(contact, bond=...)")
+            raise ParameterError("the state has bonds but params has no ParallelBond: pass DEMParams(contact, bond=...)")
         b_force, b_torque, bonds = bond_forces(state, bond)
         force = force + b_force
         torque = torque + b_torque

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from particlejax.core.validation import ParameterError
 from particlejax.dem.params import ContactParams, HertzMindlin, LinearContact, split
 
 
@@ -130,7 +131,7 @@ def clump_critical_time_step(state, params, density=None) -> float:
     peb = state.pebbles
     if isinstance(contact, HertzMindlin):
         if density is None:
-            raise ValueError("clump_critical_time_step needs the material density for the Hertz (Rayleigh) estimate")
+            raise ParameterError("clump_critical_time_step needs the material density for the Hertz (Rayleigh) estimate")
         return float(rayleigh_time_step(float(np.min(np.asarray(peb.radius))), float(density),
                                         float(contact.shear_modulus), float(contact.poisson_ratio)))
     if not isinstance(contact, LinearContact):
