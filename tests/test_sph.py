@@ -172,7 +172,7 @@ def test_runner_protocol_and_walls_hold(tmp_path):
 
     state, params = _tiny_dam()
     res = run(step, state, params, 200, save_every=100)
-    assert set(res.state.health()) == {"position", "velocity", "density", "fluid_inside_wall"}
+    assert set(res.state.health()) == {"position", "velocity", "density", "positive_density", "fluid_inside_wall"}
     assert float(np.min(res.state.closest_wall)) > 0.25 * res.state.config.dx
     x = res.frames["position"]
     assert np.all(x[..., 0] > 0) and np.all(x[..., 1] > 0) and np.all(x[..., 0] < 1.5)

@@ -106,6 +106,19 @@ def test_impact_beyond_the_sound_speed_is_caught_naming_the_particle(block_at_wa
         run(step, state, params, 400, save_every=100)
 
 
+def test_a_density_at_or_below_zero_fails_the_health_check_naming_the_particle(block_at_wall):
+    """A negative density is finite (its Tait pressure a finite tension), so the NaN check missed it: delta = 2 drove
+    densities negative and the run went on. It is a pass/fail health entry now."""
+    state, params = block_at_wall
+    assert np.all(np.isfinite(np.asarray(state.health()["positive_density"])))
+    bad = replace(state, density=state.density.at[5].set(-3.0))
+    assert not np.isfinite(np.asarray(bad.health()["positive_density"])[5])
+    assert bad.locate_nonfinite("positive_density").startswith("(fluid particle 5 at ")
+    assert "has density -3" in bad.locate_nonfinite("positive_density")
+    with pytest.raises(SimulationError, match=r"initial state fails the positive_density check \(fluid particle 5 at"):
+        run(step, bad, params, 2, save_every=1)
+
+
 # --------------------------------------------------------------------------- input validation (audit)
 def test_term_built_off_refuses_a_nonzero_parameter(block_at_wall):
     """Built without laminar viscosity / gravity: a later nonzero value would be silently ignored."""

@@ -315,7 +315,11 @@ def check_run(state, params, n_steps: int, *, save_every: int = 100, frames_per_
     if check_params is not None and not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params)):
         check_params(params)  # before anything is written: a refused run leaves ``output`` as it was
     if fresh and not _health_ok(state):
-        raise SimulationError(f"initial state is not finite: {_first_bad(state.health())} contains NaN or Inf")
+        bad = _first_bad(state.health())
+        if bad in getattr(state, "health_checks", ()):  # a pass/fail flag: say where, as a blow-up does
+            locate = getattr(state, "locate_nonfinite", None)
+            raise SimulationError(f"initial state fails the {bad} check{f' {locate(bad)}' if locate is not None else ''}")
+        raise SimulationError(f"initial state is not finite: {bad} contains NaN or Inf")
 
 
 def _result(state, frames, steps_list, times_list, reallocations, t_start, compile_time) -> RunResult:

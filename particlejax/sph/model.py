@@ -259,11 +259,15 @@ class State:
                     f"with a nonzero {name} (or {switch}=True) to trace it"
                 )
 
-    health_checks = frozenset({"fluid_inside_wall"})  # a pass/fail flag, not a quantity (see core.runner)
+    health_checks = frozenset({"fluid_inside_wall", "positive_density"})  # pass/fail flags, not quantities (core.runner)
 
     def health(self) -> dict:
-        """Arrays that must stay finite; ``fluid_inside_wall`` is +inf for a fluid particle that entered a wall."""
-        out = {"position": self.position, "velocity": self.velocity, "density": self.density}
+        """Arrays that must stay finite; ``fluid_inside_wall`` is +inf for a fluid particle that entered a wall,
+        ``positive_density`` for a fluid density at or below zero (finite: δ = 2 drove densities negative and the
+        run went on, the Tait pressure of a negative density being a finite tension)."""
+        nf = self.config.n_fluid
+        out = {"position": self.position, "velocity": self.velocity, "density": self.density,
+               "positive_density": jnp.where(self.density[:nf] > 0, 0.0, jnp.inf)}
         if self.config.n_total > self.config.n_fluid:
             # Checked every step (closest_wall is a running minimum), so a particle that crossed a wall within
             # one chunk is still caught.
@@ -286,6 +290,12 @@ class State:
                 f"pressure could not stop it -- raise sound_speed (the impact speed must stay below ~c0/10), lower dt, "
                 f"or thicken the wall)"
             )
+        if quantity == "positive_density":
+            rho = np.asarray(self.density[:nf])
+            i = int(np.argmin(rho))
+            x = np.asarray(self.position[i]) + origin
+            return (f"(fluid particle {i} at {np.round(x, 6).tolist()} has density {rho[i]:.4g}: the density "
+                    f"diffusion (delta) or the time step is too large for this resolution, or c0 is too low)")
         arr = np.asarray(getattr(self, quantity, self.position))
         bad = ~np.isfinite(arr.reshape(arr.shape[0], -1)).all(-1) if arr.ndim else np.array([False])
         if bad.any():
