@@ -69,3 +69,24 @@ def test_servo_refuses_unstable_settings(compacted):
     with pytest.raises(ParameterError, match=r"servo gain must be a scalar .*; got shape \(2,\)"):
         add_servo(state, contact, TARGET, gain=np.array([1e-9, 1e-9]))
     assert np.asarray(add_servo(state, contact, TARGET, walls=np.array([0, 2])).servo.active).tolist() == [True, False, True, False]
+
+
+def test_an_extra_inclined_wall_is_not_put_under_servo_control():
+    """A wall off the box axes (here an inclined plane outside the sample) was made active by the default and given
+    the last axis's target: with no contact it was driven inward at max_speed (4.6 in 300 steps) into the sample.
+    Now the default is the box walls, the wall's target 0, and naming it in ``walls`` is refused."""
+    state, contact = _loose_box(n=20)
+    box = state.walls
+    extra = dem.make_walls([[-5.0, 0.0]], [[1.0, 1.0]])
+    for walls, inclined in ((dem.make_walls(np.concatenate([box.point, extra.point]), np.concatenate([box.normal, extra.normal])), 4),
+                            (dem.make_walls(np.concatenate([extra.point, box.point]), np.concatenate([extra.normal, box.normal])), 0)):
+        start = dem.init(np.asarray(state.position), np.asarray(state.radius), contact, dt=2e-3, walls=walls,
+                         local_damping=True, wall_friction=False)
+        servo = add_servo(start, contact, np.array([100.0, 300.0])).servo
+        active = np.asarray(servo.active)
+        assert not active[inclined] and active.sum() == 4
+        target = np.asarray(servo.target)
+        assert target[inclined] == 0.0
+        assert sorted(target[active].tolist()) == [100.0, 100.0, 300.0, 300.0]
+        with pytest.raises(ParameterError, match=rf"walls must hold indices of the box walls .*wall {inclined} is not one of them"):
+            add_servo(start, contact, 100.0, walls=[inclined])

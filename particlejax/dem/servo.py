@@ -160,8 +160,8 @@ def add_servo(state: DEMState, params, target_stress, *, walls=None, relaxation:
 
     Args:
       target_stress: scalar (isotropic), one value per axis, or one per wall (compression-positive, >= 0).
-      walls: indices of the controlled walls (default: all); the others keep their prescribed velocity
-        (e.g. a loading platen moving at a constant strain rate).
+      walls: indices of the controlled walls, box walls only (default: all the box walls); the others keep their
+        prescribed velocity (e.g. a loading platen moving at a constant strain rate, or an extra inclined wall).
       relaxation: alpha in (0, 1] (module doc: the servo map is monotone-stable up to 1).
       gain: optional explicit gain G [m / (s Pa)], refused above the current stability limit A / (K dt).
       max_speed: cap on the wall speed (default: 0.05 min radius per step).
@@ -178,16 +178,23 @@ def add_servo(state: DEMState, params, target_stress, *, walls=None, relaxation:
     if target.ndim == 0:
         target = np.full(n_walls, float(target))
     elif target.shape == (dim,) and n_walls != dim:
-        target = target[axis]
+        # a wall off the box axes (axis -1) gets 0, not target[-1] (the last axis's value, as it did)
+        target = np.where(axis >= 0, target[np.maximum(axis, 0)], 0.0)
     if target.shape != (n_walls,):
         raise ParameterError(f"target_stress must be a scalar, one value per axis ({dim}) or per wall ({n_walls}); got shape {target.shape}")
     check_range("target_stress", target, 0.0)
     active = np.zeros(n_walls, bool)
-    chosen = list(range(n_walls)) if walls is None else list(np.atleast_1d(np.asarray(walls, dtype=object)))
+    box_walls = [int(i) for i in np.nonzero(axis >= 0)[0]]
+    # default: the box walls; another wall (an inclined plane) has no stress area, and under control it was driven
+    # inward at max_speed until it reached the sample
+    chosen = box_walls if walls is None else list(np.atleast_1d(np.asarray(walls, dtype=object)))
     for index in chosen:  # (7 raised a raw IndexError, 0.5 numpy's, and -1 put the last wall under control)
         value = index.item() if isinstance(index, np.generic) else index
         if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < n_walls:
             raise ParameterError(f"walls must hold wall indices, integers in [0, {n_walls - 1}]; got {index!r}")
+        if value not in box_walls:
+            raise ParameterError(f"walls must hold indices of the box walls {box_walls} (the servo controls the axis-aligned "
+                                 f"box); wall {value} is not one of them (normal {np.asarray(state.walls.normal)[value].tolist()})")
     active[chosen] = True
     if max_speed is None:
         max_speed = 0.05 * float(np.min(np.asarray(state.radius))) / float(state.dt)
