@@ -431,3 +431,22 @@ velocity = [0, 0, 0.1]
         load_scene_text(text.replace(str(path), str(tmp_path / "missing.stl")))
     with pytest.raises(SceneError, match=r"meshes\[0\].scale"):
         load_scene_text(text + "scale = -1.0\n")
+
+
+def test_a_radius_grown_into_a_mesh_floor_rebuilds_the_candidates():
+    """Radius expansion (sample preparation) without a move: the candidate list was kept (it was rebuilt on
+    displacement only), so a sphere grown 0.1 into a tessellated floor felt nothing. It now bounces off as off a plane."""
+    from particlejax.core.runner import rollout
+    from particlejax.dem import mesh
+
+    contact = dem.LinearContact.create(normal_stiffness=1e4, normal_damping=0.3, gravity=(0.0, 0.0, 0.0))
+    start = np.array([[0.1, 0.2, 0.8]])  # radius 0.5: a gap of 0.3, beyond the skin (0.2): no candidates at init
+    on_mesh = dem.init(start, 0.5, contact, dt=1e-3, meshes=mesh.grid_mesh([-2.0, -2.0, 0.0], [2.0, 2.0, 0.0], (4, 4)))
+    on_plane = dem.init(start, 0.5, contact, dt=1e-3, walls=dem.box_walls([-5, -5, 0], [5, 5, 10]))
+    assert np.all(np.asarray(on_mesh.meshes.candidates) == on_mesh.meshes.n_triangles)  # empty slots only
+    heights = []
+    for state in (on_mesh, on_plane):
+        grown = dataclasses.replace(state, radius=state.radius * 0 + 0.9)  # overlaps the floor by 0.1
+        heights.append(float(rollout(dem.step, grown, contact, 100, save_every=100).state.position[0, 2]))
+    assert heights[1] > 1.0  # pushed off the plane: it left the contact within ~25 steps at several m/s
+    np.testing.assert_allclose(heights[0], heights[1], rtol=1e-5)

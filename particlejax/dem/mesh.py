@@ -425,6 +425,8 @@ class MeshWalls:
       history: (dim, N, C) tangential spring force per slot, or None without friction.
       reference_position: (N, dim) particle positions at the last candidate build.
       reference_vertices: (V, dim) vertex positions at the last build.
+      reference_radius: (N,) particle radii at the last build (a grown radius triggers a rebuild, as a move does:
+        radius expansion in sample preparation had kept a stale list and missed the mesh).
       overflow: sticky bool: more than C triangles were in reach of a particle.
       max_count: largest number of triangles in reach seen (sizes the reallocation).
       rolling: (3, N, C) (3D) or (1, N, C) (2D) rolling moment per slot, or None without rolling resistance.
@@ -444,6 +446,7 @@ class MeshWalls:
     history: jax.Array | None
     reference_position: jax.Array
     reference_vertices: jax.Array
+    reference_radius: jax.Array
     overflow: jax.Array
     max_count: jax.Array
     rolling: jax.Array | None = None
@@ -547,6 +550,7 @@ def make_mesh_walls(specs: Sequence[MeshSpec], position, radius, skin: float, fr
         history=jnp.zeros((dim, n, capacity)) if friction else None,
         reference_position=jnp.asarray(position),
         reference_vertices=vertices,
+        reference_radius=jnp.asarray(np.broadcast_to(np.asarray(radius, float), (n,)), dtype=float),
         overflow=jnp.zeros((), bool),
         max_count=jnp.asarray(need, jnp.int32),
         rolling=jnp.zeros((3 if dim == 3 else 1, n, capacity)) if rolling else None,
@@ -565,10 +569,14 @@ def check_initial_overlap(meshes: MeshWalls, position, radius, limit: float) -> 
 
 
 def update_candidates(meshes: MeshWalls, position, radius) -> MeshWalls:
-    """Rebuild the candidate list when particles plus mesh moved more than skin/2 since the last build (jittable)."""
+    """Rebuild the candidate list when particles plus mesh moved, plus the largest radius growth, exceed skin/2 since
+    the last build (jittable).  The candidates are the elements within radius + skin, so a radius grown without a move
+    (sample preparation's expansion) must count: a sphere grown into a mesh floor felt no force at all."""
     move_p = jnp.max(jnp.sum((position - meshes.reference_position) ** 2, axis=1))
     move_v = jnp.max(jnp.sum((meshes.vertices - meshes.reference_vertices) ** 2, axis=1))
-    needs = jnp.sqrt(move_p) + jnp.sqrt(move_v) > 0.5 * meshes.skin
+    radius = jnp.broadcast_to(jnp.asarray(radius, meshes.reference_radius.dtype), meshes.reference_radius.shape)
+    growth = jnp.maximum(jnp.max(radius - meshes.reference_radius, initial=0.0), 0.0)
+    needs = jnp.sqrt(move_p) + jnp.sqrt(move_v) + growth > 0.5 * meshes.skin
 
     def rebuild(m):
         idx, count = build_candidates(position, radius, m.vertices, m.triangles, m.skin, m.capacity)
@@ -576,7 +584,8 @@ def update_candidates(meshes: MeshWalls, position, radius) -> MeshWalls:
         rolling = None if m.rolling is None else remap_mesh_history(m.rolling, m.candidates, idx, m.n_triangles)
         count_max = jnp.max(count).astype(jnp.int32)
         return dataclasses.replace(m, candidates=idx, history=history, rolling=rolling, reference_position=position,
-                                   reference_vertices=m.vertices, overflow=m.overflow | (count_max > m.capacity),
+                                   reference_vertices=m.vertices, reference_radius=radius,
+                                   overflow=m.overflow | (count_max > m.capacity),
                                    max_count=jnp.maximum(m.max_count, count_max))
 
     return jax.lax.cond(needs, rebuild, lambda m: m, meshes)
@@ -589,8 +598,10 @@ def grown(meshes: MeshWalls, position, radius, factor: float = 1.5) -> MeshWalls
     idx, count = build_candidates(position, radius, meshes.vertices, meshes.triangles, meshes.skin, capacity)
     history = None if meshes.history is None else remap_mesh_history(meshes.history, meshes.candidates, idx, meshes.n_triangles)
     rolling = None if meshes.rolling is None else remap_mesh_history(meshes.rolling, meshes.candidates, idx, meshes.n_triangles)
+    reference_radius = jnp.broadcast_to(jnp.asarray(radius, meshes.reference_radius.dtype), meshes.reference_radius.shape)
     return dataclasses.replace(meshes, candidates=idx, history=history, rolling=rolling, reference_position=position,
-                               reference_vertices=meshes.vertices, overflow=jnp.zeros((), bool),
+                               reference_vertices=meshes.vertices, reference_radius=reference_radius,
+                               overflow=jnp.zeros((), bool),
                                max_count=jnp.maximum(jnp.max(count).astype(jnp.int32), 0))
 
 
