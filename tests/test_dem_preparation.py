@@ -62,3 +62,21 @@ def test_install_stress_refuses_bad_settings():
         install_stress(state, contact, -1.0)
     with pytest.raises(ParameterError, match="genesis_porosity must be in"):
         install_stress(state, contact, 1e6, genesis_porosity=1.5)
+
+
+def test_install_stress_refuses_what_the_prepared_state_would_drop():
+    """install_stress rebuilds the state with dem.init from positions, radii and walls: a mesh floor (or bonds) in the
+    state was silently dropped. It is refused now, naming it."""
+    from particlejax.dem import mesh
+
+    contact = dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0, 0.0))
+    pos = [[1.0, 1.0, 1.0], [3.0, 1.0, 1.0], [1.0, 3.0, 1.0], [3.0, 3.0, 1.0]]
+    state = dem.init(pos, 0.5, contact, dt=1e-3, walls=dem.box_walls([0.0, 0.0, 0.0], [4.0, 4.0, 4.0]),
+                     meshes=mesh.grid_mesh([0.0, 0.0, 0.2], [4.0, 4.0, 0.2], (2, 2)))
+    with pytest.raises(ParameterError, match="install_stress prepares a sample in a box of plane walls: this state has meshes"):
+        install_stress(state, contact, 1e6)
+    bonded = dem.DEMParams(dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0)),
+                           bond=dem.ParallelBond.create(1e3, 1e3))
+    pairs = dem.init([[1.0, 1.0], [2.0, 1.0]], 0.5, bonded, dt=1e-3, rotation=True, walls=dem.box_walls([0.0, 0.0], [4.0, 4.0]))
+    with pytest.raises(ParameterError, match="this state has bonds"):
+        install_stress(dem.bond_contacts(pairs, bonded, gap=0.01), bonded, 1e6)

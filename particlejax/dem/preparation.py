@@ -254,6 +254,12 @@ def install_stress(state: DEMState, params, target_stress: float, *, genesis_por
     check_positive("tolerance", tolerance)
     if state.walls is None:
         raise ParameterError("install_stress needs box walls (dem.box_walls) in the state")
+    # it rebuilds the state with dem.init from the positions, radii and walls, so anything else would be dropped
+    # (a mesh floor silently was)
+    for name in ("meshes", "bonds", "membrane"):
+        if getattr(state, name, None) is not None:
+            raise ParameterError(f"install_stress prepares a sample in a box of plane walls: this state has {name}, which "
+                                 f"the prepared state would not keep; prepare the sample first, then add the {name}")
     dim = state.config.dim
     if genesis_porosity is None:
         genesis_porosity = 0.15 if dim == 2 else 0.35
