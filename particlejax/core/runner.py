@@ -148,9 +148,14 @@ def _locate_blowup(step: Step, start, params, n_steps: int) -> tuple[int, str, s
         state = _single(step, state, params)
         bad = _first_bad(state.health())
         if bad is not None:
-            locate = getattr(state, "locate_nonfinite", None)
-            return int(state.step_count), bad, (f" {locate(bad)}" if locate is not None else "")
+            return int(state.step_count), bad, _where(state, bad)
     return int(state.step_count), "unknown", ""
+
+
+def _where(state, quantity: str) -> str:
+    """" (particle 5 ...)" from the state's optional ``locate_nonfinite``, else ""."""
+    locate = getattr(state, "locate_nonfinite", None)
+    return f" {locate(quantity)}" if locate is not None else ""
 
 
 def run(
@@ -317,8 +322,7 @@ def check_run(state, params, n_steps: int, *, save_every: int = 100, frames_per_
     if fresh and not _health_ok(state):
         bad = _first_bad(state.health())
         if bad in getattr(state, "health_checks", ()):  # a pass/fail flag: say where, as a blow-up does
-            locate = getattr(state, "locate_nonfinite", None)
-            raise SimulationError(f"initial state fails the {bad} check{f' {locate(bad)}' if locate is not None else ''}")
+            raise SimulationError(f"initial state fails the {bad} check{_where(state, bad)}")
         raise SimulationError(f"initial state is not finite: {bad} contains NaN or Inf")
 
 

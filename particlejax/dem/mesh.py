@@ -574,8 +574,8 @@ def update_candidates(meshes: MeshWalls, position, radius) -> MeshWalls:
     (sample preparation's expansion) must count: a sphere grown into a mesh floor felt no force at all."""
     move_p = jnp.max(jnp.sum((position - meshes.reference_position) ** 2, axis=1))
     move_v = jnp.max(jnp.sum((meshes.vertices - meshes.reference_vertices) ** 2, axis=1))
-    radius = jnp.broadcast_to(jnp.asarray(radius, meshes.reference_radius.dtype), meshes.reference_radius.shape)
-    growth = jnp.maximum(jnp.max(radius - meshes.reference_radius, initial=0.0), 0.0)
+    radius = _per_particle(meshes, radius)
+    growth = jnp.max(radius - meshes.reference_radius, initial=0.0)  # shrinking needs no rebuild
     needs = jnp.sqrt(move_p) + jnp.sqrt(move_v) + growth > 0.5 * meshes.skin
 
     def rebuild(m):
@@ -591,6 +591,11 @@ def update_candidates(meshes: MeshWalls, position, radius) -> MeshWalls:
     return jax.lax.cond(needs, rebuild, lambda m: m, meshes)
 
 
+def _per_particle(meshes: MeshWalls, radius) -> jax.Array:
+    """``radius`` (scalar or (N,)) as the (N,) radii of ``meshes.reference_radius``, in its dtype."""
+    return jnp.broadcast_to(jnp.asarray(radius, meshes.reference_radius.dtype), meshes.reference_radius.shape)
+
+
 def grown(meshes: MeshWalls, position, radius, factor: float = 1.5) -> MeshWalls:
     """Host side: a copy with a larger candidate list, rebuilt at ``position`` (history kept by triangle id)."""
     need = int(np.asarray(meshes.max_count))
@@ -598,9 +603,8 @@ def grown(meshes: MeshWalls, position, radius, factor: float = 1.5) -> MeshWalls
     idx, count = build_candidates(position, radius, meshes.vertices, meshes.triangles, meshes.skin, capacity)
     history = None if meshes.history is None else remap_mesh_history(meshes.history, meshes.candidates, idx, meshes.n_triangles)
     rolling = None if meshes.rolling is None else remap_mesh_history(meshes.rolling, meshes.candidates, idx, meshes.n_triangles)
-    reference_radius = jnp.broadcast_to(jnp.asarray(radius, meshes.reference_radius.dtype), meshes.reference_radius.shape)
     return dataclasses.replace(meshes, candidates=idx, history=history, rolling=rolling, reference_position=position,
-                               reference_vertices=meshes.vertices, reference_radius=reference_radius,
+                               reference_vertices=meshes.vertices, reference_radius=_per_particle(meshes, radius),
                                overflow=jnp.zeros((), bool),
                                max_count=jnp.maximum(jnp.max(count).astype(jnp.int32), 0))
 
