@@ -297,6 +297,20 @@ def test_rolling_moment_sees_the_mesh_spin():
     assert np.allclose(np.asarray(stepped.meshes.rolling).sum(-1), moment, atol=1e-9)  # stored back by mesh.advance
 
 
+def test_mesh_contacts_refuse_a_rolling_scene_whose_meshes_keep_no_rolling_history():
+    """Meshes built without the rolling-moment history (make_mesh_walls(rolling=False)) in a scene with rolling
+    resistance: ParameterError naming the fix (a plain ValueError before 8bc3186)."""
+    contact = dem.LinearContact.create(normal_stiffness=1e5, gravity=(0.0, 0.0, 0.0))
+    params = dem.DEMParams(contact, rolling=dem.RollingResistance.create(0.1))
+    plate = mesh.grid_mesh([-0.03, -0.02, 0.0], [0.03, 0.02, 0.0], (3, 2))
+    state = dem.init([[0.0, 0.0, 0.0099]], 0.01, params, dt=1e-5, density=2500.0, meshes=plate, rotation=True,
+                     box=[0.1, 0.1, 0.05], origin=[-0.05, -0.05, -0.02])
+    assert state.meshes.rolling is not None
+    stripped = dataclasses.replace(state, meshes=dataclasses.replace(state.meshes, rolling=None))
+    with pytest.raises(ParameterError, match=r"meshes keep no rolling history.*make_mesh_walls\(rolling=True\)"):
+        mesh.mesh_contacts(stripped, contact, None, rolling=params.rolling)
+
+
 # -- capacity, validation, specialisation ---------------------------------------------------
 
 def test_candidate_overflow_grows_the_list_and_redoes_the_chunk():
