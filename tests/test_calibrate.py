@@ -3,6 +3,7 @@
 import dataclasses
 import math
 import re
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -397,6 +398,31 @@ def test_laplace_and_gauss_newton_handle_a_parameter_exactly_zero():
     assert u.std_errors["a"] == pytest.approx(ols_std[0], rel=1e-8)
     assert u.std_errors["b"] == pytest.approx(ols_std[1], rel=1e-8)
     assert values["b"] == pytest.approx(coef[1], rel=1e-6) and values["a"] == pytest.approx(coef[0], rel=1e-8)
+
+
+@pytest.mark.parametrize("intercept", [1e-9, -7.7e-9])
+def test_laplace_and_gauss_newton_handle_a_parameter_near_zero(intercept):
+    """theta* (1 + delta) scaled the Jacobian column of a parameter fitted at 1e-9 by 1e-9: pinv cut it off as
+    round-off (std 3.5e-21 against the exact 0.025, correlation +1, "not identifiable").  Equilibrating J^T J
+    gives the linear least-squares covariance sigma^2 (X^T X)^-1 (to 1e-6: float64 round-off)."""
+    x = np.linspace(0.0, 1.0, 40)
+    design = np.stack([np.ones_like(x), x], 1)
+    y = design @ np.array([intercept, 3.0]) + 0.1 * np.sin(17.0 * x)
+    y = y - design @ (np.linalg.lstsq(design, y, rcond=None)[0] - [intercept, 3.0])  # the optimum is (intercept, 3)
+    inverse = np.linalg.inv(design.T @ design)
+    corr_exact = inverse[0, 1] / np.sqrt(inverse[0, 0] * inverse[1, 1])
+    space = spaces.ParameterSpace([spaces.Parameter("a", -10.0, 10.0), spaces.Parameter("b", -10.0, 10.0)])
+    with precision("float64"):
+        residual = lambda v: v["a"] + v["b"] * jnp.asarray(x) - jnp.asarray(y)  # noqa: E731
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no false "not identifiable" warning
+            u = uncertainty.laplace(residual, space, {"a": intercept, "b": 3.0}, sigma=0.1)
+            values, polished, _ = uncertainty.gauss_newton(residual, space, {"a": intercept, "b": 3.3})
+    for result, sigma in ((u, 0.1), (polished, polished.sigma)):
+        assert result.std_errors["a"] == pytest.approx(sigma * np.sqrt(inverse[0, 0]), rel=1e-6)
+        assert result.std_errors["b"] == pytest.approx(sigma * np.sqrt(inverse[1, 1]), rel=1e-6)
+        assert result.correlation[0, 1] == pytest.approx(corr_exact, rel=1e-6)
+    assert values["a"] == pytest.approx(intercept, abs=1e-12) and values["b"] == pytest.approx(3.0, rel=1e-10)
 
 
 def test_laplace_warns_when_parameters_are_not_identifiable():

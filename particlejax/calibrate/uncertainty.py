@@ -11,8 +11,9 @@ computed with ``jax.jacfwd`` (forward mode: p JVPs, cheap for a handful of
 parameters) on the relative perturbation ``theta = theta* + delta * scale`` with ``scale = theta*``
 (``theta* (1 + delta)``), which keeps ``J^T J`` well conditioned when parameters differ by orders of
 magnitude; a parameter exactly 0 uses its bound width (or 1 for unbounded) as ``scale`` instead.
-An ill-conditioned ``J^T J`` (condition number > 1e12: a parameter without effect, or two that only
-act together) gives a ``RuntimeWarning``; a parameter with no effect at all gets an infinite standard error.
+``J^T J`` is then Jacobi-equilibrated (unit diagonal) before it is inverted, so that a parameter
+fitted near zero (a tiny column) is not cut off as round-off.  An ill-conditioned equilibrated
+``J^T J`` (condition number > 1e12: a parameter without effect, or two that only act together) gives a ``RuntimeWarning``; a parameter with no effect at all gets an infinite standard error.
 ``method="hessian"`` uses the full Hessian of ``0.5 |r|^2`` (``jax.hessian``) instead.
 
 This is a *local* statement: it is meaningful when the loss is smooth near the
@@ -34,6 +35,19 @@ from particlejax.calibrate.spaces import ParameterSpace
 from particlejax.core import ParameterError
 
 ILL_CONDITIONED = 1e12
+
+
+def _equilibration(diagonal) -> np.ndarray:
+    """Column scales sqrt(diag(J^T J)) (1 where a column is zero) that make J^T J unit-diagonal.
+
+    Why: ``theta* (1 + delta)`` scales a Jacobian column by the parameter's own value, so a parameter
+    fitted near (not at) zero, e.g. 1e-9, had a column 1e9 times smaller than its neighbours;
+    ``pinv`` and ``lstsq`` cut it off as round-off (std error 3.5e-21 against the exact 0.025, a
+    correlation of +1) and the condition number called the parameters "not identifiable".  On the
+    equilibrated matrix both see only how the parameters are correlated (Jacobi scaling, as in
+    MINPACK's lmder)."""
+    d = np.sqrt(np.maximum(np.asarray(diagonal, dtype=float), 0.0))
+    return np.where(d > 0, d, 1.0)
 
 
 def perturbation_scale(space: ParameterSpace, theta) -> np.ndarray:
@@ -124,12 +138,14 @@ def laplace_from_jacobian(names, theta, residual, jacobian_rel, *, sigma: float 
         h = jac.T @ jac
     else:
         h = np.asarray(hessian, dtype=float)
+    d = _equilibration(np.diag(h)) if np.all(np.isfinite(h)) else np.ones(p)
+    h = h / np.outer(d, d)
     cond = float(np.linalg.cond(h)) if np.all(np.isfinite(h)) else float("inf")
     if not cond <= ILL_CONDITIONED:
         warnings.warn(f"Laplace uncertainty: J^T J is singular or ill-conditioned (condition number {cond:.3g} > "
                       f"{ILL_CONDITIONED:g}): some parameters {names} are not identifiable from these residuals; "
                       f"their standard errors and correlations are unreliable", RuntimeWarning, stacklevel=2)
-    cov_rel = sigma2 * np.linalg.pinv(h)
+    cov_rel = sigma2 * np.linalg.pinv(h) / np.outer(d, d)
     s = theta if scale is None else np.asarray(scale, dtype=float)
     cov = cov_rel * np.outer(s, s)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
@@ -195,9 +211,11 @@ def gauss_newton(residual, space, values, *, iterations: int = 6, tol: float = 0
     history = []
     for _ in range(iterations):
         m, p = jac.shape
-        step = np.linalg.lstsq(jac, -r, rcond=None)[0]
+        d = _equilibration(np.sum(jac**2, axis=0))  # as in laplace_from_jacobian: a near-zero theta* is no round-off
+        step = np.linalg.lstsq(jac / d, -r, rcond=None)[0] / d
         sigma2 = float(np.sum(r**2) / max(m - p, 1))
-        std = np.sqrt(np.maximum(np.diag(sigma2 * np.linalg.pinv(jac.T @ jac)), 1e-300))
+        jtj = (jac / d).T @ (jac / d)
+        std = np.sqrt(np.maximum(np.diag(sigma2 * np.linalg.pinv(jtj)) / d**2, 1e-300))
         ratio = float(np.max(np.abs(step) / std))
         history.append(ratio)
         if ratio <= tol:
