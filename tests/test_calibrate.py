@@ -47,6 +47,22 @@ def test_space_rejects_bad_input_naming_the_parameter():
         space.inverse({"nu": 0.5})
 
 
+def test_a_start_that_rounds_onto_a_logit_bound_is_refused_and_works_in_float64():
+    """0.99999999 is inside (0, 1) but 1.0 in float32: the inverse gave z = inf, and Adam and L-BFGS stopped on the
+    bound "converged" at loss 0.25 against the optimum 0 of (e - 0.5)^2 (a float64 inverse alone still maps back
+    onto the bound in float32, with zero slope)."""
+    space = spaces.ParameterSpace([spaces.Parameter("e", 0.0, 1.0, "logit"), spaces.Parameter("m", 1.0, 10.0, "log_logit")])
+    with pytest.raises(ParameterError, match=r"e: \[0.99999999\] is too close to a bound of \(0, 1\) for the logit "
+                                             r"transform in float32 .*float64"):
+        space.inverse({"e": 0.99999999, "m": 2.0})
+    with pytest.raises(ParameterError, match=r"m: .* too close to a bound of \(1, 10\) for the log_logit"):
+        space.inverse({"e": 0.5, "m": 1.0 + 1e-9})
+    assert np.isfinite(np.asarray(space.inverse({"e": 0.9999, "m": 9.99}))).all()
+    with precision("float64"):
+        z = space.inverse({"e": 0.99999999, "m": 2.0})
+        assert float(z[0]) == pytest.approx(math.log(0.99999999 / 1e-8), rel=1e-9)
+
+
 @pytest.mark.parametrize("scene, kwargs, message", [
     ("compression", dict(n_side=1), r"n_side must be an integer >= 2"),
     ("compression", dict(n_side=2.5), r"n_side must be an integer >= 2"),

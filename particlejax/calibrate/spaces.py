@@ -90,15 +90,38 @@ class Parameter:
     def inverse(self, x):
         """Physical value -> unconstrained ``z`` (validated: must lie inside the bounds)."""
         self.check(x)
-        x = jnp.asarray(x, dtype=jnp.result_type(float))
+        try:
+            concrete = np.asarray(x, dtype=np.float64)
+        except Exception:  # tracer: transform in the working precision
+            concrete = None
+        if concrete is not None and self.transform != "linear":
+            # float64 on the host: in float32 a start 1e-8 inside a logit bound rounded onto it, z = inf, and the
+            # optimiser sat on the bound reporting convergence
+            with np.errstate(divide="ignore"):
+                z = self._inverse(np, concrete)
+            working = jnp.asarray(z, dtype=jnp.result_type(float))
+            back = np.asarray(self.forward(working), dtype=np.float64)
+            inside = np.isfinite(np.asarray(working))
+            if self.transform in ("logit", "log_logit"):
+                inside &= (back > self.low) & (back < self.high)
+            if not np.all(inside):
+                # on the bound the logit's slope is 0 in that precision: the optimiser would stop there, "converged"
+                raise ParameterError(f"{self.name}: {np.ravel(concrete)[:4]} is too close to a bound of "
+                                     f"({self.low:g}, {self.high:g}) for the {self.transform} transform in "
+                                     f"{working.dtype} (it rounds onto the bound): move it inside, or work in "
+                                     f"float64 (particlejax.core.precision('float64'))")
+            return working
+        return self._inverse(jnp, jnp.asarray(x, dtype=jnp.result_type(float)))
+
+    def _inverse(self, xp, x):
         if self.transform == "log":
-            return jnp.log(x)
+            return xp.log(x)
         if self.transform == "logit":
             u = (x - self.low) / (self.high - self.low)
-            return jnp.log(u) - jnp.log1p(-u)
+            return xp.log(u) - xp.log1p(-u)
         if self.transform == "log_logit":
-            u = jnp.log(x / self.low) / math.log(self.high / self.low)
-            return jnp.log(u) - jnp.log1p(-u)
+            u = xp.log(x / self.low) / math.log(self.high / self.low)
+            return xp.log(u) - xp.log1p(-u)
         return x
 
     def check(self, x, *, closed: bool = False) -> None:
