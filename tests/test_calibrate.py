@@ -458,6 +458,22 @@ def _two_minima(v):
     return (u - math.log(2.0)) ** 2 * (u - math.log(8.0)) ** 2 - 0.01 * u
 
 
+def test_adam_returns_the_best_point_each_start_visited():
+    """Adam's patience rule stops `patience` iterations after the best point, so its last iterate was returned:
+    |a - 1| from 0.93 with steps of 0.5 ended at a = 0.85, loss 0.15, worse than the start's own 0.07."""
+    space = spaces.ParameterSpace([spaces.Parameter("a", -50.0, 50.0)])
+    result = optimize.calibrate(lambda v: jnp.abs(v["a"] - 1.0), space, {"a": np.array([0.93, 6.0])}, method="adam",
+                                learning_rate=0.5, max_iterations=100, patience=5)
+    losses = result.history["loss"]
+    assert losses[-1, 0] > 0.1  # the final iterate of the first start is worse than where it began
+    np.testing.assert_allclose(result.start_loss, np.min(losses, axis=0), rtol=1e-6)
+    assert result.start_values["a"][0] == pytest.approx(0.93, abs=1e-6) and result.start_loss[0] == pytest.approx(0.07, abs=1e-6)
+    best = int(np.argmin(np.min(losses, axis=0)))
+    assert result.loss == pytest.approx(float(np.min(losses)), rel=1e-6)
+    assert result.values["a"] == pytest.approx(float(result.start_values["a"][best]))
+    assert abs(result.values["a"] - 1.0) == pytest.approx(result.loss, abs=1e-6)
+
+
 def test_a_result_outside_the_bounds_is_flagged_and_not_taken_as_best():
     # a log parameter is kept positive by its transform, not below its high bound: the start beyond the barrier
     # runs to k ~ 8, outside [1, 6].  It used to read "converged" and, having the lower loss, be the result.

@@ -54,7 +54,9 @@ class CalibrationResult:
     Attributes:
       values: best parameter set (dict of floats) over all starts.
       loss: its loss.
-      start_values: final parameters of every start (dict of (S,) arrays); ``start_loss`` (S,).
+      start_values: result of every start (dict of (S,) arrays): the lowest-loss point it visited, usually its
+        final iterate (Adam's last iterate can be worse); ``start_loss`` (S,).  ``history`` ends with the final
+        iterates.
       history: dict of arrays over iterations: ``loss`` (I, S), ``z`` (I, S, P),
         ``params`` (I, S, P) physical, ``grad_norm`` (I, S), ``evaluations`` (I, S) cumulative.
       evaluations: loss+gradient evaluations (simulations) used per start (S,), including line-search trials.
@@ -317,6 +319,10 @@ def calibrate(
     reason = [""] * n_starts
     best = np.full(n_starts, np.inf)
     stall = np.zeros(n_starts, int)
+    # the lowest loss each start visited and where: Adam's patience rule stops only after `patience` iterations
+    # without improvement, so its last iterate is never its best (|a - 1| from 0.93: returned 0.85, loss 0.15 > 0.07)
+    best_seen = np.full(n_starts, np.inf)
+    best_z = np.array(z0, dtype=float, copy=True)
     evaluations = np.zeros(n_starts, int)
     hist = {"loss": [], "z": [], "params": [], "grad_norm": [], "evaluations": []}
     bar = _bar(progress, max_iterations)
@@ -335,6 +341,9 @@ def calibrate(
         hist["params"].append(np.stack([np.asarray(p.forward(z_before[:, i])) for i, p in enumerate(space.parameters)], -1))
         hist["grad_norm"].append(gnorm)
         hist["evaluations"].append(evaluations.copy())
+        improved = active & np.isfinite(value) & (value < best_seen)
+        best_seen = np.where(improved, value, best_seen)
+        best_z[improved] = z_before[improved]
         for s in np.nonzero(active)[0]:
             if not np.isfinite(value[s]):
                 done[s], reason[s] = True, f"loss is NaN/Inf: {NAN_CAUSE}"
@@ -379,6 +388,12 @@ def calibrate(
     hist["grad_norm"].append(np.full(n_starts, np.nan))
     hist["evaluations"].append(evaluations.copy())
     history = {k: np.stack(v) for k, v in hist.items()}
+    # each start's result is the best point it visited (the final iterate unless an earlier one was lower)
+    earlier = np.isfinite(best_seen) & ~(final_loss <= best_seen)
+    if np.any(earlier):
+        z_final = np.where(earlier[:, None], best_z, z_final)
+        final_loss = np.where(earlier, best_seen, final_loss)
+        final_params = np.stack([np.asarray(p.forward(z_final[:, i])) for i, p in enumerate(space.parameters)], -1)
     converged = np.array([r.startswith(("loss <=", "|grad|", "no relative")) for r in reason])  # not "loss is NaN"
     valid = check_results(space, check, final_params, converged, reason)
     b = _best_start(final_loss, valid)
