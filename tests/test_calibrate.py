@@ -555,6 +555,21 @@ def test_the_dem_scenes_refuse_points_their_time_step_cannot_run():
                                   {"restitution": 0.3, "normal_stiffness": 2 * k_max}, progress=False)
 
 
+def test_relative_residuals_match_the_relative_mse_and_survive_a_zero_target():
+    """residuals(relative=True) squared and summed over sum(w) is relative_mse, weighted or not; an all-zero target
+    gave inf in float32 (the 1e-300 floor underflowed) where relative_mse is finite."""
+    t = jnp.array([0.0, 1.0, 2.0, 4.0])
+    p = jnp.array([0.5, 1.5, 1.0, 4.0])
+    w = jnp.array([0.0, 1.0, 3.0, 0.5])
+    for weight, total in ((None, 4.0), (w, float(jnp.sum(w)))):
+        r = losses.residuals(p, t, weight, relative=True)
+        assert float(jnp.sum(r**2)) / total == pytest.approx(float(losses.relative_mse(p, t, weight)), rel=1e-6)
+    zero = jnp.zeros(4)
+    r = losses.residuals(p, zero, relative=True)
+    assert np.all(np.isfinite(np.asarray(r)))
+    assert float(jnp.mean(r**2)) == pytest.approx(float(losses.relative_mse(p, zero)), rel=1e-6)
+
+
 def test_losses_refuse_shapes_that_would_broadcast_and_bad_weights():
     t = targets.TargetCurve([0.0, 1.0, 2.0], [1.0, 2.0, 3.0])
     # a (3, 1) prediction equal to the target broadcast to (3, 3): MSE 1.333 instead of 0; a scalar broadcast too

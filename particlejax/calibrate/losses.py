@@ -61,14 +61,19 @@ LOSSES = {"mse": mse, "relative": relative_mse}
 
 
 def residuals(prediction, target, weight=None, *, relative: bool = False):
-    """Residual vector ``sqrt(w) (p - t)`` (divided by the target's rms when ``relative``); for Gauss-Newton."""
+    """Residual vector ``sqrt(w) (p - t)`` for Gauss-Newton; ``relative``: divided by the target's (weighted) rms,
+    the scale of :func:`relative_mse`, so that ``sum(r**2) / sum(w) == relative_mse`` (``w = 1`` by default).
+
+    An all-zero target (within the weights) leaves the residuals unscaled, as :func:`relative_mse` does; a
+    1e-300 floor on the mean square underflowed to 0 in float32 and gave inf residuals."""
     _check_args(prediction, target, weight)
     t = jnp.asarray(target)
     r = jnp.asarray(prediction) - t
     if weight is not None:
         r = r * jnp.sqrt(jnp.asarray(weight))
     if relative:
-        r = r / jnp.sqrt(jnp.maximum(jnp.mean(t * t), 1e-300))
+        scale = mse(jnp.zeros_like(t), t, weight)
+        r = r / jnp.sqrt(jnp.where(scale > 0, scale, 1.0))
     return r
 
 
