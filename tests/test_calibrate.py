@@ -166,11 +166,28 @@ def test_history_is_saved_and_plotted(tmp_path):
                              loss_tol=1e-12, progress=False, history_path=tmp_path / "h.h5")
     h = optimize.load_history(tmp_path / "h.h5")
     assert h["names"] == ["a"] and h["loss"].shape[0] == res.history["loss"].shape[0]
-    assert h["result"]["a"] == pytest.approx(2.0, abs=1e-5)
+    assert h["result"]["values"]["a"] == pytest.approx(2.0, abs=1e-5)
     optimize.plot_history(res, tmp_path / "loss.png", truth={"a": 2.0})
     assert (tmp_path / "loss.png").stat().st_size > 1000
     with pytest.raises(ParameterError, match="method"):
         optimize.calibrate(lambda v: v["a"] ** 2, space, {"a": 0.0}, method="sgd")
+
+
+def test_history_file_keeps_a_parameter_named_like_a_result_field_and_the_per_start_results(tmp_path):
+    """Parameter values were attributes next to loss/method/iterations (a parameter 'loss' overwrote the loss), and
+    load_history read only those attributes, dropping converged, valid, start_loss and evaluations."""
+    space = spaces.ParameterSpace([spaces.Parameter("loss", 0.1, 10.0, "log"), spaces.Parameter("b", -5.0, 5.0)])
+    res = optimize.calibrate(lambda v: jnp.log(v["loss"]) ** 2 + (v["b"] - 2.0) ** 2, space,
+                             {"loss": np.array([2.0, 0.5]), "b": np.array([-3.0, 3.0])}, method="lbfgs",
+                             max_iterations=50, progress=False, history_path=tmp_path / "h.h5")
+    h = optimize.load_history(tmp_path / "h.h5")["result"]
+    assert h["loss"] == pytest.approx(res.loss) and res.loss < 1e-8
+    assert h["values"] == pytest.approx(res.values) and h["values"]["loss"] == pytest.approx(1.0, rel=1e-4)
+    for key in ("converged", "valid", "start_loss", "evaluations"):
+        np.testing.assert_array_equal(h[key], np.asarray(getattr(res, key)))
+    for name in space.names:
+        np.testing.assert_array_equal(h["start_values"][name], res.start_values[name])
+    assert h["method"] == "lbfgs" and h["iterations"] == res.iterations
 
 
 def test_laplace_standard_errors_equal_ordinary_least_squares():

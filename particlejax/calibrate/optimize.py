@@ -535,7 +535,13 @@ def _bar(progress: bool | None, total: int):
 
 
 def save_history(path: str | os.PathLike, result: CalibrationResult, extra: Mapping[str, np.ndarray] | None = None) -> None:
-    """Write the optimisation history (and the result) to an HDF5 file."""
+    """Write the optimisation history (and the result) to an HDF5 file.
+
+    Layout: ``history/<loss, z, params, grad_norm, evaluations>`` (attribute ``parameter_names``);
+    ``result`` with attributes ``loss``, ``method``, ``iterations``, datasets ``evaluations``, ``start_loss``,
+    ``converged``, ``valid``, and the parameters in their own groups: ``result/values`` (one attribute per
+    parameter: a parameter named ``loss`` no longer overwrites the loss) and ``result/start_values`` (one (S,)
+    dataset per parameter).  ``extra`` arrays go to the file's root."""
     import h5py
 
     with h5py.File(os.fspath(path), "w") as f:
@@ -544,8 +550,12 @@ def save_history(path: str | os.PathLike, result: CalibrationResult, extra: Mapp
             g.create_dataset(k, data=v)
         g.attrs["parameter_names"] = np.array(result.names, dtype="S")
         r = f.create_group("result")
+        values = r.create_group("values")
         for n, v in result.values.items():
-            r.attrs[n] = v
+            values.attrs[n] = v
+        starts = r.create_group("start_values")
+        for n, v in result.start_values.items():
+            starts.create_dataset(n, data=np.asarray(v))
         r.attrs["loss"] = result.loss
         r.attrs["method"] = result.method
         r.attrs["iterations"] = result.iterations
@@ -559,12 +569,27 @@ def save_history(path: str | os.PathLike, result: CalibrationResult, extra: Mapp
 
 
 def load_history(path: str | os.PathLike) -> dict:
+    """Read a :func:`save_history` file: the history arrays, ``names``, and ``result``, a dict with ``values`` and
+    ``start_values`` (dicts by parameter), ``loss``, ``method``, ``iterations``, ``evaluations``, ``start_loss``,
+    ``converged`` and (when saved) ``valid``.  A file written before the parameters had their own group (values
+    as ``result`` attributes next to ``loss``) reads its values from those attributes."""
     import h5py
 
     with h5py.File(os.fspath(path), "r") as f:
         out = {k: np.asarray(v) for k, v in f["history"].items()}
         out["names"] = [n.decode() for n in f["history"].attrs["parameter_names"]]
-        out["result"] = dict(f["result"].attrs)
+        r = f["result"]
+        attrs = dict(r.attrs)
+        result = {k: attrs[k] for k in ("loss", "method", "iterations") if k in attrs}
+        if "values" in r:
+            result["values"] = {n: float(v) for n, v in r["values"].attrs.items()}
+            result["start_values"] = {n: np.asarray(v) for n, v in r["start_values"].items()}
+        else:
+            result["values"] = {n: float(attrs[n]) for n in out["names"] if n in attrs}
+        for k in ("evaluations", "start_loss", "converged", "valid"):
+            if k in r:
+                result[k] = np.asarray(r[k])
+        out["result"] = result
     return out
 
 
