@@ -311,6 +311,16 @@ def test_sweep_runs_the_closed_range_and_checks_out_dir_first(tmp_path):
     assert not calls
 
 
+def test_an_output_named_like_a_parameter_is_refused_before_anything_is_written(tmp_path):
+    """An output 'k' next to the parameter 'k' gave the CSV header 'k [J],k [J]' (the parameter's unit N/m lost) and
+    a file load_curves refused."""
+    space = spaces.ParameterSpace([spaces.Parameter("k", 1.0, 10.0, "linear", "N/m")])
+    with pytest.raises(ParameterError, match=r"sweep 'c': outputs \['k'\] have the names of parameters"):
+        sweep.sweep(lambda v: {"k": 2.0 * v["k"], "e": v["k"]}, space, "grid", 3, out_dir=tmp_path, name="c",
+                    plot=False, units={"k": "J"})
+    assert not list(tmp_path.iterdir())
+
+
 def test_a_log_parameter_with_low_zero_cannot_be_sampled():
     space = spaces.ParameterSpace([spaces.Parameter("k", 0.0, 10.0, "log")])  # used to be sampled linearly
     with pytest.raises(ParameterError, match=r"k: sampling a log parameter \(log-uniform\) needs low > 0"):

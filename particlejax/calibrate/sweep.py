@@ -233,6 +233,10 @@ def sweep(
 
                 result = multihost_utils.process_allgather(result, tiled=True)
             rows = {k: np.asarray(v)[:used] for k, v in result.items()}
+            clash = sorted(set(rows) & set(space.names))
+            if clash:  # before anything is written: a second column of the same name, the parameter's unit lost
+                raise ParameterError(f"sweep {name!r}: outputs {clash} have the names of parameters; the CSV and HDF5 "
+                                     f"would hold two columns of one name: rename the outputs")
             for k, v in rows.items():
                 outputs.setdefault(k, []).append(v)
             if files is not None:
