@@ -47,6 +47,28 @@ def test_space_rejects_bad_input_naming_the_parameter():
         space.inverse({"nu": 0.5})
 
 
+def test_initial_starts_broadcast_scalars_and_refuse_mismatched_shapes():
+    """A scalar next to an (S,) array is the same value for every start; lengths 2 and 3, (S, 1) arrays, an empty
+    array and non-numbers raised numpy's stack error or 'Gradient only defined for scalar-output'.  Parameter
+    bounds that are not numbers raised float()'s error."""
+    space = spaces.ParameterSpace([spaces.Parameter("a", -5.0, 5.0), spaces.Parameter("b", 0.1, 10.0, "log")])
+    loss = lambda v: (v["a"] - 1.0) ** 2 + jnp.log(v["b"]) ** 2  # noqa: E731
+    result = optimize.calibrate(loss, space, {"a": np.array([0.0, 1.0, 2.0]), "b": 2.0}, method="adam",
+                                max_iterations=2, progress=False)
+    np.testing.assert_allclose(result.history["params"][0, :, 1], 2.0, rtol=1e-6)
+    assert result.start_loss.shape == (3,)
+    for initial in ({"a": np.array([0.0, 1.0]), "b": np.array([1.0, 2.0, 3.0])},
+                    {"a": np.array([[0.0], [1.0]]), "b": np.array([[1.0], [2.0]])},
+                    {"a": np.array([]), "b": 1.0}):
+        with pytest.raises(ParameterError, match=r"initial values must be scalars or 1-D arrays of one length S >= 1"):
+            optimize.calibrate(loss, space, initial, method="adam", max_iterations=2, progress=False)
+    with pytest.raises(ParameterError, match=r"initial values must be numbers"):
+        optimize.calibrate(loss, space, {"a": "x", "b": 1.0}, method="adam", max_iterations=2, progress=False)
+    for low, high in (("a", 1.0), (0.0, None), (True, 3.0)):
+        with pytest.raises(ParameterError, match=r"p: bounds low and high must be numbers"):
+            spaces.Parameter("p", low, high)
+
+
 def test_a_start_that_rounds_onto_a_logit_bound_is_refused_and_works_in_float64():
     """0.99999999 is inside (0, 1) but 1.0 in float32: the inverse gave z = inf, and Adam and L-BFGS stopped on the
     bound "converged" at loss 0.25 against the optimum 0 of (e - 0.5)^2 (a float64 inverse alone still maps back
@@ -519,7 +541,8 @@ def test_a_model_check_refuses_the_start_and_flags_the_result():
         optimize.calibrate(_two_minima, space, {"k": 7.0}, check=check, **adam)
     with pytest.warns(RuntimeWarning, match="no start ended at a valid parameter set"):
         res = optimize.calibrate(_two_minima, space, {"k": 5.0}, check=check, **adam)
-    assert "not valid: k = 8" in res.reason[0] and not res.converged[0]
+    found = re.search(r"not valid: k = ([0-9.]+) is unstable", res.reason[0])  # at the deeper minimum, k ~ 8
+    assert found and float(found.group(1)) == pytest.approx(8.0, rel=5e-3) and not res.converged[0]
 
 
 def test_the_bouncing_sphere_refuses_points_that_sink_it_through_the_floor():

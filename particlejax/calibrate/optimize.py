@@ -161,7 +161,19 @@ def _initial_matrix(space: ParameterSpace, initial) -> jax.Array:
         if missing:
             unknown = sorted(set(initial) - set(space.names))
             raise ParameterError(f"initial is missing parameters {missing} (space: {space.names}; unknown keys: {unknown})")
-        z = space.inverse({k: np.asarray(initial[k], dtype=float) for k in space.names})
+        try:
+            given = {k: np.asarray(initial[k], dtype=float) for k in space.names}
+        except (TypeError, ValueError):
+            raise ParameterError(f"initial values must be numbers or 1-D arrays over starts; got {dict(initial)!r}") from None
+        shapes = {k: v.shape for k, v in given.items()}
+        lengths = {v.shape[0] for v in given.values() if v.ndim == 1}
+        if any(v.ndim > 1 for v in given.values()) or len(lengths) > 1 or 0 in lengths:
+            raise ParameterError(f"initial values must be scalars or 1-D arrays of one length S >= 1 (the starts); got "
+                                 f"shapes {shapes}")
+        if lengths:  # a scalar is the same value for every start
+            n_starts = lengths.pop()
+            given = {k: np.broadcast_to(v, (n_starts,)) for k, v in given.items()}
+        z = space.inverse(given)
         return jnp.atleast_2d(z)
     if isinstance(initial, Sequence) and initial and isinstance(initial[0], Mapping):
         return jnp.stack([space.inverse(v) for v in initial])

@@ -42,7 +42,12 @@ def _check_definition(where: str, low, high, transform) -> None:
     ``[low, high]`` is a valid range for it."""
     if transform not in TRANSFORMS:
         raise ParameterError(f"{where} transform must be one of {TRANSFORMS}; got {transform!r}")
-    lo, hi = float(low), float(high)
+    try:
+        if isinstance(low, (bool, str, bytes)) or isinstance(high, (bool, str, bytes)):
+            raise TypeError
+        lo, hi = float(low), float(high)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{where} bounds low and high must be numbers; got low={low!r}, high={high!r}") from None
     if not (math.isfinite(lo) and (math.isfinite(hi) or transform in ("log", "linear"))):
         raise ParameterError(f"{where} bounds must be finite (high may be inf for log/linear); got [{lo}, {hi}]")
     if not lo < hi:
