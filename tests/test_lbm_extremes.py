@@ -363,3 +363,157 @@ def test_a_fractional_lattice_shape_and_an_unused_second_density_are_refused():
         lbm.make_geometry((5.7, 6))
     with pytest.raises(ParameterError, match=r"density_2 is given but shan_chen = 'none': .*shan_chen='two'"):
         lbm.init(lbm.make_geometry((6, 8)), density_2=1.0)
+
+
+# --------------------------------------------------------------------------- input validation (audit 2)
+@pytest.mark.parametrize("call, match", [
+    (lambda: lbm.UnitConverter.from_velocity(1e-3, 1.0, lattice_velocity=0.9), r"lattice_velocity must be in \(0, 0\.57735\); got 0\.9"),
+    (lambda: lbm.UnitConverter.from_velocity(1e-3, 1.0, lattice_velocity=1 / np.sqrt(3)), r"lattice_velocity must be in \(0, 0\.57735\)"),
+    (lambda: lbm.UnitConverter.from_velocity(1e-3, 1.0, lattice_velocity=np.nan), r"lattice_velocity must be finite and in \(0, 0\.57735\)"),
+    (lambda: lbm.UnitConverter.from_reynolds(1.0, 100, 1.0, 1e-2, lattice_velocity=0.9), r"lattice_velocity must be in \(0, 0\.57735\)"),
+    (lambda: lbm.UnitConverter.from_reynolds(1.0, 2.5, 1.0, 1e-2), r"n_nodes must be an integer >= 1; got 2\.5"),
+    (lambda: lbm.UnitConverter(1e-3, 1e-4).lattice_velocity(np.nan), r"velocity must be finite"),
+    (lambda: lbm.UnitConverter(1e-3, 1e-4).lattice_steps(np.nan), r"time must be finite and in \[0, inf\)"),
+    (lambda: lbm.UnitConverter(1e-3, 1e-4).lattice_steps(-1.0), r"time must be in \[0, inf\); got -1"),
+    (lambda: lbm.UnitConverter(1e-3, 1e-4).lattice_force_density(np.inf), r"force_density must be finite"),
+])
+def test_unit_converter_refuses_a_supersonic_lattice_velocity_and_non_finite_input(call, match):
+    """from_velocity(lattice_velocity=0.9) built a Ma = 1.56 lattice (refused only by a later lattice_velocity());
+    lattice_velocity(nan) returned nan, lattice_steps(-1) returned -10000 and lattice_steps(nan) a raw ValueError."""
+    with pytest.raises(ParameterError, match=match):
+        call()
+
+
+@pytest.mark.parametrize("kw, geo_kw, match", [
+    (dict(tau=np.full((3, 3), 0.8)), {}, r"params\.tau must be a scalar or broadcast to the lattice shape \(6, 8\) \(ny, nx\); got shape \(3, 3\)"),
+    (dict(tau=np.array([0.8, 0.9])), {}, r"params\.tau must be .*got shape \(2,\)"),
+    (dict(tau=0.8, magic=np.ones(3), collision="trt"), {}, r"params\.magic must be a scalar or broadcast to the lattice shape \(6, 8\)"),
+    (dict(tau=0.8, outlet_density=np.ones(3)), dict(walls=("bottom", "top"), velocity_side="left", pressure_side="right"),
+     r"params\.outlet_density must be a scalar or one value per node along the pressure side 'right', shape \(6,\); got shape \(3,\)"),
+])
+def test_per_node_parameter_that_does_not_fit_the_lattice_is_refused(kw, geo_kw, match):
+    """These failed inside the step as raw JAX broadcasting TypeErrors / ValueErrors."""
+    state = lbm.init(lbm.make_geometry((6, 8), **geo_kw))
+    params = lbm.make_params(**kw)
+    with pytest.raises(ParameterError, match=match):
+        lbm.step(state, params)
+    with pytest.raises(ParameterError, match=match):
+        lbm.run(state, params, 2, save_every=1)
+
+
+def test_per_node_parameters_that_fit_are_accepted():
+    with pytest.raises(ParameterError, match=r"^tau must be a scalar or broadcast to the lattice shape \(ny, nx\); got shape \(2, 2, 2\)"):
+        lbm.make_params(np.full((2, 2, 2), 0.8))
+    state = lbm.init(lbm.make_geometry((6, 8)), 1.0, (0.01, 0.0))
+    scalar = lbm.step(state, lbm.make_params(0.8, collision="trt"))
+    field = lbm.step(state, lbm.make_params(np.full((6, 8), 0.8), magic=np.full((1, 8), M.TRT_MAGIC_HALFWAY), collision="trt"))
+    np.testing.assert_allclose(np.asarray(field.f), np.asarray(scalar.f), atol=1e-7)
+    geo = lbm.make_geometry((6, 8), walls=("bottom", "top"), velocity_side="left", pressure_side="right")
+    s2 = lbm.init(geo)
+    a = lbm.step(s2, lbm.make_params(0.8, inlet_velocity=(0.01, 0.0), outlet_density=1.01))
+    b = lbm.step(s2, lbm.make_params(0.8, inlet_velocity=(0.01, 0.0), outlet_density=np.full(6, 1.01)))
+    np.testing.assert_allclose(np.asarray(b.f), np.asarray(a.f), atol=1e-7)
+
+
+def test_native_backend_with_a_per_node_tau_falls_back_or_is_refused():
+    """backend='auto' crashed (cannot reshape (6, 8) into (1,)) instead of running the XLA step."""
+    state = lbm.init(lbm.make_geometry((6, 8), walls=("bottom", "top")))
+    tau = np.full((6, 8), 0.8)
+    ref = lbm.step(state, lbm.make_params(tau, body_force=(1e-5, 0.0)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # no compiler here: 'auto' says so once
+        auto = lbm.step(state, lbm.make_params(tau, body_force=(1e-5, 0.0), backend="auto"))
+    np.testing.assert_array_equal(np.asarray(auto.f), np.asarray(ref.f))
+    with pytest.raises(ParameterError, match=r"backend='native' .* does not support: per-node tau \(shape \(6, 8\); a scalar only\)"):
+        lbm.step(state, lbm.make_params(tau, body_force=(1e-5, 0.0), backend="native"))
+    assert "per-node magic (shape (3, 1); a scalar only)" in lbm.native.unsupported(
+        state, lbm.make_params(0.8, magic=np.ones((3, 1)), collision="trt"))
+
+
+@pytest.mark.parametrize("shan_chen, params_kw, match", [
+    ("none", dict(outlet_density=1.2), r"params\.outlet_density = 1\.2 but the state has no pressure boundary \(make_geometry\(pressure_side=\.\.\.\)\): it would be ignored"),
+    ("none", dict(magic=0.25), r"params\.magic = 0\.25 but collision = 'bgk' \(the TRT Lambda; use collision='trt'\): it would be ignored"),
+    ("two", dict(sc_coupling=0.9, sc_wall_density=0.05), r"params\.sc_wall_density = 0\.05 but the state has two-component Shan-Chen, whose walls carry no psi"),
+    ("none", dict(sc_wall_density=0.05), r"params\.sc_wall_density = 0\.05 but the state has no Shan-Chen forcing"),
+])
+def test_more_parameters_with_nothing_to_act_on_are_refused(shan_chen, params_kw, match):
+    """outlet_density without a pressure side, Lambda with BGK and a wall density with two components changed
+    nothing at all (max |f_a - f_b| = 0 between runs with different values)."""
+    geo = lbm.make_geometry((8, 8), walls=("bottom", "top"))
+    rho = 1.0 + 0.1 * np.random.default_rng(1).random((8, 8))
+    state = lbm.init(geo, rho, density_2=2.0 - rho, shan_chen="two") if shan_chen == "two" else lbm.init(geo)
+    with pytest.raises(ParameterError, match=match):
+        lbm.run(state, lbm.make_params(1.0, **params_kw), 10, save_every=10)
+
+
+def test_default_valued_parameters_and_the_single_component_wall_density_still_run():
+    """The refusals compare with the defaults: passing a default explicitly (flows.inflow_channel passes
+    outlet_density=1.0) is fine, and the single-component wall density with walls is used."""
+    geo = lbm.make_geometry((8, 8), walls=("bottom", "top"))
+    explicit = lbm.make_params(1.0, outlet_density=1.0, magic=M.TRT_MAGIC_HALFWAY, sc_wall_density=1.0)
+    lbm.run(lbm.init(geo), explicit, 2, save_every=2)
+    single = lbm.init(geo, 0.5 + 0.5 * np.random.default_rng(1).random((8, 8)), shan_chen="single")
+    lbm.run(single, lbm.make_params(1.0, sc_coupling=-3.0, sc_wall_density=0.5), 2, save_every=2)
+    with pytest.raises(ParameterError, match=r"^sc_wall_density must be in \(0, inf\); got -2"):
+        lbm.make_params(1.0, sc_coupling=-3.0, sc_wall_density=-2.0)  # was a "supersonic initial velocity" error
+    with pytest.raises(ParameterError, match=r"^sc_wall_density must be a scalar; got shape \(2,\)"):
+        lbm.make_params(1.0, sc_wall_density=np.ones(2))
+
+
+def test_geometry_refuses_an_unused_profile_and_a_non_binary_mask():
+    """inlet_profile without velocity_side was kept and ignored; a NaN or 0.3 mask was cast to True (all solid)."""
+    with pytest.raises(ParameterError, match=r"inlet_profile is given but velocity_side is None: .*would be ignored"):
+        lbm.make_geometry((8, 10), inlet_profile=np.full(10, 7.0))
+    for bad, shown in ((np.nan, "nan"), (0.3, "0.3")):
+        mask = np.zeros((5, 6))
+        mask[2, 3] = bad
+        with pytest.raises(ParameterError, match=rf"solid mask must be boolean or hold only 0 and 1 \(finite\); got {shown} at \(y, x\) = \(2, 3\)"):
+            lbm.make_geometry((5, 6), solid=mask)
+    with pytest.raises(ParameterError, match=r"moving mask must be boolean or hold only 0 and 1"):
+        lbm.make_geometry((5, 6), walls=("bottom",), moving=np.full((5, 6), 0.5))
+    mask = np.zeros((5, 6))
+    mask[2, 3] = 1.0
+    np.testing.assert_array_equal(np.asarray(lbm.make_geometry((5, 6), solid=mask).solid), mask == 1)
+
+
+def test_channel_with_a_negative_force_starts_from_the_mirrored_parabola():
+    """np.clip(profile, 0, None) zeroed the whole analytic start of a negative force: it started from rest."""
+    from particlejax.lbm import accuracy
+
+    up, down = flows.channel(8, 0.8, 1e-5)[0], flows.channel(8, 0.8, -1e-5)[0]
+    u_up, u_down = (np.asarray(lbm.macroscopic(s)[1])[..., 0] for s in (up, down))
+    np.testing.assert_allclose(u_down, -u_up, atol=1e-12)
+    assert u_up[0].max() == u_up[-1].max() == 0.0 and u_up[1:-1].min() > 0  # solid rows at rest
+    e_up = accuracy.poiseuille_error(8, "trt", "float64", force=1e-5)["poiseuille_error"]
+    e_down = accuracy.poiseuille_error(8, "trt", "float64", force=-1e-5)["poiseuille_error"]
+    assert e_down == pytest.approx(e_up, rel=1e-6, abs=1e-12)
+
+
+def test_ghia_comparison_refuses_a_reynolds_number_without_a_table():
+    """reynolds=1000 ran a Re = 1000 cavity and scored it against the Re = 100 table."""
+    from particlejax.lbm import accuracy
+
+    with pytest.raises(ParameterError, match=r"reynolds must be 100: only the Ghia et al\. \(1982\) Re = 100 table is shipped.*got 1000"):
+        accuracy.ghia_error(8, "trt", "float32", lid_times=2.0, reynolds=1000.0)
+    with pytest.raises(ParameterError, match=r"reynolds must be 100"):
+        accuracy.errors(8, "trt", "float32", reynolds=400.0)  # before its Poiseuille run
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda: flows.taylor_green(0, 0.01, 10.0), r"n must be an integer >= 3; got 0"),  # was ZeroDivisionError
+    (lambda: flows.taylor_green(16, 0.01, -1.0), r"reynolds must be in \(0, inf\); got -1"),  # named tau
+    (lambda: flows.cavity(8, 100.0, 0.0), r"lid_speed must be in \(0, inf\); got 0"),  # named tau
+    (lambda: flows.cavity(8, 100.0, -0.1), r"lid_speed must be in \(0, inf\); got -0\.1"),
+    (lambda: flows.droplet(32, -3.0), r"radius must be in \(0, n/2 - 2\) = \(0, 14\); got -3"),  # was accepted (no droplet)
+    (lambda: flows.droplet(32, 0.0), r"radius must be in \(0, n/2 - 2\)"),
+])
+def test_flow_builders_name_the_bad_argument(call, match):
+    with pytest.raises(ParameterError, match=match):
+        call()
+
+
+def test_a_single_wall_name_is_one_wall():
+    """walls="left" was iterated letter by letter: "got 'l'"."""
+    one = lbm.make_geometry((5, 6), walls="left")
+    np.testing.assert_array_equal(np.asarray(one.solid), np.asarray(lbm.make_geometry((5, 6), walls=("left",)).solid))
+    assert int(one.solid.sum()) == 5

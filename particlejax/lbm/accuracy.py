@@ -46,6 +46,13 @@ def _check(resolution: int, collision: str, precision: str, low: int) -> None:
         raise ParameterError(f"precision must be one of {PRECISIONS}; got {precision!r}")
 
 
+def _check_reynolds(reynolds) -> None:
+    # the cavity is compared with flows.ghia_re100(): any other Re ran, and was scored against the wrong table
+    if not (isinstance(reynolds, (int, float, np.integer, np.floating)) and reynolds == 100):
+        raise ParameterError(f"reynolds must be 100: only the Ghia et al. (1982) Re = 100 table is shipped "
+                             f"(particlejax/data/ghia1982_re100.csv); got {reynolds!r}")
+
+
 _advance = jax.jit(flows.advance, static_argnums=(2,))
 
 
@@ -88,8 +95,11 @@ def poiseuille_error(resolution: int, collision: str = "bgk", precision: str = "
 
 def ghia_error(resolution: int, collision: str = "bgk", precision: str = "float32", *, lid_times: float = 20.0,
                reynolds: float = 100.0, lid_speed: float = 0.1, chunk: int = 500) -> dict:
-    """Max deviation from Ghia et al. (1982) of a lid-driven cavity of ``resolution``^2 fluid nodes (units of the lid speed)."""
+    """Max deviation from Ghia et al. (1982) of a lid-driven cavity of ``resolution``^2 fluid nodes (units of the lid speed).
+
+    ``reynolds`` must be 100: the Re = 100 table is the only one shipped (other values are refused)."""
     _check(resolution, collision, precision, 4)
+    _check_reynolds(reynolds)
     check_range("lid_times", lid_times, 0.0, None, low_inclusive=False)
     n_steps = int(round(lid_times * resolution / lid_speed))
     with _precision(precision):
@@ -104,12 +114,14 @@ def errors(resolution: int, collision: str = "bgk", precision: str = "float32", 
     """Both errors at one resolution (channel width = cavity side = ``resolution`` fluid nodes).
 
     Keyword arguments go to :func:`poiseuille_error` (``tau``, ``force``) and
-    :func:`ghia_error` (``lid_times``, ``reynolds``, ``lid_speed``).
+    :func:`ghia_error` (``lid_times``, ``reynolds`` -- 100 only, ``lid_speed``).
     """
     pk = {k: kwargs.pop(k) for k in ("tau", "force") if k in kwargs}
     gk = {k: kwargs.pop(k) for k in ("lid_times", "reynolds", "lid_speed") if k in kwargs}
     if kwargs:
         raise ParameterError(f"unknown keyword arguments {sorted(kwargs)}; allowed: tau, force, lid_times, reynolds, lid_speed")
+    if "reynolds" in gk:
+        _check_reynolds(gk["reynolds"])  # before the Poiseuille run, not after it
     out = {"resolution": resolution, "collision": collision, "precision": precision}
     out.update(poiseuille_error(resolution, collision, precision, **pk))
     out.update(ghia_error(resolution, collision, precision, **gk))

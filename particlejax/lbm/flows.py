@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError, check_range
+from particlejax.core import ParameterError, check_integer, check_range
 from particlejax.lbm import model as M
 from particlejax.lbm.model import init, make_geometry, make_params, step
 
@@ -40,6 +40,7 @@ def cavity(n: int, reynolds: float = 100.0, lid_speed: float = 0.1, collision: s
     """
     check_range("n", n, 4, None)
     check_range("reynolds", reynolds, 0.0, None, low_inclusive=False)
+    check_range("lid_speed", lid_speed, 0.0, None, low_inclusive=False)  # else the error named tau (nu <= 0)
     nu = lid_speed * n / reynolds
     tau = M.tau_from_viscosity(nu)
     geo = make_geometry((n + 2, n + 2), walls=("left", "right", "bottom"), lid="top")
@@ -108,7 +109,9 @@ def channel(width: int, tau: float, force: float, collision: str = "trt", nx: in
     vel = np.zeros((width + 2, nx, 2))
     if start_analytic:
         y = np.arange(width + 2) - 0.5
-        vel[:, :, 0] = np.clip(np.asarray(poiseuille_analytic(y, width, force, tau)), 0, None)[:, None]
+        # zero on the solid rows only: clipping the values at 0 zeroed the whole profile of a negative force
+        fluid = (y > 0) & (y < width)
+        vel[:, :, 0] = np.where(fluid, np.asarray(poiseuille_analytic(y, width, force, tau)), 0.0)[:, None]
     return init(geo, 1.0, vel), params
 
 
@@ -168,6 +171,10 @@ def taylor_green(n: int, u0: float, reynolds: float, offset=(0.5, 0.5), collisio
     Re = u0 / (nu k).  Nodes sit at (i + offset_x, j + offset_y).  The initial
     density carries the pressure p = rho/3 = 1/3 - u0^2/4 (cos 2kx + cos 2ky).
     """
+    # before k = 2 pi / n and nu = u0 / (k Re): n = 0 divided by zero, u0 or Re <= 0 came out as a tau error
+    check_integer("n", n, 3)
+    check_range("u0", u0, 0.0, None, low_inclusive=False)
+    check_range("reynolds", reynolds, 0.0, None, low_inclusive=False)
     k = 2 * np.pi / n
     nu = u0 / (k * reynolds)
     tau = float(M.tau_from_viscosity(nu))
@@ -185,8 +192,9 @@ def taylor_green(n: int, u0: float, reynolds: float, offset=(0.5, 0.5), collisio
 
 def droplet(n: int, radius: float, coupling: float = -5.0, rho_liquid: float = 1.95, rho_vapour: float = 0.16, tau: float = 1.0):
     """Single-component Shan-Chen droplet of ``radius`` at the centre of a periodic n x n box."""
-    if radius >= n / 2 - 2:
-        raise ParameterError(f"radius must be < n/2 - 2 = {n / 2 - 2}; got {radius}")
+    check_integer("n", n, 3)
+    if not 0 < radius < n / 2 - 2:  # a radius <= 0 gave a uniform vapour box (no droplet); NaN fails too
+        raise ParameterError(f"radius must be in (0, n/2 - 2) = (0, {n / 2 - 2:g}); got {radius}")
     yy, xx = np.mgrid[0:n, 0:n]
     r = np.hypot(xx - (n - 1) / 2, yy - (n - 1) / 2)
     rho = rho_vapour + 0.5 * (rho_liquid - rho_vapour) * (1 - np.tanh((r - radius) / 1.5))

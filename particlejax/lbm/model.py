@@ -113,6 +113,7 @@ class Params:
     """Differentiable parameters (lattice units).  Build with :func:`make_params`.
 
     tau: relaxation time (eq. 43), > 1/2; kinematic viscosity nu = (tau - 1/2)/3.
+      tau and magic may be per node (broadcast to (ny, nx)); outlet_density per node along its side.
     body_force: uniform force density (Fx, Fy) per unit volume (pressure-gradient driving).
     gravity: acceleration (gx, gy); adds rho * g to the force.
     wall_velocity: velocity (ux, uy) of the solid nodes flagged ``moving`` (a lid).
@@ -121,7 +122,7 @@ class Params:
     magic: TRT magic parameter Lambda = (tau+ - 1/2)(tau- - 1/2); 3/16 by default.
     sc_coupling: Shan-Chen interaction strength G (single component: G < 0
       attracts; two components: G > 0 repels the other component).
-    sc_wall_density: density whose psi solid nodes carry in the single-component
+    sc_wall_density: density (> 0) whose psi solid nodes carry in the single-component
       Shan-Chen force (wetting: near rho_liquid wets, near rho_vapour does not).
     collision: "bgk" or "trt" (static).
     backend: "xla" (the jitted JAX step, default), "native" (the fused C++
@@ -165,10 +166,18 @@ def make_params(
         raise ParameterError(f"backend must be one of {BACKENDS}; got {backend!r}")
     check_range("magic", magic, 0.0, None, low_inclusive=False)
     check_range("outlet_density", outlet_density, 0.0, None, low_inclusive=False)
-    if (shape := _shape_of("sc_coupling", sc_coupling)) != ():
-        raise ParameterError(f"sc_coupling must be a scalar; got shape {shape}")
+    # per-node values are allowed; whether they fit the lattice is checked where it is known (step, run)
+    for name, value, most, what in (("tau", tau, 2, "broadcast to the lattice shape (ny, nx)"),
+                                    ("magic", magic, 2, "broadcast to the lattice shape (ny, nx)"),
+                                    ("outlet_density", outlet_density, 1, "one value per node along the pressure side, shape (n,)")):
+        if len(shape := _shape_of(name, value)) > most:  # these used to fail as raw JAX broadcasting errors
+            raise ParameterError(f"{name} must be a scalar or {what}; got shape {shape}")
+    for name, value in (("sc_coupling", sc_coupling), ("sc_wall_density", sc_wall_density)):
+        if (shape := _shape_of(name, value)) != ():
+            raise ParameterError(f"{name} must be a scalar; got shape {shape}")
     check_range("sc_coupling", sc_coupling)  # finite (check_range passes traced values)
-    check_range("sc_wall_density", sc_wall_density)
+    # a density: psi(rho) of a negative one is negative, which came out as a "supersonic initial velocity" error
+    check_range("sc_wall_density", sc_wall_density, 0.0, None, low_inclusive=False)
     for name, vec, parts in (("body_force", body_force, "(Fx, Fy)"), ("gravity", gravity, "(gx, gy)"),
                              ("wall_velocity", wall_velocity, "(ux, uy)"), ("inlet_velocity", inlet_velocity, "(ux, uy)")):
         if (shape := _shape_of(name, vec)) != (2,):  # tracers have a shape too
@@ -222,6 +231,31 @@ def _lattice_field(name: str, value, shape: tuple[int, int], dtype) -> jax.Array
     return jnp.broadcast_to(arr, shape)
 
 
+def _broadcasts(shape: tuple[int, ...], target: tuple[int, ...]) -> bool:
+    try:
+        return np.broadcast_shapes(tuple(shape), target) == target
+    except ValueError:
+        return False
+
+
+def _check_param_shapes(params: Params, geo: "Geometry") -> None:
+    """tau, magic per node must fit the lattice, outlet_density the pressure side (a raw JAX error otherwise).
+
+    Shapes are static, so traced params are checked too (at trace time, at no cost per step)."""
+    lattice = tuple(geo.solid.shape)
+    for name in ("tau", "magic"):
+        shape = tuple(jnp.shape(getattr(params, name)))
+        if not _broadcasts(shape, lattice):
+            raise ParameterError(f"params.{name} must be a scalar or broadcast to the lattice shape {lattice} (ny, nx); got shape {shape}")
+    side = geo.pressure_side
+    if side is not None:
+        n = lattice[0] if side in ("left", "right") else lattice[1]
+        shape = tuple(jnp.shape(params.outlet_density))
+        if not _broadcasts(shape, (n,)):
+            raise ParameterError(f"params.outlet_density must be a scalar or one value per node along the pressure side "
+                                 f"{side!r}, shape ({n},); got shape {shape}")
+
+
 def viscosity(tau) -> jax.Array:
     """Lattice kinematic viscosity nu = c_s^2 (tau - 1/2)."""
     return L.CS2 * (tau - 0.5)
@@ -273,12 +307,10 @@ def make_geometry(
         ny = nx = None
     if ny is None or ny < 3 or nx < 1:
         raise ParameterError(f"shape must be two integers (ny >= 3, nx >= 1); got {shape}")
-    mask = np.zeros((ny, nx), bool) if solid is None else np.asarray(solid, bool).copy()
-    if mask.shape != (ny, nx):
-        raise ParameterError(f"solid mask must have shape {(ny, nx)}; got {mask.shape}")
-    mov = np.zeros((ny, nx), bool) if moving is None else np.asarray(moving, bool).copy()
-    if mov.shape != (ny, nx):
-        raise ParameterError(f"moving mask must have shape {(ny, nx)} (ny, nx); got {mov.shape}")
+    mask = np.zeros((ny, nx), bool) if solid is None else _bool_mask("solid", solid, (ny, nx), "")
+    mov = np.zeros((ny, nx), bool) if moving is None else _bool_mask("moving", moving, (ny, nx), " (ny, nx)")
+    if isinstance(walls, str):  # one side: tuple("left") would be the letters 'l', 'e', ...
+        walls = (walls,)
     for side in tuple(walls) + ((lid,) if lid else ()):
         if side not in SIDES:
             raise ParameterError(f"walls/lid must be among {SIDES}; got {side!r}")
@@ -305,6 +337,9 @@ def make_geometry(
                                  "a solid side carries no flow through it")
     if velocity_side is not None and velocity_side == pressure_side:
         raise ParameterError(f"velocity_side and pressure_side must be different sides; both are {velocity_side!r}")
+    if inlet_profile is not None and velocity_side is None:  # it only scales the Zou-He velocity inlet
+        raise ParameterError("inlet_profile is given but velocity_side is None: the profile scales the Zou-He velocity inlet "
+                             "and would be ignored; pass velocity_side='left', 'right', 'bottom' or 'top'")
     n_along = ny if velocity_side in ("left", "right") else nx
     prof = np.ones(n_along) if inlet_profile is None else np.asarray(inlet_profile, float)
     if prof.shape != (n_along,):
@@ -320,6 +355,25 @@ def make_geometry(
         has_solid=bool(mask.any()),
         has_moving=bool(mov.any()),
     )
+
+
+def _bool_mask(name: str, value, shape: tuple[int, int], shape_note: str) -> np.ndarray:
+    """A copy of a boolean (ny, nx) mask; numbers must be finite 0 or 1 (a cast made NaN or 0.3 solid)."""
+    arr = np.asarray(value)
+    if arr.shape != shape:
+        raise ParameterError(f"{name} mask must have shape {shape}{shape_note}; got {arr.shape}")
+    if arr.dtype == bool:
+        return arr.copy()
+    try:
+        num = np.asarray(arr, float)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name} mask must be boolean or hold the numbers 0 and 1; got dtype {arr.dtype}") from None
+    bad = ~((num == 0) | (num == 1))  # NaN is neither
+    if bad.any():
+        y, x = np.argwhere(bad)[0]
+        raise ParameterError(f"{name} mask must be boolean or hold only 0 and 1 (finite); got {num[y, x]:g} at (y, x) = ({y}, {x}) "
+                             f"({int(bad.sum())} node(s) with other values): threshold it first, e.g. mask > 0.5")
+    return num == 1
 
 
 def _side_slice(side: str):
@@ -367,14 +421,23 @@ class State:
         require_param_dtypes(params, self.f[0].dtype, "make the state and the params in the same precision scope "
                                                      "(or pass dtype= to both)")
         geo = self.geometry
-        # a nonzero parameter that this geometry / state gives nothing to act on (it would be silently ignored)
-        for field, used, where in (("wall_velocity", geo.has_moving, "no moving wall nodes (make_geometry(lid=...) or moving=...)"),
-                                   ("inlet_velocity", geo.velocity_side is not None, "no velocity inlet (make_geometry(velocity_side=...))"),
-                                   ("sc_coupling", self.shan_chen != "none", "no Shan-Chen forcing (lbm.init(..., shan_chen=...))")):
+        _check_param_shapes(params, geo)
+        wall_psi = {"none": "no Shan-Chen forcing (lbm.init(..., shan_chen=...))",
+                    "single": "no solid nodes to carry the wall psi (make_geometry(walls=...) or solid=...)",
+                    "two": "two-component Shan-Chen, whose walls carry no psi (sc_wall_density is the single-component wetting density)"}
+        # a parameter off its default that this geometry / state gives nothing to act on (it would be silently
+        # ignored); compared with the default, so passing the default explicitly (outlet_density=1.0) is fine
+        for field, used, where, default in (
+                ("wall_velocity", geo.has_moving, "the state has no moving wall nodes (make_geometry(lid=...) or moving=...)", 0.0),
+                ("inlet_velocity", geo.velocity_side is not None, "the state has no velocity inlet (make_geometry(velocity_side=...))", 0.0),
+                ("sc_coupling", self.shan_chen != "none", "the state has no Shan-Chen forcing (lbm.init(..., shan_chen=...))", 0.0),
+                ("outlet_density", geo.pressure_side is not None, "the state has no pressure boundary (make_geometry(pressure_side=...))", 1.0),
+                ("magic", params.collision == "trt", "collision = 'bgk' (the TRT Lambda; use collision='trt')", TRT_MAGIC_HALFWAY),
+                ("sc_wall_density", self.shan_chen == "single" and geo.has_solid, "the state has " + wall_psi[self.shan_chen], 1.0)):
             value = np.asarray(getattr(params, field), float)
-            if not used and np.any(value != 0):
+            if not used and np.any(value != default):
                 shown = f"{value.item():.6g}" if value.size == 1 else str(np.round(value, 6).tolist())
-                raise ParameterError(f"params.{field} = {shown} but the state has {where}: it would be ignored")
+                raise ParameterError(f"params.{field} = {shown} but {where}: it would be ignored")
         if geo.velocity_side is not None:
             peak = float(np.max(np.abs(np.asarray(geo.inlet_profile, float)), initial=0.0))
             vec = np.asarray(params.inlet_velocity, float).reshape(-1, 2) * peak
@@ -693,6 +756,7 @@ def step(state: State, params: Params) -> State:
     """
     require_scope(state.f[0].dtype, "a float64 LBM state",
                   "create the state and run it inside `with particlejax.core.precision('float64'):`")
+    _check_param_shapes(params, state.geometry)
     if params.backend != "xla":
         from particlejax.lbm import native
 

@@ -11,9 +11,9 @@ What it does (the same maths as :func:`particlejax.lbm.model.step`): BGK or
 TRT collision with Guo forcing from ``body_force`` and ``gravity``; halfway
 bounce-back on ``geometry.solid`` with the moving-wall term on
 ``geometry.moving``; periodic wrap elsewhere; float32 and float64.  What it
-does not: Zou-He velocity / pressure sides and Shan-Chen (one or two
-components) -- ``backend="auto"`` runs those on the XLA step, ``"native"``
-refuses them (:func:`unsupported`).
+does not: Zou-He velocity / pressure sides, Shan-Chen (one or two
+components) and a per-node ``tau`` or ``magic`` -- ``backend="auto"`` runs
+those on the XLA step, ``"native"`` refuses them (:func:`unsupported`).
 
 Build: on first use (never at import) ``g++ -O3 -march=native -fopenmp`` builds
 ``_native/lbm_d2q9.cc`` against the FFI headers shipped in jaxlib into a
@@ -119,6 +119,11 @@ def unsupported(state, params=None) -> list[str]:
         out.append(f"Zou-He velocity side ({geo.velocity_side})")
     if geo.pressure_side is not None:
         out.append(f"Zou-He pressure side ({geo.pressure_side})")
+    if params is not None:
+        for name in ("tau", "magic"):  # the kernel takes one value of each (its parameter vector)
+            shape = tuple(jnp.shape(getattr(params, name)))
+            if int(np.prod(shape)) != 1:
+                out.append(f"per-node {name} (shape {shape}; a scalar only)")
     dtype = jnp.result_type(state.f[0])
     if dtype not in (jnp.float32, jnp.float64):
         out.append(f"dtype {dtype} (float32 and float64 only)")

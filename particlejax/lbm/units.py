@@ -21,7 +21,7 @@ import dataclasses
 import math
 import warnings
 
-from particlejax.core import ParameterError, check_positive
+from particlejax.core import ParameterError, check_integer, check_positive, check_range
 
 CS = 1.0 / math.sqrt(3.0)
 
@@ -52,14 +52,15 @@ class UnitConverter:
     def from_velocity(cls, dx: float, velocity: float, lattice_velocity: float = 0.05, density: float = 1000.0) -> "UnitConverter":
         """Choose dt so that the physical ``velocity`` [m/s] becomes ``lattice_velocity`` (Ma = it * sqrt 3)."""
         check_positive("velocity", velocity)
-        check_positive("lattice_velocity", lattice_velocity)
+        # |u_lat| >= c_s is supersonic on the lattice: refused here, not first in lattice_velocity() later
+        check_range("lattice_velocity", lattice_velocity, 0.0, CS, low_inclusive=False, high_inclusive=False)
         return cls(dx, lattice_velocity * dx / velocity, density)
 
     @classmethod
     def from_reynolds(cls, length: float, n_nodes: int, velocity: float, viscosity: float, lattice_velocity: float = 0.05, density: float = 1000.0):
         """A lattice of ``n_nodes`` across ``length`` [m] for a flow of ``velocity`` [m/s] and ``viscosity``."""
         check_positive("length", length)
-        check_positive("n_nodes", n_nodes)
+        check_integer("n_nodes", n_nodes, 1)  # a node count: 2.5 nodes would give a spacing no lattice has
         conv = cls.from_velocity(length / n_nodes, velocity, lattice_velocity, density)
         conv.tau(viscosity)  # validates tau
         return conv
@@ -67,6 +68,7 @@ class UnitConverter:
     # --- physical -> lattice ---------------------------------------------------
     def lattice_velocity(self, velocity: float, *, name: str = "velocity") -> float:
         """Lattice velocity; warns when the Mach number exceeds 0.3."""
+        check_range(name, velocity)  # finite: NaN passed the |u| >= c_s test below
         u = velocity * self.dt / self.dx
         mach = abs(u) / CS
         if abs(u) >= CS:
@@ -76,6 +78,7 @@ class UnitConverter:
         return u
 
     def lattice_viscosity(self, viscosity: float) -> float:
+        check_range("viscosity", viscosity)
         return viscosity * self.dt / self.dx**2
 
     def tau(self, viscosity: float) -> float:
@@ -87,15 +90,20 @@ class UnitConverter:
 
     def lattice_force_density(self, force_density: float) -> float:
         """Body force per volume [N/m^3] in lattice units."""
+        check_range("force_density", force_density)
         return force_density * self.dt**2 / (self.density * self.dx)
 
     def lattice_acceleration(self, acceleration: float) -> float:
+        check_range("acceleration", acceleration)
         return acceleration * self.dt**2 / self.dx
 
     def lattice_length(self, length: float) -> float:
+        check_range("length", length)
         return length / self.dx
 
     def lattice_steps(self, time: float) -> int:
+        """Number of steps covering ``time`` [s] (rounded); NaN and negative times are refused."""
+        check_range("time", time, 0.0, None)
         return int(round(time / self.dt))
 
     # --- lattice -> physical ---------------------------------------------------
