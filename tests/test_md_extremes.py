@@ -4,6 +4,8 @@ Each case either works to a stated accuracy or fails with an error that names th
 All runs use the same 256-atom fcc box and chunk shape, so they share one compilation.
 """
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -270,3 +272,83 @@ def test_non_finite_or_misshapen_inputs_are_refused_naming_the_parameter():
 
     with pytest.raises(ParameterError, match=r"dr_threshold \(skin\) must be finite"):
         neighbor_list(space.periodic(BOX108)[0], BOX108, 2.5, float("nan"))
+
+
+# ---------------------------------------------------------------- centre-of-mass motion and the minimum image
+POS32, BOX32 = md.fcc_lattice(2, 0.8442)  # 32 atoms, box 3.36 >= 2 rc for rc = 1.6
+N32 = len(POS32)
+
+
+def test_langevin_temperature_is_unbiased_and_a_drift_is_not_heat():
+    """BAOAB thermalises all 3N velocity components, the centre of mass included: 2 KE / (3N - 3) averaged
+    3N / (3N - 3) kT = 1.032 for 32 atoms.  md.temperature takes the kinetic energy relative to the centre of
+    mass over 3N - 3 (the same number at zero momentum).  gamma = 50 resamples the velocities in a few steps, so
+    40,000 steps (float64) give a standard error ~0.0017: the old estimator, computed from the same frames, is
+    > 4 SE high (the test can tell), the new one within 3 SE of kT."""
+    import jax
+
+    from particlejax.core import precision
+    from particlejax.core.runner import rollout
+
+    with precision("float64"):
+        params = md.MDParams.create(md.LennardJones.create(), dt=0.005, cutoff=md.Cutoff(1.6, "shift"),
+                                    integrator="langevin", kT=1.0, gamma=50.0)
+        state = md.init(POS32, BOX32, params, kT=1.0, skin=None, seed=2)
+        frames = jax.jit(lambda s: rollout(md.step, s, params, 40_000, 5, checkpoint=False).frames)(state)
+        T = np.asarray(frames["observables/temperature"])[200:]
+        T_total = 2.0 * np.asarray(frames["observables/kinetic_energy"])[200:] / (3 * N32 - 3)
+        se, se_total = verification.block_standard_error(T), verification.block_standard_error(T_total)
+        assert se < 0.004 and T_total.mean() - 1.0 > 4.0 * se_total  # resolves the 3N / (3N - 3) bias
+        assert abs(T.mean() - 1.0) < 3.0 * se, (T.mean(), se)
+
+        # exactly: a drift of the whole system adds to the kinetic energy, not to the temperature
+        nve = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(1.6, "shift"))
+        still = md.init(POS32, BOX32, nve, kT=1.0, skin=None, seed=3, mass=np.linspace(1.0, 2.0, N32))
+        drifting = md.init(POS32, BOX32, nve, velocity=np.asarray(still.velocity) + [0.7, -0.2, 0.4], skin=None,
+                           mass=np.linspace(1.0, 2.0, N32))
+        assert float(md.temperature(still)) == pytest.approx(1.0, rel=1e-12)
+        assert float(md.temperature(drifting)) == pytest.approx(1.0, rel=1e-12)
+        ke_cm = 0.5 * np.sum(np.linspace(1.0, 2.0, N32)) * (0.7**2 + 0.2**2 + 0.4**2)
+        assert float(md.kinetic_energy(drifting)) == pytest.approx(float(md.kinetic_energy(still)) + ke_cm, rel=1e-12)
+        # the pressure's kinetic term is 2 KE / 3 V with the total KE (LAMMPS, GROMACS): unchanged at zero momentum
+        V = float(np.prod(BOX32))
+        assert float(md.pressure(still)) == pytest.approx((2.0 * float(md.kinetic_energy(still)) + float(still.virial)) / (3 * V), rel=1e-12)
+
+
+def test_nose_hoover_refuses_a_given_velocity_whose_centre_of_mass_moves():
+    """The chain thermostats the total kinetic energy as 3N - 3 degrees of freedom: a drift of 1 per particle
+    (32 atoms, kT = 1) counted as heat, and the internal motion ran at T = 0.59.  Langevin damps a drift, NVE
+    conserves it: both still take one.  Round-off (a previous run's velocities) passes."""
+    nh = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(1.6, "shift"), integrator="nose_hoover")
+    thermal = np.asarray(md.init(POS32, BOX32, nh, kT=1.0, skin=None, seed=5).velocity, float)
+    with pytest.raises(ParameterError, match=r"velocity: the centre of mass moves .*allowed with integrator='nose_hoover': "
+                                             r"<= 1e-06 of it.*Subtract the centre-of-mass velocity"):
+        md.init(POS32, BOX32, nh, velocity=thermal + [1.0, 0.0, 0.0], skin=None)
+    kicked = thermal.copy()
+    kicked[0, 0] += 0.5  # one particle kicked: KE_cm / KE ~ 8e-5
+    with pytest.raises(ParameterError, match="centre of mass moves"):
+        md.init(POS32, BOX32, nh, velocity=kicked, skin=None)
+    md.init(POS32, BOX32, nh, velocity=thermal + 1e-6, skin=None)  # KE_cm / KE ~ 1e-12: round-off passes
+    md.init(POS32, BOX32, nh, velocity=np.zeros((N32, 3)), skin=None)  # at rest
+    for integrator in ("nve", "langevin"):
+        other = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(1.6, "shift"), integrator=integrator)
+        md.init(POS32, BOX32, other, velocity=thermal + [1.0, 0.0, 0.0], skin=None)
+
+
+def test_energy_and_forces_refuse_a_box_below_twice_the_cutoff():
+    """Two atoms 1.8 apart in a box of 4 with r_cut = 2.5: the second image at 2.2 is inside the cut-off too, but
+    md.energy counted the nearest only (U = -0.114 for -0.149), without the check md.init makes."""
+    import jax
+
+    params = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(2.5, "truncate"))
+    R = jnp.asarray([[0.0, 0.0, 0.0], [1.8, 0.0, 0.0]])
+    idx, species = md.brute_force_idx(2), jnp.zeros(2, jnp.int32)
+    match = r"every box edge must be >= 2 r_cut = 5 \(cutoff.r_cut = 2.5\) for the minimum-image convention; got box edges \[4.0, 5.0, 6.0\]"
+    with pytest.raises(ParameterError, match=match):
+        md.energy(R, idx, [4.0, 5.0, 6.0], species, params)
+    with pytest.raises(ParameterError, match=match):
+        md.forces_energy_virial(R, idx, [4.0, 5.0, 6.0], species, params)
+    assert np.isfinite(float(md.energy(R, idx, 5.0, species, params)))  # 2 r_cut itself is allowed
+    # cut-off mode 'none' (every pair through its nearest image, by definition) and a traced box are not checked
+    assert np.isfinite(float(md.energy(R, idx, 4.0, species, dataclasses.replace(params, cutoff=md.Cutoff(2.5, "none")))))
+    assert np.isfinite(float(jax.jit(lambda b: md.energy(R, idx, b, species, params, 1))(4.0)))

@@ -161,13 +161,23 @@ def _checked_inputs(R, box, species, params: MDParams, n_species: int | None):
         raise ParameterError(f"species must be in [0, {n_species - 1}] (n_species = {n_species}); "
                              f"got values in [{int(np.min(concrete))}, {int(np.max(concrete))}]")
     _check_term_shapes(params.terms, R.shape[0], n_species)
+    edges = _concrete(box)
+    if params.cutoff.mode != "none" and edges is not None and np.any(edges < 2.0 * params.cutoff.r_cut):
+        # minimum image, as init checks: a pair within r_cut through two images counted only the nearest one
+        r_cut = float(params.cutoff.r_cut)
+        raise ParameterError(
+            f"every box edge must be >= 2 r_cut = {2.0 * r_cut:g} (cutoff.r_cut = {r_cut:g}) for the minimum-image "
+            f"convention; got box edges {np.asarray(edges, float).tolist()} (a larger box, or md.Cutoff with "
+            f"r_cut <= {0.5 * float(np.min(edges)):g})")
     return box, n_species
 
 
 def energy(R, idx, box, species, params: MDParams, n_species: int | None = None):
     """Total potential energy ``1/2 sum_i sum_{j in idx[i]} U(r_ij)`` (no tail correction).
 
-    ``box``: a scalar or (3,) edges.  ``n_species`` defaults to ``max(species) + 1`` (concrete species)."""
+    ``box``: a scalar or (3,) edges; a concrete box must have every edge >= 2 ``params.cutoff.r_cut`` (minimum
+    image, as :func:`init` checks; not checked for cut-off mode ``"none"`` or a traced box).  ``n_species``
+    defaults to ``max(species) + 1`` (concrete species)."""
     box, n_species = _checked_inputs(R, box, species, params, n_species)
     pairs, mask = _pairs_dense(idx, species, n_species)
     _, r2 = _pair_r2(R, idx, box)
@@ -363,16 +373,32 @@ def suggested_dt(params, kT: float | None = None, mass: float = 1.0) -> float:
 
 
 def dof(state) -> int:
-    """Degrees of freedom 3N - 3 (momentum conserved; LAMMPS's convention for T)."""
+    """Degrees of freedom of :func:`temperature`: 3N - 3 (the internal motion; the centre of mass is left out)."""
     return 3 * state.position.shape[0] - 3
 
 
 def kinetic_energy(state):
+    """Total kinetic energy ``1/2 sum_i m_i v_i^2``, centre-of-mass motion included (the energy that NVE conserves,
+    :func:`total_energy`, :func:`nose_hoover_invariant` and the ``observables/kinetic_energy`` frames use)."""
     return 0.5 * jnp.sum(state.mass[:, None] * state.velocity**2)
 
 
+def _peculiar_kinetic_energy(state):
+    """``1/2 sum_i m_i (v_i - v_cm)^2``, ``v_cm = sum m v / sum m``: the kinetic energy less that of the centre of mass."""
+    m = state.mass[:, None]
+    v_cm = jnp.sum(m * state.velocity, 0) / jnp.sum(state.mass)
+    return 0.5 * jnp.sum(m * (state.velocity - v_cm) ** 2)
+
+
 def temperature(state):
-    return 2.0 * kinetic_energy(state) / dof(state)
+    """Kinetic temperature ``2 KE_peculiar / (3N - 3)`` (k_B = 1), ``KE_peculiar`` from the velocities relative to
+    the mass-weighted mean velocity.
+
+    The same number as ``2 KE / (3N - 3)`` (LAMMPS's ``compute temp``) at zero total momentum (NVE from
+    thermal velocities, Nose-Hoover, whose init refuses a drift), and unbiased under Langevin, which
+    thermalises the centre of mass too: there ``2 KE / (3N - 3)`` averaged ``3N / (3N - 3)`` kT (3 % high for
+    32 atoms).  A drift of the whole system (NVE from drifting velocities) is not counted as heat."""
+    return 2.0 * _peculiar_kinetic_energy(state) / dof(state)
 
 
 def _volume(state):
@@ -388,7 +414,12 @@ def _counts(species, n_species: int, dtype):
 
 
 def pressure(state, params: MDParams | None = None):
-    """Virial pressure ``(N k T + W / 3) / V`` (plus the tail pressure when ``params`` has tail corrections)."""
+    """Virial pressure ``(2 KE / 3 + W / 3) / V`` (plus the tail pressure when ``params`` has tail corrections).
+
+    ``KE`` is the total :func:`kinetic_energy`, as LAMMPS's ``compute pressure`` (``dof T`` with ``compute temp``),
+    GROMACS and HOOMD-blue take it: equal to ``(3N - 3) T / 3`` at zero total momentum (NVE from thermal velocities,
+    Nose-Hoover), and with mean ``N kT`` (the canonical ideal-gas term, unbiased) under Langevin, where the centre
+    of mass is thermalised as well; ``(3N - 3) T / 3`` would read ``kT / V`` low there."""
     V = _volume(state)
     p = (2.0 * kinetic_energy(state) / 3.0 + state.virial / 3.0) / V
     if params is not None:
@@ -498,6 +529,8 @@ def init(
     """Initial state.  ``velocity`` or ``kT``, not both (Gaussian velocities, zero momentum, scaled to exactly kT).
 
     ``skin=None`` (or cut-off mode ``"none"``) uses all pairs instead of a neighbour list.
+    With ``integrator="nose_hoover"`` a given ``velocity`` must have zero total momentum (a centre-of-mass
+    kinetic energy up to 1e-6 of the total passes, for round-off): the chain would count a drift as heat.
     ``min_capacity`` / ``min_cell_capacity``: smallest neighbour-table width and cell size to allocate
     (a dilute start that will cluster, e.g. a vapour from a lattice, avoids repeated reallocations).
 
@@ -544,6 +577,7 @@ def init(
         check_range("skin", skin, 0.0)
     key = jax.random.PRNGKey(seed)
     key, sub = jax.random.split(key)
+    given_velocity = velocity is not None
     if velocity is None:
         if kT is None:
             kT = params.kT
@@ -569,6 +603,7 @@ def init(
         check_positive("max_energy_drift", max_energy_drift)
     chain = None
     if params.integrator == "nose_hoover":
+        _check_no_drift(velocity, mass, given=given_velocity)
         chain = _thermostat(params).initialize(3 * N - 3, 0.5 * jnp.sum(mass[:, None] * velocity**2), params.kT)
     zero_i = jnp.zeros((), jnp.int32)
     ke = 0.5 * jnp.sum(mass[:, None] * velocity**2)
@@ -586,6 +621,29 @@ def init(
         bool(params.cutoff.tail_correction),
     )
     return state
+
+
+MAX_DRIFT_FRACTION = 1e-6  # centre-of-mass KE / total KE that a Nose-Hoover start accepts (round-off passes)
+
+
+def _check_no_drift(velocity, mass, *, given: bool) -> None:
+    """Nose-Hoover: refuse a given ``velocity`` whose centre of mass moves.  The chain thermostats the total
+    kinetic energy as 3N - 3 degrees of freedom, which assumes zero momentum (the chain conserves it): a drift
+    counted as heat, and the internal motion was cooled to make room for it (a drift of 1 per particle on 32
+    atoms at kT = 1 ran at an internal temperature of 0.59)."""
+    v, m = _concrete(velocity), _concrete(mass)
+    if not given or v is None or m is None:
+        return
+    v, m = v.astype(float), m.astype(float)
+    ke = 0.5 * np.sum(m[:, None] * v**2)
+    v_cm = np.sum(m[:, None] * v, 0) / np.sum(m)
+    ke_cm = 0.5 * np.sum(m) * np.sum(v_cm**2)
+    if ke_cm > MAX_DRIFT_FRACTION * ke:
+        raise ParameterError(
+            f"velocity: the centre of mass moves (v_cm = {v_cm.tolist()}, its kinetic energy {ke_cm:.4g} is "
+            f"{ke_cm / ke:.3g} of the total {ke:.4g}; allowed with integrator='nose_hoover': <= {MAX_DRIFT_FRACTION:g} "
+            f"of it): the chain thermostats 3N - 3 degrees of freedom and would count the drift as heat. Subtract the "
+            f"centre-of-mass velocity first: velocity - sum(mass[:, None] * velocity, 0) / sum(mass)")
 
 
 def _concrete(x):
