@@ -542,6 +542,23 @@ def test_resume_after_kill_is_bit_identical(tmp_path, reference, where):
     assert traj["parameters"] == ref_traj["parameters"]
 
 
+def test_a_checkpoint_of_a_state_with_python_number_leaves_resumes(tmp_path):
+    """The frame-0 checkpoint (what a run killed in its first chunk leaves) of a state whose step_count and time are
+    Python numbers was saved as int64/float64 (numpy's dtypes) while the resume check compares JAX's (int32,
+    float32): its own run refused it ("leaf .step_count has dtype int64 but the template's is int32")."""
+    def python_leaves():
+        return dataclasses.replace(make_state(), step_count=0, time=0.0)
+
+    path = tmp_path / "first_chunk.h5"
+    with H5MDWriter(path, **writer_kwargs()) as writer:
+        run(ballistic_step, python_leaves(), make_params(), 0, save_every=SAVE_EVERY, output=writer, progress=False)
+    assert read_checkpoint(path)["step"] == 0
+    with H5MDWriter(path, **writer_kwargs(), mode="a") as writer:
+        result = run(ballistic_step, python_leaves(), make_params(), 20, save_every=SAVE_EVERY, output=writer,
+                     progress=False, resume=str(path))
+    assert result.steps.tolist() == [5, 10, 15, 20] and int(result.state.step_count) == 20
+
+
 def test_resume_refuses_other_scene(tmp_path, reference):
     ref_path, _, _ = reference
     path = tmp_path / "copy.h5"

@@ -648,10 +648,13 @@ def _leaf_to_numpy(leaf) -> tuple[np.ndarray, str, str | None]:
     dtype = getattr(leaf, "dtype", None)
     if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
         return np.asarray(jax.random.key_data(leaf)), str(dtype), str(jax.random.key_impl(leaf))
-    data = np.asarray(leaf)
+    # the dtype JAX gives the leaf, as the resume check (_leaf_dtype) sees it: a Python or numpy leaf of a custom
+    # state was saved as int64/float64 and its own run refused to resume from it ("has dtype int64, template int32")
+    arr = jnp.asarray(leaf)
+    data = np.asarray(arr)
     if data.dtype.kind not in "biufc":  # bfloat16, float8...: store the raw bits
         data = data.view(np.dtype(f"u{data.dtype.itemsize}"))
-    return data, str(np.asarray(leaf).dtype), None
+    return data, str(arr.dtype), None
 
 
 def _checkpoint_step(f: h5py.File) -> int | None:
