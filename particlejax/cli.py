@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
 
-from particlejax.core.validation import ParameterError, SimulationError
+from particlejax.core.validation import ParameterError, SimulationError, check_out_dir, check_output_file
 
 
 def _cmd_demo(args) -> int:
+    check_out_dir(args.out, "--out")  # before anything runs: an existing file raised FileExistsError
     out = Path(args.out)
     if args.settle:
         return _run_scene_text(_default_scene(), out, args.progress)
@@ -45,6 +45,7 @@ def _run_scene_text(text: str, out: Path, progress) -> int:
 
 
 def _cmd_run(args) -> int:
+    check_out_dir(args.out, "--out")
     path = Path(args.scene)
     try:
         text = path.read_text()
@@ -60,12 +61,8 @@ def _cmd_verify(args) -> int:
     for m in methods:
         if m not in METHODS:
             raise ParameterError(f"method must be one of {', '.join(METHODS)}; got {m!r}")
-    if args.json:  # before the cases run (minutes at full size), not after
-        folder = Path(args.json).resolve().parent
-        if not folder.is_dir():
-            raise ParameterError(f"--json {args.json}: directory {folder} does not exist")
-        if not os.access(folder, os.W_OK):
-            raise ParameterError(f"--json {args.json}: directory {folder} is not writable")
+    if args.json:  # before the cases run (minutes at full size), not after: a directory crashed the final write
+        check_output_file("--json", args.json)
     t0 = time.perf_counter()
     done: list = []  # the rows of the finished cases, kept if the run is interrupted
 

@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import re
 import tomllib
 
 import jax.numpy as jnp
@@ -134,6 +135,33 @@ def test_verify_command_prints_the_table_and_writes_json(tmp_path, capsys):
     assert all(r["passed"] and r["method"] == "dem" for r in rows)
     assert cli.main(["verify", "dem", "--case", "no such case"]) == 1
     assert cli.main(["verify", "fluids"]) == 2
+
+
+def test_output_paths_that_are_not_usable_are_refused_before_anything_runs(tmp_path, capsys, monkeypatch):
+    """--out naming a file (or a path under one), and verify --json naming a directory, raised FileExistsError /
+    NotADirectoryError / IsADirectoryError tracebacks; the --json one only after every case had run."""
+    import particlejax.core.verify as verify_module
+
+    def no_cases(*args, **kwargs):
+        raise AssertionError("the cases must not run")
+
+    monkeypatch.setattr(verify_module, "run_cases", no_cases)
+    scene = tmp_path / "small.toml"
+    scene.write_text(SMALL)
+    a_file = tmp_path / "afile"
+    a_file.write_text("keep me")
+    commands = [(["run", str(scene), "--out", str(a_file)], r"--out .* is an existing file, not a directory"),
+                (["run", str(scene), "--out", str(a_file / "sub")], r"--out .* cannot be created: .* is a file"),
+                (["demo", "--quick", "--out", str(a_file)], r"--out .* is an existing file, not a directory"),
+                (["demo", "--settle", "--out", str(a_file)], r"--out .* is an existing file, not a directory"),
+                (["verify", "dem", "--size", "small", "--json", str(tmp_path)], r"--json .* is a directory; expected a file path")]
+    for argv, match in commands:
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert re.search(match, err) and "Traceback" not in err, (argv, err)
+    assert a_file.read_text() == "keep me"
+    with pytest.raises(ParameterError, match=r"out_dir .* is an existing file"):
+        run_scene(load_scene_text(SMALL), a_file)
 
 
 def test_bench_command_names_the_available_benchmarks(capsys):

@@ -40,6 +40,7 @@ from particlejax.calibrate.optimize import calibrate, parameter_table, plot_fit,
 from particlejax.calibrate.targets import load_csv
 from particlejax.calibrate.uncertainty import gauss_newton
 from particlejax.core import ParameterError
+from particlejax.core.validation import check_out_dir
 
 TARGET = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "calibration", "targets",
                       "bouncing_sphere.csv")
@@ -158,6 +159,7 @@ def run_demo(out_dir: str = "demo_output", quick: bool = False, progress: bool |
     t0 = time.perf_counter()
     c0 = time.process_time()
     cfg = QUICK if quick else FULL
+    check_out_dir(out_dir)  # an existing file raised FileExistsError from makedirs
     os.makedirs(out_dir, exist_ok=True)
     curve = load_csv(target_path(), y="height")
     truth = true_parameters(curve)

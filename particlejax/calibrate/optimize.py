@@ -38,6 +38,7 @@ import optax
 
 from particlejax.calibrate.spaces import ParameterSpace
 from particlejax.core import ParameterError, check_integer
+from particlejax.core.validation import check_output_file  # noqa: F401  (also importable from here, as before)
 
 METHODS = ("adam", "lbfgs")
 # what a NaN/Inf loss or output means, in the messages of the optimisers and the sweep
@@ -522,18 +523,6 @@ def _checked_target(name: str, values, model) -> jax.Array:
         i = int(np.argmax(bad))
         raise ParameterError(f"{where} must be finite; got {arr[i]} at index {i} ({int(bad.sum())} non-finite values)")
     return jnp.asarray(values)
-
-
-def check_output_file(name: str, path) -> None:
-    """Raise :class:`ParameterError` unless ``path`` can be written as a file (before anything is computed)."""
-    path = os.path.abspath(os.fspath(path))
-    parent = os.path.dirname(path)
-    if os.path.isdir(path):
-        raise ParameterError(f"{name} {path!r} is a directory; expected a file path")
-    if not os.path.isdir(parent):
-        raise ParameterError(f"{name} {path!r}: directory {parent!r} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise ParameterError(f"{name} {path!r}: directory {parent!r} is not writable")
 
 
 def _bar(progress: bool | None, total: int):

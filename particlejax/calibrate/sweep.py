@@ -44,7 +44,7 @@ import numpy as np
 from particlejax.calibrate.optimize import NAN_CAUSE
 from particlejax.calibrate.spaces import ParameterSpace
 from particlejax.core import ParameterError, check_integer
-from particlejax.core.validation import is_plain_file_name
+from particlejax.core.validation import check_out_dir, is_plain_file_name
 
 DESIGNS = ("grid", "lhs", "sobol")
 
@@ -376,20 +376,6 @@ def _given_points(space: ParameterSpace, points: Mapping) -> dict[str, np.ndarra
     if any(v.ndim != 1 for v in pts.values()) or len(set(lengths.values())) != 1:
         raise ParameterError(f"points must be 1-D arrays of equal length; got shapes {lengths}")
     return pts
-
-
-def check_out_dir(out_dir: str | os.PathLike, name: str = "out_dir") -> None:
-    """Raise :class:`ParameterError` unless ``out_dir`` is, or can be created as, a writable directory."""
-    path = os.path.abspath(os.fspath(out_dir))
-    if os.path.exists(path) and not os.path.isdir(path):
-        raise ParameterError(f"{name} {path!r} is an existing file, not a directory")
-    parent = path
-    while not os.path.exists(parent):  # the nearest existing ancestor must be a writable directory
-        parent = os.path.dirname(parent)
-    if not os.path.isdir(parent):
-        raise ParameterError(f"{name} {path!r} cannot be created: {parent!r} is a file, not a directory")
-    if not os.access(parent, os.W_OK):
-        raise ParameterError(f"{name} {path!r}: {parent!r} is not writable")
 
 
 def write(result: SweepResult, out_dir: str | os.PathLike, name: str = "sweep", *, plot: bool = True,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from typing import Any
 
 import numpy as np
@@ -81,3 +82,29 @@ def _show(arr: np.ndarray) -> str:
         return f"{flat[0]:g}" if math.isfinite(flat[0]) else str(flat[0])
     head = ", ".join(f"{v:g}" for v in flat[:4])
     return f"[{head}{', ...' if flat.size > 4 else ''}] ({flat.size} values)"
+
+
+def check_output_file(name: str, path) -> None:
+    """Raise :class:`ParameterError` unless ``path`` can be written as a file (before anything is computed)."""
+    path = os.path.abspath(os.fspath(path))
+    parent = os.path.dirname(path)
+    if os.path.isdir(path):
+        raise ParameterError(f"{name} {path!r} is a directory; expected a file path")
+    if not os.path.isdir(parent):
+        raise ParameterError(f"{name} {path!r}: directory {parent!r} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise ParameterError(f"{name} {path!r}: directory {parent!r} is not writable")
+
+
+def check_out_dir(out_dir: str | os.PathLike, name: str = "out_dir") -> None:
+    """Raise :class:`ParameterError` unless ``out_dir`` is, or can be created as, a writable directory."""
+    path = os.path.abspath(os.fspath(out_dir))
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ParameterError(f"{name} {path!r} is an existing file, not a directory")
+    parent = path
+    while not os.path.exists(parent):  # the nearest existing ancestor must be a writable directory
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise ParameterError(f"{name} {path!r} cannot be created: {parent!r} is a file, not a directory")
+    if not os.access(parent, os.W_OK):
+        raise ParameterError(f"{name} {path!r}: {parent!r} is not writable")

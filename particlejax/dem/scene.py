@@ -84,7 +84,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import ParameterError
-from particlejax.core.validation import is_plain_file_name
+from particlejax.core.validation import check_out_dir, is_plain_file_name
 
 
 class SceneError(ParameterError):
@@ -514,6 +514,7 @@ def run_scene(scene: Scene, out_dir: str | Path, progress: bool | None = None) -
     # every check the runner makes, before the writer is opened: H5MDWriter truncates an earlier trajectory
     check_run(state, scene.params, scene.steps, save_every=scene.save_every)
     h5md, png = _output_names(scene.h5md, scene.png)
+    check_out_dir(out_dir)  # an existing file raised FileExistsError from mkdir
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     h5_path = out / h5md
