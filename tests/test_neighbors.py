@@ -41,6 +41,28 @@ def test_pairs_equal_brute_force(dim, periodic, box_side):
     assert _pairs(nbrs.idx, n) == _brute(pos, 1.0, box, periodic)
 
 
+@pytest.mark.parametrize("dim, periodic, box_side", [(3, False, 1e9), (2, False, 1e12), (3, True, 400.0)])
+def test_a_box_far_larger_than_the_particles_gets_a_coarser_grid_and_the_same_pairs(dim, periodic, box_side):
+    """A free-space box 1e9 across with cutoff 1 asked numpy for 1e27 cell counts (an exabyte MemoryError); the grid
+    is capped at nbr.max_cells(N) cells, each larger than the cutoff, and finds the same pairs."""
+    rng = np.random.default_rng(dim)
+    n = 60
+    box = np.full(dim, box_side)
+    pos = rng.uniform(0.0, 4.0, (n, dim))  # near the origin: float32 positions at 5e8 would be 32 apart
+    disp = space.periodic(jnp.asarray(box))[0] if periodic else space.free()[0]
+    nbrs = nbr.neighbor_list(disp, box, 0.8, 0.2, periodic=periodic).allocate(jnp.asarray(pos))
+    grid = nbrs.update_fn.grid
+    assert grid.n_cells <= nbr.max_cells(n) and min(grid.cell_size) >= 1.0
+    assert not nbrs.did_buffer_overflow
+    assert _pairs(nbrs.idx, n) == _brute(pos, 1.0, box, periodic)
+
+
+@pytest.mark.parametrize("side", [float("nan"), float("inf"), 0.0])
+def test_a_box_side_that_is_not_finite_and_positive_is_refused(side):
+    with pytest.raises(nbr.ParameterError, match=r"box side lengths must be finite and > 0"):
+        nbr.neighbor_list(space.free()[0], np.array([side, 1.0]), 0.2, 0.05).allocate(jnp.zeros((3, 2)))
+
+
 def test_matches_jax_md_and_flags_overflow():
     rng = np.random.default_rng(0)
     box = 6.0

@@ -211,6 +211,13 @@ _neighbour_counts_jit = jax.jit(neighbour_counts, static_argnames=("grid", "cuto
 _HOST_TABLE_ELEMENTS = 1 << 22
 
 
+def max_cells(n_particles: int) -> int:
+    """Most cells a grid gets: 8 per particle plus 4096, far above what a packing or an MD liquid needs (a
+    dense packing has about two cells per particle at cell size = cutoff), so only a box much larger than the
+    particles' extent is coarsened."""
+    return 8 * int(n_particles) + 4096
+
+
 def _cell_ids_host(position: np.ndarray, grid: CellGrid) -> np.ndarray:
     """:func:`_linear` of :func:`_cell_coords` in numpy (same float ops in the position's dtype): no device program."""
     dtype = position.dtype
@@ -387,12 +394,20 @@ def neighbor_list(
     box_arr = np.asarray(box, dtype=np.float64)
     cutoff = float(r_cutoff + dr_threshold)
 
-    def make_grid(dim: int, cell_capacity: int) -> CellGrid:
+    def make_grid(dim: int, cell_capacity: int, n_particles: int) -> CellGrid:
         sides = np.broadcast_to(box_arr, (dim,)).astype(np.float64)
-        if np.any(sides <= 0):
-            raise ParameterError(f"box side lengths must be > 0; got {sides}")
+        if not np.all(np.isfinite(sides) & (sides > 0)):  # NaN passed "<= 0"; inf gave an unbounded grid
+            raise ParameterError(f"box side lengths must be finite and > 0; got {sides}")
         is_periodic = _detect_periodic(displacement_fn, sides) if periodic is None else bool(periodic)
-        per_side = np.maximum(np.floor(sides / cutoff).astype(int), 1)
+        per_side = np.maximum(np.floor(sides / cutoff), 1.0)
+        limit = max_cells(n_particles)
+        if np.prod(per_side) > limit:
+            # a free-space box far larger than the particles' extent (1e9 across, cutoff 1: 1e18 cells) asked numpy
+            # for exabytes; cells larger than the cutoff stay correct (more candidates per cell, nothing missed)
+            per_side = np.maximum(np.floor(per_side / (np.prod(per_side) / limit) ** (1.0 / dim)), 1.0)
+            while np.prod(per_side) > limit:
+                per_side = np.maximum(per_side - (per_side == per_side.max()), 1.0)
+        per_side = per_side.astype(int)
         start = np.zeros(dim) if origin is None else np.broadcast_to(np.asarray(origin, float), (dim,))
         return CellGrid(
             origin=tuple(float(v) for v in start),
@@ -407,7 +422,7 @@ def neighbor_list(
             raise TypeError(f"unexpected keyword arguments to neighbour allocate: {sorted(kwargs)}")
         position = jnp.asarray(position)
         n_particles, dim = position.shape
-        probe = make_grid(dim, 1)
+        probe = make_grid(dim, 1, n_particles)
         ids = _cell_ids_host(np.asarray(position), probe)
         max_cell = int(np.bincount(ids, minlength=probe.n_cells).max()) if n_particles else 1
         # headroom for density fluctuations: ~2 Poisson standard deviations beyond the multiplier
