@@ -32,14 +32,20 @@ def test_lognormal_median_and_truncation():
     assert abs(np.median(r) / 0.01 - 1) < 0.03
 
 
-def test_sieve_curve_is_reproduced_by_mass():
-    sizes = [1.0, 2.0, 4.0, 8.0]
-    passing = [0.0, 0.2, 0.6, 1.0]
+@pytest.mark.parametrize("sizes, passing", [
+    ([1.0, 2.0, 4.0, 8.0], [0.0, 0.2, 0.6, 1.0]),
+    # intervals of different size ratios: weighting by the mean of d^-3 gave 0.212 for 0.5, and 0.113 / 0.401
+    ([1.0, 2.0, 10.0], [0.0, 0.5, 1.0]),
+    ([0.1, 0.2, 0.5, 2.0], [0.0, 0.2, 0.6, 1.0]),
+])
+def test_sieve_curve_is_reproduced_by_mass(sizes, passing):
     r = generate.radii_from_sieve(200000, sizes, passing, seed=0)
     d = 2 * r
     mass = d**3
+    # the mass fractions are carried by the few largest particles: their spread over seeds is up to 0.007 (sizes
+    # [1, 2, 10]); 0.025 is 3.5 of those, far below the 0.09-0.29 of the d^-3 weighting
     for s, p in zip(sizes[1:-1], passing[1:-1]):
-        assert abs(mass[d <= s].sum() / mass.sum() - p) < 0.01
+        assert abs(mass[d <= s].sum() / mass.sum() - p) < 0.025
 
 
 def test_bad_generator_input():

@@ -124,8 +124,9 @@ def radii_from_sieve(n: int, sizes: Sequence[float], passing: Sequence[float], s
       passing: cumulative fraction passing each sieve, non-decreasing, 0 ... 1.
       by: "mass" (the usual grading curve: fraction of mass) or "number".
 
-    Within each sieve interval the diameter is log-uniform.  A mass-based curve
-    is converted to numbers by weighting with d^-3.
+    Within each sieve interval the diameter is log-uniform (by number).  A mass-based
+    curve is converted to numbers by dividing each interval's mass fraction by its
+    mean d^3 (spheres: mass ~ d^3).
     """
     check_integer("n", n, 1)
     sizes = np.asarray(sizes, float)
@@ -143,9 +144,11 @@ def radii_from_sieve(n: int, sizes: Sequence[float], passing: Sequence[float], s
     fractions = np.diff(passing) / (passing[-1] - passing[0])
     lo, hi = sizes[:-1], sizes[1:]
     if by == "mass":
-        # mean of d^-3 over a log-uniform interval
-        mean_inv_cube = (lo**-3 - hi**-3) / (3.0 * np.log(hi / lo))
-        fractions = fractions * mean_inv_cube
+        # number ~ mass / (mean particle mass): the mean of d^3 over a log-uniform interval.  Weighting by the
+        # mean of d^-3 instead agrees only when every interval has the same size ratio: sizes [1, 2, 10] with
+        # 50 % passing 2 gave 21 % passing
+        mean_cube = (hi**3 - lo**3) / (3.0 * np.log(hi / lo))
+        fractions = fractions / mean_cube
         fractions /= fractions.sum()
     rng = np.random.default_rng(seed)
     bins = rng.choice(len(fractions), size=int(n), p=fractions)
