@@ -53,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import ParameterError, check_positive, check_range, pytree_dataclass, static_field
+from particlejax.core import clock
 from particlejax.core.pytree import fit_buffer_widths
 from particlejax.dem.init import init
 from particlejax.dem.params import split
@@ -625,13 +626,15 @@ def clump_step(state: ClumpState, params) -> ClumpState:
         from particlejax.dem.mesh import advance
 
         meshes = advance(dataclasses.replace(meshes, history=result.mesh_history), dt)
+    time, time_error = clock.advance(peb.time, peb.time_error, dt)
     pebbles = dataclasses.replace(
         peb,
         position=position[state.body] + new_arms,
         velocity=velocity[state.body] + _spin_cross(new_omega[state.body], new_arms, dim),
         angular_velocity=new_omega[state.body] if peb.angular_velocity is not None else None,
         shear=result.shear, wall_shear=result.wall_shear, rolling=result.rolling, wall_rolling=result.wall_rolling,
-        bonds=bonds, walls=walls, servo=servo, meshes=meshes, time=peb.time + dt, step_count=peb.step_count + 1,
+        bonds=bonds, walls=walls, servo=servo, meshes=meshes, time=time, time_error=time_error,
+        step_count=peb.step_count + 1,
         overflow=peb.overflow | (neighbors.did_buffer_overflow != 0))
     return dataclasses.replace(new, pebbles=pebbles)
 

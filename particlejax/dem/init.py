@@ -332,6 +332,7 @@ def init(
         wall_shear=wall_shear,
         dt=jnp.asarray(dt, dtype=float),
         time=jnp.zeros((), dtype=float),
+        time_error=jnp.zeros((), dtype=float),
         step_count=jnp.zeros((), dtype=jnp.int32),
         overflow=jnp.zeros((), bool),
         config=config,

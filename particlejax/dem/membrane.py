@@ -369,7 +369,8 @@ def add_membrane(state: DEMState, params, pressure, *, radius: float | None = No
                              bond_mask=mask, stiffness_scale=stiffness_scale, loop=True, end_wall=[0, 1, 1, 0],
                              loaded_ends=ends == "sliding")  # a sliding end's load: its y part falls on the fixed axis
     membrane = jax.tree_util.tree_map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, membrane)
-    out = dataclasses.replace(fresh, **replace, bonds=bonds, membrane=membrane, time=state.time, step_count=state.step_count,
+    out = dataclasses.replace(fresh, **replace, bonds=bonds, membrane=membrane, time=state.time,
+                              time_error=state.time_error, step_count=state.step_count,
                               allow_unstable_dt=bool(allow_unstable_dt))
     check_time_step(out, params, allow_unstable_dt)
     return out

@@ -64,7 +64,7 @@ import numpy as np
 from jax.custom_derivatives import CustomVJPPrimal, SymbolicZero
 from jax_md import partition
 
-from particlejax.core import native_build
+from particlejax.core import clock, native_build
 from particlejax.core.native_build import NativeBuildError  # noqa: F401  (re-exported: tests and callers catch it here)
 from particlejax.core.runner import scan_steps
 from particlejax.core.validation import check_integer
@@ -339,6 +339,7 @@ def _assemble(state, outs, steps: int):
             alpha = alpha[:, 0]
     error = partition.PartitionError(nb.error.code | flags[1].astype(nb.error.code.dtype))
     neighbors = dataclasses.replace(nb, idx=idx, reference_position=reference, error=error)
+    time, time_error = clock.advance_repeated(state.time, state.time_error, state.dt, steps)
     new_walls = walls
     if walls is not None:
         new_walls = dataclasses.replace(walls, point=_repeat_add(walls.point, walls.velocity * state.dt, steps))
@@ -353,7 +354,8 @@ def _assemble(state, outs, steps: int):
         shear=shear if friction else None,
         walls=new_walls,
         wall_shear=wall_shear if wall_friction else None,
-        time=_repeat_add(state.time, state.dt, steps),
+        time=time,
+        time_error=time_error,
         step_count=state.step_count + steps,
         overflow=state.overflow | (neighbors.did_buffer_overflow != 0),
     )

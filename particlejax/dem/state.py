@@ -150,6 +150,9 @@ class DEMState:
     # (N, dim) bool, per-axis kinematics (None: none): a True component keeps its velocity, the others are
     # integrated; such a particle is not in ``fixed`` (it moves) and rotates freely.  ``dem.init(fixed=(N, dim))``.
     fixed_axes: jax.Array | None = None
+    # Kahan compensation of ``time`` (particlejax.core.clock): a plain float32 time + dt per step ran 1.9 % slow
+    # over 2e6 steps; None (a state built by hand) falls back to the plain add
+    time_error: jax.Array | None = None
     # dem.init(allow_unstable_dt=True): the time step was not checked, so check_params does not check it
     # against a run's parameters either (static: it changes no traced array)
     allow_unstable_dt: bool = static_field(False)

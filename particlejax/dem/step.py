@@ -15,6 +15,7 @@ import jax.numpy as jnp
 
 from typing import NamedTuple
 
+from particlejax.core import clock
 from particlejax.core.precision import require_scope
 from particlejax.core.runner import scan_steps
 from particlejax.core.validation import ParameterError, check_integer
@@ -372,6 +373,7 @@ def step(state: DEMState, params) -> DEMState:
         from particlejax.dem.mesh import advance
 
         meshes = advance(dataclasses.replace(meshes, history=result.mesh_history), state.dt)
+    time, time_error = clock.advance(state.time, state.time_error, state.dt)
     return dataclasses.replace(
         state,
         position=position,
@@ -387,7 +389,8 @@ def step(state: DEMState, params) -> DEMState:
         bonds=result.bonds,
         servo=servo,
         meshes=meshes,
-        time=state.time + state.dt,
+        time=time,
+        time_error=time_error,
         step_count=state.step_count + 1,
         overflow=state.overflow | (neighbors.did_buffer_overflow != 0),
     )

@@ -395,7 +395,7 @@ class State:
     g: Any
     geometry: Geometry
     step_count: jax.Array
-    time: jax.Array
+    time: jax.Array  # lattice time in steps: step_count as a float (not a float sum, which stops at 2^24 in float32)
     forcing: jax.Array  # (body_force x, y, gravity x, y, sc_coupling, sc_wall_density) of the last step, for frame()
     shan_chen: str = static_field("none")
 
@@ -818,7 +818,8 @@ def _step_xla(state: State, params: Params) -> State:
         f=tuple(new_sets[0]),
         g=None if state.g is None else tuple(new_sets[1]),
         step_count=state.step_count + 1,
-        time=state.time + 1.0,
+        # the lattice time is the step count: a float32 time + 1.0 stops at 2^24 = 16.8M steps
+        time=(state.step_count + 1).astype(state.time.dtype),
         forcing=_forcing_of(params, state.forcing.dtype),
     )
 

@@ -264,7 +264,7 @@ def advance(state, params, steps: int):
         state,
         f=f,
         step_count=state.step_count + steps,
-        time=state.time + float(steps),
+        time=(state.step_count + steps).astype(state.time.dtype),  # as lbm.step: the step count, not a float sum
         forcing=_forcing_record(params, state.forcing.dtype),
     )
 

@@ -27,6 +27,7 @@ from jax_md import partition
 from jax_md import simulate as jmd_simulate
 
 from particlejax.core import ParameterError, check_integer, check_positive, check_range, pytree_dataclass, replace, static_field
+from particlejax.core import clock
 from particlejax.core import neighbors as _neighbors
 from particlejax.core.pytree import fit_buffer_widths
 from particlejax.core.precision import require_scope
@@ -214,6 +215,7 @@ class MDState:
     key: jax.Array
     step_count: jax.Array
     time: jax.Array
+    time_error: jax.Array  # Kahan compensation of `time` (particlejax.core.clock): float32 time + dt drifts
     rebuilds: jax.Array
     overflow: jax.Array
     reference_energy: jax.Array  # total energy at init (NaN when a thermostat is used): the NVE health check
@@ -613,7 +615,8 @@ def init(
     if params.cutoff.tail_correction:
         tail_e, tail_p = _tail_jit(params.terms, params.cutoff, species, n_species, box)
     state = MDState(
-        position, velocity, force, mass, species, box, nbrs, pe, virial, chain, key, zero_i, jnp.zeros((), f), zero_i,
+        position, velocity, force, mass, species, box, nbrs, pe, virial, chain, key, zero_i, jnp.zeros((), f),
+        jnp.zeros((), f), zero_i,
         jnp.asarray(nbrs.did_buffer_overflow, bool), jnp.asarray(reference, f), jnp.where(scale > 0, scale, 1.0).astype(f),
         jnp.asarray(tail_e, f), jnp.asarray(tail_p, f),
         n_species, 0.0 if skin is None else float(skin), float(capacity_multiplier), builder,
@@ -804,7 +807,8 @@ def step(state: MDState, params: MDParams) -> MDState:
     if state.tail_correction:  # the tail of these params, for frame()
         tail_e, tail_p = tail_corrections(params.terms, params.cutoff, _species_counts(state), _volume(state))
         state = replace(state, tail_energy=tail_e, tail_pressure=tail_p)
-    return replace(state, step_count=state.step_count + 1, time=state.time + dt)
+    time, time_error = clock.advance(state.time, state.time_error, dt)
+    return replace(state, step_count=state.step_count + 1, time=time, time_error=time_error)
 
 
 def nose_hoover_invariant(state: MDState, params: MDParams):

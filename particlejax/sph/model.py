@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import pytree_dataclass, static_field, replace
+from particlejax.core import clock, pytree_dataclass, static_field, replace
 from particlejax.core.pytree import fit_buffer_widths
 from particlejax.core.precision import require_param_dtypes, require_scope, safe_sqrt
 from particlejax.sph.kernels import Kernel
@@ -200,6 +200,7 @@ class State:
     nbrs: object  # jax-md NeighborList (Dense)
     step_count: jax.Array
     time: jax.Array
+    time_error: jax.Array  # Kahan compensation of `time` (particlejax.core.clock): float32 time + dt drifts
     dt_last: jax.Array
     closest_wall: jax.Array  # (n_fluid,): closest approach of each fluid particle to a wall particle so far (inf: none)
     # (n_fluid,) with continuity density: S_a = Σ_b m_b W_ab (self term included) at `position`, from the last pass
@@ -801,6 +802,7 @@ def step(state: State, params: Params) -> State:
     acc = state.acceleration.at[:nf].set(acc_f)
     corr = state.velocity_correction.at[:nf].set(corr_f)
     v = v_half + jnp.where(fluid, 0.5 * dt * acc, 0.0)
+    time, time_error = clock.advance(state.time, state.time_error, dt)
     return replace(
         state,
         position=x,
@@ -811,7 +813,8 @@ def step(state: State, params: Params) -> State:
         velocity_correction=corr,
         nbrs=nbrs,
         step_count=state.step_count + 1,
-        time=state.time + dt,
+        time=time,
+        time_error=time_error,
         dt_last=dt,
         closest_wall=jnp.minimum(state.closest_wall, jax.lax.stop_gradient(closest)),
         kernel_sum=kernel_sum,

@@ -493,6 +493,7 @@ class Scene:
             nbrs=nbrs,
             step_count=jnp.zeros((), jnp.int32),
             time=jnp.zeros((), dtype),
+            time_error=jnp.zeros((), dtype),
             dt_last=jnp.zeros((), dtype),
             closest_wall=jnp.full((cfg.n_fluid,), jnp.inf, dtype),
             kernel_sum=jnp.zeros((cfg.n_fluid if cfg.density == "continuity" else 0,), dtype),  # set by initialise_forces
