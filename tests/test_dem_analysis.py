@@ -38,6 +38,18 @@ def test_stress_of_a_known_two_contact_configuration():
     assert z["coordination"] == pytest.approx(4.0 / 3.0) and z["rattlers"] == 2
 
 
+def test_porosity_needs_a_volume_in_free_space():
+    """Without box walls or a periodic box the default volume was config.box, the neighbour grid's extent: two discs
+    gave 0.2146 from a grid box of 2 x 1.  Now refused, as love_weber_stress refuses it; a given volume works."""
+    params = dem.LinearContact.create(normal_stiffness=K, gravity=(0.0, 0.0))
+    state = dem.init([[0.0, 0.0], [1.0, 0.0]], 0.5, params, dt=1e-4)
+    with pytest.raises(ParameterError, match="volume is required without box walls or a periodic box"):
+        analysis.porosity(state)
+    assert analysis.porosity(state, volume=4.0) == pytest.approx(1 - 2 * math.pi * 0.25 / 4.0, rel=1e-6)
+    with pytest.raises(ParameterError, match=r"volume must be in \(0, inf\)"):
+        analysis.porosity(state, volume=0.0)
+
+
 def test_wall_contacts_enter_the_stress_with_their_arms():
     """A disc squeezed between two walls: sigma_yy = F (2R - u) / V with F = k u from each wall... counted once per wall arm."""
     params = dem.LinearContact.create(normal_stiffness=K, gravity=(0.0, 0.0))

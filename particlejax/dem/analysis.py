@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError, check_integer
+from particlejax.core import ParameterError, check_integer, check_range
 from particlejax.dem.contact import contact_response, spin_velocity
 from particlejax.dem.params import split
 from particlejax.dem.state import DEMState, Walls
@@ -289,7 +289,8 @@ def coordination_number(state: DEMState, params, include_bonds: bool = False) ->
 
 
 def porosity(state: DEMState, volume: float | None = None) -> float:
-    """1 - (volume of the particles) / ``volume`` (default: the box walls' or the periodic box's).
+    """1 - (volume of the particles) / ``volume`` (default: the box walls' or the periodic box's; required
+    otherwise).
 
     A clump sample (:class:`~particlejax.dem.clumps.ClumpState`) counts each clump's own solid volume
     (``state.volume``: the union of its overlapping pebbles), not the pebbles' sum."""
@@ -300,7 +301,12 @@ def porosity(state: DEMState, volume: float | None = None) -> float:
         clump_volume = np.asarray(state.volume, float)
         state = state.pebbles
     if volume is None:
+        if state.walls is None and not state.config.periodic:
+            # as love_weber_stress: config.box is only the neighbour grid's extent in free space (two discs
+            # gave 0.21 from a grid box of 2 x 1)
+            raise ParameterError("volume is required without box walls or a periodic box")
         volume = box_volume(state.walls) if state.walls is not None else float(np.prod(state.config.box))
+    check_range("volume", volume, 0.0, None, low_inclusive=False)
     if clump_volume is not None:
         return float(1.0 - np.sum(clump_volume) / volume)
     r = np.asarray(state.radius, float)
