@@ -327,6 +327,19 @@ def test_compression_checks_each_points_time_step_and_gives_nan_curves_after_an_
         scenes.compression(**kw, capacity_multiplier=0.5)
 
 
+def test_an_ensemble_of_compression_packings_starts_each_under_its_own_top_wall():
+    """n_packings > 1 put every packing's top wall at packing 0's prepared height, squeezing or releasing the
+    others before the test (sigma_yy 3.5 -> 5.0 and 5.5 -> 3.2 at the start, from an audit)."""
+    model = scenes.compression(n_side=3, n_packings=2, load_time=0.1, n_points=12)
+    truth = model.truth
+    tops = [scenes._prepare(3, p, 0.5, 0.1, truth["normal_stiffness"], model.setup["dt"], 5.0, radius_seed=0)[3]
+            for p in range(2)]
+    walls = np.asarray(model.setup["state"].walls.point)  # (packings, 4 walls, 2): the top wall is the last
+    np.testing.assert_allclose(walls[:, 3, 1], tops, rtol=1e-6)
+    assert np.ptp(tops) > 1e-3  # the packings' heights differ: a shared wall would not sit on all of them
+    assert model.setup["height"] == pytest.approx(np.mean(tops)) and model.setup["heights"] == pytest.approx(tops)
+
+
 def test_a_start_whose_loss_is_nan_stops_unconverged_and_says_why():
     space = spaces.ParameterSpace([spaces.Parameter("k", 0.0, math.inf, "log")])
     loss = lambda v: jnp.where(v["k"] > 5.0, jnp.nan, jnp.log(v["k"] / 2.0) ** 2)  # noqa: E731

@@ -357,6 +357,9 @@ def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: 
     (force per unit length, 2D); ``setup["strain"]`` is the axial strain at ``x``.
     With ``n_packings > 1`` the test runs (vmapped) on that many packings
     (seeds ``seed ... seed + n_packings - 1``) and the curves are ensemble means.
+    Each packing starts under its own top wall at its prepared height
+    (``setup["heights"]``); all top walls then travel the same distance, and
+    ``setup["height"]`` (their mean) converts it to the strain.
 
     ``capacity_multiplier`` and ``min_neighbours`` size the neighbour table as in
     :func:`particlejax.dem.init`; inside the compiled curves it cannot grow.  A run
@@ -388,17 +391,21 @@ def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: 
                                    normal_damping=truth["normal_damping"], friction=truth["friction"], gravity=(0.0, 0.0))
     # dt is checked against a contact 5x stiffer than the truth (the optimiser may wander)
     stiff = dem.LinearContact.create(normal_stiffness=5 * truth["normal_stiffness"], friction=truth["friction"], gravity=(0.0, 0.0))
-    samples, height = [], None
+    samples = []
     for p in range(n_packings):
         position, radius, width, top = _prepare(n_side, seed + p, r_mean, poly, truth["normal_stiffness"], dt, pressure,
                                                 radius_seed=seed)
-        height = top if height is None else height
-        samples.append((position, radius))
-    walls = dem.make_walls([[0.0, 0.0], [width, 0.0], [0.0, 0.0], [0.0, height]],
-                           [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+        samples.append((position, radius, top))
+    # each packing starts under its own top wall, where its preparation left it: one shared wall (packing 0's
+    # height) squeezed or released the others before the test (sigma_yy 3.5 -> 5.0 and 5.5 -> 3.2 at the start)
+    heights = [top for _, _, top in samples]
+    height = float(np.mean(heights))  # of the strain axis; the packings' heights differ by a fraction of a percent
+    grid_height = max(heights) * 1.05  # the neighbour grid (static config) is shared by the stacked ensemble
 
-    def build(position, radius, **capacity):
-        return dem.init(position, radius, stiff, dt=dt, density=1.0, walls=walls, box=(width, height * 1.05),
+    def build(position, radius, top, **capacity):
+        walls = dem.make_walls([[0.0, 0.0], [width, 0.0], [0.0, 0.0], [0.0, top]],
+                               [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+        return dem.init(position, radius, stiff, dt=dt, density=1.0, walls=walls, box=(width, grid_height),
                         origin=(0.0, 0.0), rotation=True, friction=True, max_initial_overlap=0.2, **capacity)
 
     states = [build(*sample, capacity_multiplier=capacity_multiplier, min_neighbours=min_neighbours) for sample in samples]
@@ -464,7 +471,7 @@ def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: 
     return CurveModel("compression", space, x, "time", "s", {"axial_stress": "N/m", "lateral_stress": "N/m"},
                       curves, truth, initial,
                       {"n_steps": n_load + n_unload, "dt": dt, "save_every": save_every, "n_side": n_side,
-                       "n_packings": n_packings, "width": width, "height": height, "wall_speed": speed,
+                       "n_packings": n_packings, "width": width, "height": height, "heights": heights, "wall_speed": speed,
                        "strain": travel / height, "state": ensemble, "template": ref, "shear_ratio": shear_ratio,
                        "seed": seed, "n_load": n_load, "n_unload": n_unload}, batch_curves,
                       _stable_time_step_check("compression", ensemble, contact, dt))
