@@ -232,6 +232,34 @@ def test_large_initial_overlap_is_refused_by_default_and_pushes_apart_elasticall
         np.testing.assert_allclose(v[1] - v[0], fraction * RADIUS * omega, rtol=1e-3)
 
 
+def test_hertz_dt_above_half_the_rayleigh_step_is_refused_and_creates_energy_when_forced():
+    """Hertz contacts had no cap below the Rayleigh step: two undamped soft spheres (G = 1 MPa, R = 1 cm, 2 m/s
+    head-on) were accepted at 0.95 of it and rebounded with e = 2.45.  Above HERTZ_DT_FRACTION = 0.5 dem.init
+    refuses; at 0.5 the rebound is elastic to about 1 %."""
+    from particlejax.dem.init import HERTZ_DT_FRACTION
+    from particlejax.dem.timestep import rayleigh_time_step
+
+    radius, density, speed = 0.01, 2500.0, 2.0
+    hertz = dem.HertzMindlin.create(shear_modulus=1e6, poisson_ratio=0.3, gravity=(0.0, 0.0, 0.0))
+    rayleigh = float(rayleigh_time_step(radius, density, 1e6, 0.3))
+
+    def collide(fraction, **kw):
+        gap = 0.02 * radius
+        state = dem.init([[-radius - gap / 2, 0.0, 0.0], [radius + gap / 2, 0.0, 0.0]], radius, hertz,
+                         dt=fraction * rayleigh, density=density, velocity=[[speed / 2, 0, 0], [-speed / 2, 0, 0]],
+                         friction=False, rotation=False, box=[0.2, 0.1, 0.1], origin=[-0.1, -0.05, -0.05], **kw)
+        n = int(round(8 * radius / speed / state.dt)) + 50
+        final = jax.jit(lambda s: jax.lax.fori_loop(0, n, lambda _, x: dem.step(x, hertz), s))(state)
+        v = np.asarray(final.velocity, float)[:, 0]
+        return (v[1] - v[0]) / speed
+
+    assert HERTZ_DT_FRACTION == 0.5
+    with pytest.raises(ParameterError, match=r"0\.60 of the Rayleigh time step .*creates energy.*allowed: 0 < dt <= 0\.5"):
+        collide(0.6)
+    assert collide(0.5) == pytest.approx(1.0, abs=0.02)
+    assert collide(0.95, allow_unstable_dt=True) > 1.5  # what the refusal prevents
+
+
 def test_dt_at_and_above_critical_is_refused_with_dt_and_the_critical_value():
     params = dem.LinearContact.create(normal_stiffness=1e6, normal_damping=0.3)
     crit = _pair_critical_dt(params)

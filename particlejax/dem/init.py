@@ -22,6 +22,11 @@ from particlejax.dem.timestep import critical_time_step
 # (measured restitution up to 2.5 at 0.6-1.0 of critical, docs/dem.md
 # "Extremes and specialisation"); up to 0.5 it never gains more than ~5%.
 LINEAR_DT_FRACTION = 0.5
+# The same cap on the Hertz-Mindlin contact's Rayleigh time step: it is a wave-speed bound, not the stiffening
+# Hertz spring's period, and a fast collision is short.  Two undamped soft spheres (G = 1 MPa, R = 1 cm) meeting
+# at 2 m/s rebounded with e = 1.011 at 0.5 of it and 2.45 at 0.95 (accepted before); practice (EDEM, LIGGGHTS'
+# check/timestep/gran) is 0.1-0.4.  A faster impact shortens the contact further (t_c ~ v^-1/5).
+HERTZ_DT_FRACTION = 0.5
 
 
 def make_walls(points, normals, velocities=None) -> Walls:
@@ -445,6 +450,13 @@ def check_time_step(state: DEMState, params, allow_unstable_dt: bool = False) ->
             f"then opens and closes within {math.pi / 2 * crit / dt:.1f} steps and creates energy (restitution "
             f"above 1); allowed: 0 < dt <= {LINEAR_DT_FRACTION} * critical = {LINEAR_DT_FRACTION * crit:.4g} "
             f"(0.02-0.1 of critical for 1% restitution); reduce dt, or pass allow_unstable_dt=True to override"
+        )
+    if not isinstance(contact, LinearContact) and dt > HERTZ_DT_FRACTION * crit:
+        raise ParameterError(
+            f"dt = {dt:.4g} is {dt / crit:.2f} of the Rayleigh time step {crit:.4g}: a fast Hertz collision then "
+            f"lasts a few steps and creates energy (restitution 2.45 at 0.95 for a 2 m/s impact); allowed: "
+            f"0 < dt <= {HERTZ_DT_FRACTION} * Rayleigh = {HERTZ_DT_FRACTION * crit:.4g} (0.1-0.4 is common "
+            f"practice); reduce dt, or pass allow_unstable_dt=True to override"
         )
     return crit
 
