@@ -35,7 +35,22 @@ def test_stress_of_a_known_two_contact_configuration():
     counts = analysis.contact_counts(state, params)
     assert counts["compressive"] == 2 and counts["tensile"] == 0
     z = analysis.coordination_number(state, params)
-    assert z["coordination"] == pytest.approx(4.0 / 3.0) and z["rattlers"] == 2
+    # 1 and 2 have one contact each: rattlers; then 0 has no non-rattler partner left: a rattler too
+    assert z["coordination"] == pytest.approx(4.0 / 3.0) and z["rattlers"] == 3 and z["mechanical_coordination"] == 0.0
+
+
+def test_load_bearing_discs_against_walls_are_not_rattlers():
+    """A column of 3 discs squeezed between floor and lid carries the same force in every contact; before, wall
+    contacts were not counted and the result was 2 rattlers and a mechanical Z of 0."""
+    params = dem.LinearContact.create(normal_stiffness=1e3, gravity=(0.0, 0.0))
+    d = 0.01
+    top = 3.0 - 4 * d
+    state = dem.init([[1.5, 0.5 - d + i * (1 - d)] for i in range(3)], 0.5, params, dt=1e-4,
+                     walls=dem.box_walls([0.0, 0.0], [3.0, top]), friction=False, rotation=False)
+    np.testing.assert_allclose(analysis.wall_contact_list(state, params)["normal_force"], 1e3 * d, rtol=1e-3)
+    z = analysis.coordination_number(state, params)
+    assert z["rattlers"] == 0 and z["contacts"] == 2
+    assert z["mechanical_coordination"] == pytest.approx(4.0 / 3.0) and z["coordination"] == pytest.approx(4.0 / 3.0)
 
 
 def test_porosity_needs_a_volume_in_free_space():

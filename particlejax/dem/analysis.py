@@ -269,19 +269,32 @@ def fabric(normals: np.ndarray, weights: np.ndarray | None = None) -> dict[str, 
 
 
 def coordination_number(state: DEMState, params, include_bonds: bool = False) -> dict[str, float]:
-    """Z = 2 N_c / N_p and the mechanical coordination number (rattlers with < 2 contacts removed)."""
+    """Z = 2 N_c / N_p and the mechanical coordination number over the non-rattlers.
+
+    N_c counts particle-particle contacts.  A rattler has fewer than 2 contacts with walls and non-rattlers;
+    its removal can make a neighbour a rattler, so it is repeated until none is left.  Wall contacts count
+    for this test (a disc held between a floor and a neighbour carries load), not in Z or the mechanical Z.
+    Before, walls were left out and one pass was made: a loaded column of discs between floor and lid had
+    "2 rattlers" and a mechanical Z of 0, and a disc whose only partners were rattlers stayed active."""
     c = contact_list(state, params)
     pairs = {(int(a), int(b)) for a, b in zip(c["i"], c["j"])}
     if include_bonds and state.bonds is not None:
         b = bond_list(state, params)
         pairs |= {(int(min(a, q)), int(max(a, q))) for a, q in zip(b["i"], b["j"])}
     n = state.n_particles
-    count = np.zeros(n, int)
-    for a, b in pairs:
-        count[a] += 1
-        count[b] += 1
     z = 2.0 * len(pairs) / n
-    active = count >= 2
+    on_walls = np.bincount(wall_contact_list(state, params)["particle"].astype(int), minlength=n)
+    active = np.ones(n, bool)
+    while True:
+        count = on_walls.copy()
+        for a, b in pairs:
+            if active[a] and active[b]:
+                count[a] += 1
+                count[b] += 1
+        still = active & (count >= 2)
+        if np.array_equal(still, active):
+            break
+        active = still
     # mechanical: contacts between non-rattlers only
     mech_pairs = [(a, b) for a, b in pairs if active[a] and active[b]]
     z_m = 2.0 * len(mech_pairs) / max(int(active.sum()), 1)
