@@ -101,6 +101,8 @@ def test_a_start_that_rounds_onto_a_logit_bound_is_refused_and_works_in_float64(
     ("bouncing_sphere", dict(dt=0.0), r"dt must be in \(0, inf\)"),
     ("bouncing_sphere", dict(save_every=0), r"save_every must be an integer >= 1"),
     ("bouncing_sphere", dict(duration=-1.0), r"duration must be in \(0, inf\)"),
+    ("bouncing_sphere", dict(drop_height=-1.0), r"drop_height must be in \[0.1, inf\)"),  # named the box before
+    ("bouncing_sphere", dict(radius=0.0), r"radius must be in \(0, inf\)"),
     ("bouncing_sphere", dict(truth={"restitution": 1.5, "normal_stiffness": 2e4}), r"truth: restitution must be in \(0.05, 0.995\)"),
 ])
 def test_scenes_refuse_bad_settings_naming_the_parameter_and_range(scene, kwargs, message):

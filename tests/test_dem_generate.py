@@ -77,6 +77,11 @@ def test_bad_generator_input():
         (lambda: generate.hexagonal_lattice([0, 3], 1.0), r"counts must be 2 integers >= 1; got \[0"),
         (lambda: generate.hexagonal_lattice([-1, 3], 1.0), r"counts must be 2 integers >= 1"),
         (lambda: generate.hexagonal_lattice([2, 2], 1.0, origin=[0.0]), r"origin must have 2 coordinates"),
+        (lambda: generate.cubic_lattice([2, 2], 1.0, jitter=0.1, jitter_axes=[5]), r"jitter_axes must be distinct axis indices in \[0, 1\]"),
+        (lambda: generate.cubic_lattice([2, 2], 1.0, jitter=0.1, jitter_axes=[0.5]), r"jitter_axes must be distinct axis indices"),
+        (lambda: generate.radii_uniform(3, 0.1, 0.2, seed=-1), r"seed must be an integer >= 0; got -1"),
+        (lambda: generate.radii_from_sieve(3, [1.0, 2.0], [0.0, 1.0], seed=1.5), r"seed must be an integer >= 0; got 1.5"),
+        (lambda: generate.random_packing(np.array([0.1]), [0, 0], [1, 1], seed=-3), r"seed must be an integer >= 0"),
     ],
 )
 def test_malformed_generator_input_is_refused_naming_it(make, match):

@@ -189,6 +189,9 @@ def bouncing_sphere(*, duration: float = 1.0, dt: float = 5e-4, save_every: int 
     check_positive("dt", dt)
     check_positive("duration", duration)
     check_integer("save_every", save_every, 1)
+    check_positive("radius", radius)
+    # the centre at or below the floor plane: the error named the box dem.init was given
+    check_range("drop_height", drop_height, radius, None)
     n_steps = int(round(duration / dt))
     n_steps -= n_steps % save_every
     if n_steps < save_every:

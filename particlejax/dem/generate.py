@@ -57,10 +57,26 @@ def cubic_lattice(counts: Sequence[int], spacing: float, origin: Sequence[float]
     grid = np.stack(np.meshgrid(*[np.arange(c) for c in counts], indexing="ij"), -1).reshape(-1, dim)
     pos = origin + spacing * grid
     if jitter > 0:
-        rng = np.random.default_rng(seed)
-        axes = list(range(dim)) if jitter_axes is None else list(jitter_axes)
+        rng = _rng(seed)
+        axes = list(range(dim)) if jitter_axes is None else _axes(jitter_axes, dim)
         pos[:, axes] += rng.uniform(-jitter, jitter, (pos.shape[0], len(axes)))
     return pos
+
+
+def _rng(seed) -> np.random.Generator:
+    """numpy's generator for ``seed``, refused unless a whole number >= 0 (numpy's own error named no argument)."""
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ParameterError(f"seed must be an integer >= 0; got {seed!r}")
+    return np.random.default_rng(int(seed))
+
+
+def _axes(axes, dim: int) -> list[int]:
+    """``jitter_axes``: distinct axis indices in [0, dim) (an IndexError or a float index before)."""
+    values = list(np.atleast_1d(np.asarray(axes)))
+    if not all(isinstance(a, (int, np.integer)) and not isinstance(a, (bool, np.bool_)) and 0 <= a < dim for a in values) \
+            or len(set(int(a) for a in values)) != len(values):
+        raise ParameterError(f"jitter_axes must be distinct axis indices in [0, {dim - 1}]; got {list(axes)!r}")
+    return [int(a) for a in values]
 
 
 def hexagonal_lattice(counts: Sequence[int], spacing: float, origin: Sequence[float] | None = None) -> np.ndarray:
@@ -82,7 +98,7 @@ def radii_uniform(n: int, r_min: float, r_max: float, seed: int = 0) -> np.ndarr
         raise ParameterError(f"r_max must be finite and >= r_min = {r_min}; got {r_max}")
     if r_max < r_min:
         raise ParameterError(f"r_max must be >= r_min = {r_min}; got {r_max}")
-    return np.random.default_rng(seed).uniform(r_min, r_max, int(n))
+    return _rng(seed).uniform(r_min, r_max, int(n))
 
 
 def radii_lognormal(n: int, median: float, sigma: float, r_min: float | None = None, r_max: float | None = None,
@@ -93,7 +109,7 @@ def radii_lognormal(n: int, median: float, sigma: float, r_min: float | None = N
     check_range("sigma", sigma, 0.0)
     if r_min is not None:  # a negative bound was accepted (radii are > 0 anyway)
         check_positive("r_min", r_min)
-    rng = np.random.default_rng(seed)
+    rng = _rng(seed)
     lo = 0.0 if r_min is None else r_min
     hi = np.inf if r_max is None else r_max
     if not lo < hi:
@@ -150,7 +166,7 @@ def radii_from_sieve(n: int, sizes: Sequence[float], passing: Sequence[float], s
         mean_cube = (hi**3 - lo**3) / (3.0 * np.log(hi / lo))
         fractions = fractions / mean_cube
         fractions /= fractions.sum()
-    rng = np.random.default_rng(seed)
+    rng = _rng(seed)
     bins = rng.choice(len(fractions), size=int(n), p=fractions)
     d = np.exp(rng.uniform(np.log(lo[bins]), np.log(hi[bins])))
     return 0.5 * d
@@ -178,7 +194,7 @@ def random_packing(radii: np.ndarray, lower: Sequence[float], upper: Sequence[fl
     side = upper - lower
     if np.any(side <= 2 * radii.max()):
         raise ParameterError(f"the box {side} must be larger than the largest diameter {2 * radii.max():.4g}")
-    rng = np.random.default_rng(seed)
+    rng = _rng(seed)
     order = np.argsort(-radii)
     cell = 2.0 * radii.max()
     n_cells = np.maximum((side // cell).astype(int), 1)
