@@ -13,7 +13,8 @@ parameters) on the relative perturbation ``theta = theta* + delta * scale`` with
 magnitude; a parameter exactly 0 uses its bound width (or 1 for unbounded) as ``scale`` instead.
 ``J^T J`` is then Jacobi-equilibrated (unit diagonal) before it is inverted, so that a parameter
 fitted near zero (a tiny column) is not cut off as round-off.  An ill-conditioned equilibrated
-``J^T J`` (condition number > 1e12: a parameter without effect, or two that only act together) gives a ``RuntimeWarning``; a parameter with no effect at all gets an infinite standard error.
+``J^T J`` (condition number > 1e12: a parameter without effect, or two that only act together) gives
+a ``RuntimeWarning``; a parameter with no effect at all gets an infinite standard error.
 ``method="hessian"`` uses the full Hessian of ``0.5 |r|^2`` (``jax.hessian``) instead.
 
 This is a *local* statement: it is meaningful when the loss is smooth near the
