@@ -445,6 +445,9 @@ def test_curve_loss_refuses_to_extrapolate_a_concrete_simulated_x():
     ("# c\ntime [s],height [m]\n0,0.5\n0.1,0.4,9\n", r"line 4: row has 3 columns, header has 2"),
     ("time [s]\n0\n1\n", r"line 1: needs an x column and at least one y column"),
     ("time [s],height [m]\n0,0.5\n0.1,abc\n", r"line 3: non-numeric row"),
+    # NaN and a non-increasing x were refused without the file's name or the row
+    ("time [s],height [m]\n0,0.5\n0.1,nan\n0.2,0.3\n", r"data row 2: target curve 'height' contains NaN or Inf"),
+    ("time [s],height [m]\n0,0.5\n0.2,0.4\n0.1,0.3\n", r"data row 3: target curve x \(time\) must be strictly increasing"),
 ])
 def test_bad_target_csv_files_name_the_file_and_line(tmp_path, text, match):
     path = tmp_path / "t.csv"

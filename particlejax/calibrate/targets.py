@@ -218,10 +218,16 @@ def load_curves(path: str | os.PathLike) -> dict[str, TargetCurve]:
     """Every y column of a CSV file as a :class:`TargetCurve`, keyed by column name."""
     header, data, comments = _read(path)
     (x_name, x_unit) = header[0]
-    return {
-        name: TargetCurve(data[:, 0], data[:, i], x_name, x_unit, name, unit, comments=comments)
-        for i, (name, unit) in enumerate(header[1:], start=1)
-    }
+    try:
+        return {
+            name: TargetCurve(data[:, 0], data[:, i], x_name, x_unit, name, unit, comments=comments)
+            for i, (name, unit) in enumerate(header[1:], start=1)
+        }
+    except ParameterError as exc:  # NaN or a non-increasing x: say which file (and data row) it is in
+        bad = np.nonzero(~np.all(np.isfinite(data), axis=1))[0]
+        rows = np.nonzero(np.diff(data[:, 0]) <= 0)[0] + 1 if not bad.size else bad
+        where = f", data row {int(rows[0]) + 1}" if rows.size else ""
+        raise ParameterError(f"{os.fspath(path)}{where}: {exc}") from None
 
 
 def load_csv(path: str | os.PathLike, y: str | None = None) -> TargetCurve:
