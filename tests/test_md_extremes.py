@@ -195,6 +195,8 @@ def test_run_refuses_a_cutoff_beyond_the_neighbour_list_and_invalid_dynamics():
      r"Coulomb method 'reaction_field' needs a cut-off, but the cut-off mode is 'none'"),
     (lambda: md.lorentz_berthelot([1.0, 1.2], [1.0, 0.8, 0.5]), r"sigma and epsilon must have one value per species each, "
                                                               r"of one length; got shapes \(2,\) and \(3,\)"),
+    (lambda: md.MDParams.create(md.LennardJones.create(), integrator="nose_hoover", chain_length=True),
+     r"chain_length must be an integer >= 1; got True"),  # was a chain of 1
 ])
 def test_params_that_would_run_other_physics_are_refused(make, match):
     with pytest.raises(ParameterError, match=match):

@@ -56,8 +56,8 @@ class MDParams:
             raise ParameterError(f"integrator must be one of {INTEGRATORS}; got {integrator!r}")
         for name, value in (("dt", dt), ("kT", kT), ("gamma", gamma), ("tau", tau)):
             _check_positive_scalar(name, value)
-        if not (isinstance(chain_length, int) and chain_length >= 1):
-            raise ParameterError(f"chain_length must be an integer >= 1; got {chain_length!r}")
+        check_integer("chain_length", chain_length, 1)  # the shared rule: True is not a chain of 1
+        chain_length = int(chain_length)
         if not isinstance(terms, (tuple, list)):
             terms = (terms,)
         cutoff = Cutoff() if cutoff is None else cutoff  # (`cutoff or Cutoff()` turned cutoff=0.0 into the default)
