@@ -80,4 +80,4 @@ def test_the_verify_command_refuses_a_json_path_it_cannot_write_before_running_a
     out = tmp_path / "missing" / "rows.json"
     assert cli.main(["verify", "sph", "--size", "small", "--json", str(out)]) == 2
     assert ran == [] and not out.exists()
-    assert f"--json {out}: directory {out.parent} does not exist" in capsys.readouterr().err
+    assert f"--json {str(out)!r}: directory {str(out.parent)!r} does not exist" in capsys.readouterr().err
