@@ -503,10 +503,7 @@ def check_clump_time_step(state: ClumpState, params, density=None, allow_unstabl
     with the linear law also above ``LINEAR_DT_FRACTION`` of it and with Hertz above ``HERTZ_DT_FRACTION``, as
     :func:`particlejax.dem.init.check_time_step`).
     Returns the estimate."""
-    import math
-
-    from particlejax.dem.init import HERTZ_DT_FRACTION, LINEAR_DT_FRACTION
-    from particlejax.dem.params import LinearContact
+    from particlejax.dem.init import check_dt_fraction
     from particlejax.dem.timestep import clump_critical_time_step
 
     crit = clump_critical_time_step(state, params, density)
@@ -518,16 +515,7 @@ def check_clump_time_step(state: ClumpState, params, density=None, allow_unstabl
             f"dt = {dt:.4g} is at or above the clumps' critical time step {crit:.4g} (body mass and principal inertia "
             f"against the pebble contact stiffness; allowed: 0 < dt < {crit:.4g}; reduce dt, or pass "
             "allow_unstable_dt=True to override)")
-    if isinstance(split(params)[0], LinearContact) and dt > LINEAR_DT_FRACTION * crit:
-        raise ParameterError(
-            f"dt = {dt:.4g} is {dt / crit:.2f} of the clumps' critical time step {crit:.4g}: stable, but a linear contact "
-            f"then opens and closes within {math.pi / 2 * crit / dt:.1f} steps and creates energy; allowed: 0 < dt <= "
-            f"{LINEAR_DT_FRACTION} * critical = {LINEAR_DT_FRACTION * crit:.4g}; reduce dt, or pass allow_unstable_dt=True")
-    if not isinstance(split(params)[0], LinearContact) and dt > HERTZ_DT_FRACTION * crit:
-        raise ParameterError(
-            f"dt = {dt:.4g} is {dt / crit:.2f} of the clumps' critical time step {crit:.4g}: a fast Hertz collision then "
-            f"lasts a few steps and creates energy; allowed: 0 < dt <= {HERTZ_DT_FRACTION} * critical = "
-            f"{HERTZ_DT_FRACTION * crit:.4g}; reduce dt, or pass allow_unstable_dt=True")
+    check_dt_fraction(dt, crit, split(params)[0], "the clumps' critical time step")
     return crit
 
 

@@ -443,22 +443,29 @@ def check_time_step(state: DEMState, params, allow_unstable_dt: bool = False) ->
             f"dt = {dt:.4g} is at or above the critical time step {crit:.4g} of this scene "
             f"(allowed: 0 < dt < {crit:.4g}; reduce dt, or pass allow_unstable_dt=True to override)"
         )
-    contact = split(params)[0]
+    check_dt_fraction(dt, crit, split(params)[0])
+    return crit
+
+
+def check_dt_fraction(dt: float, crit: float, contact, estimate: str | None = None) -> None:
+    """Refuse a stable ``dt`` above ``LINEAR_DT_FRACTION`` (linear law) or ``HERTZ_DT_FRACTION`` (Hertz) of the
+    critical estimate ``crit``, where a collision lasts a few steps and creates energy (dem.init and
+    :func:`particlejax.dem.clumps.check_clump_time_step`).  ``estimate`` names ``crit`` in the message (default:
+    the critical time step, or the Rayleigh time step for Hertz)."""
     if isinstance(contact, LinearContact) and dt > LINEAR_DT_FRACTION * crit:
         raise ParameterError(
-            f"dt = {dt:.4g} is {dt / crit:.2f} of the critical time step {crit:.4g}: stable, but a linear contact "
+            f"dt = {dt:.4g} is {dt / crit:.2f} of {estimate or 'the critical time step'} {crit:.4g}: stable, but a linear contact "
             f"then opens and closes within {math.pi / 2 * crit / dt:.1f} steps and creates energy (restitution "
             f"above 1); allowed: 0 < dt <= {LINEAR_DT_FRACTION} * critical = {LINEAR_DT_FRACTION * crit:.4g} "
             f"(0.02-0.1 of critical for 1% restitution); reduce dt, or pass allow_unstable_dt=True to override"
         )
     if not isinstance(contact, LinearContact) and dt > HERTZ_DT_FRACTION * crit:
         raise ParameterError(
-            f"dt = {dt:.4g} is {dt / crit:.2f} of the Rayleigh time step {crit:.4g}: a fast Hertz collision then "
+            f"dt = {dt:.4g} is {dt / crit:.2f} of {estimate or 'the Rayleigh time step'} {crit:.4g}: a fast Hertz collision then "
             f"lasts a few steps and creates energy (restitution 2.45 at 0.95 for a 2 m/s impact); allowed: "
             f"0 < dt <= {HERTZ_DT_FRACTION} * Rayleigh = {HERTZ_DT_FRACTION * crit:.4g} (0.1-0.4 is common "
             f"practice); reduce dt, or pass allow_unstable_dt=True to override"
         )
-    return crit
 
 
 def _dense_cell_capacity(cell: float, r_min: float, dim: int) -> int:
