@@ -34,6 +34,4 @@ def advance_repeated(time: jax.Array, time_error: jax.Array | None, dt, steps: i
         for _ in range(steps):
             time, time_error = advance(time, time_error, dt)
         return time, time_error
-    if time_error is None:
-        return jax.lax.fori_loop(0, steps, lambda _, t: t + dt, time), None
     return jax.lax.fori_loop(0, steps, lambda _, c: advance(c[0], c[1], dt), (time, time_error))
