@@ -5,11 +5,25 @@
 ``jax.monitoring`` duration events.  On a 2-core CPU most of the suite's time is compilation, not
 simulation; this is how to see which tests to make cheaper.  Works with ``-n 3`` (the numbers
 travel in each report's ``user_properties``).  Off by default: nothing is registered.
+
+The xdist workers share one persistent XLA compilation cache for the session (a temporary directory, removed
+at the end): the same DEM/SPH/LBM/MD programs are otherwise compiled once in each worker, and backend
+compilation is most of the suite's time.  Only backend compilation is skipped (tracing and lowering still
+run), and only for programs whose HLO, options and backend match exactly.  A ``JAX_COMPILATION_CACHE_DIR``
+already in the environment is used as it is (and kept); ``JAX_COMPILATION_CACHE_DIR=`` (empty) turns it off.
 """
 
 import collections
+import os
+import shutil
+import sys
+import tempfile
 
 import pytest
+
+_CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+_MIN_COMPILE_ENV = "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"
+_created_cache = []  # the directory this (controller) process made, removed at unconfigure
 
 _EVENTS = {
     "/jax/core/compile/backend_compile_duration": "compile",
@@ -24,8 +38,24 @@ def pytest_addoption(parser):
 
 
 def pytest_configure(config):
+    if not hasattr(config, "workerinput") and _CACHE_ENV not in os.environ:
+        # set before jax is imported (workers and subprocesses inherit the environment and read it at import)
+        path = tempfile.mkdtemp(prefix="particlejax-test-xla-cache-")
+        _created_cache.append(path)
+        os.environ[_CACHE_ENV] = path
+        os.environ.setdefault(_MIN_COMPILE_ENV, "0.2")  # default 1 s: most of the suite's programs take less
+        if "jax" in sys.modules:  # imported already (a plugin): the environment was read before it was set
+            import jax
+
+            jax.config.update("jax_compilation_cache_dir", path)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", float(os.environ[_MIN_COMPILE_ENV]))
     if config.getoption("--compile-report"):
         config.pluginmanager.register(_CompileReport(), "compile_report")
+
+
+def pytest_unconfigure(config):
+    while _created_cache:
+        shutil.rmtree(_created_cache.pop(), ignore_errors=True)
 
 
 class _CompileReport:
