@@ -108,7 +108,7 @@ def test_pure_bending_and_twist_match_beam_theory(dim):
         theta = 2 * omega * STEPS * DT
         length = 2 * R
         e_mod = K_N * length
-        torque = np.asarray(compute_forces(_at_rest(out), params).torque)
+        torque = np.asarray(compute_forces(out, params).torque)  # at the final positions (+ the last move's increment)
         bend_1 = torque[0, 2] if dim == 3 else torque[0]
         np.testing.assert_allclose(bend_1, e_mod * inertia * theta / length, rtol=1e-6)
         np.testing.assert_allclose(torque[1], -torque[0], rtol=1e-9)
@@ -116,7 +116,7 @@ def test_pure_bending_and_twist_match_beam_theory(dim):
         if dim == 3:  # twist about the bond axis: M_t = G J theta / L with G = k_s L
             s1, s2 = -omega * np.array([1.0, 0, 0]), omega * np.array([1.0, 0, 0])
             out = _advance(_pair(dim, params, [0.0] * dim, s1, s2), params)
-            torque = np.asarray(compute_forces(_at_rest(out), params).torque)
+            torque = np.asarray(compute_forces(out, params).torque)  # at the final positions (+ the last move's increment)
             np.testing.assert_allclose(torque[0, 0], K_S * length * polar * theta / length, rtol=1e-6)
 
 
@@ -129,7 +129,7 @@ def test_shear_of_a_bonded_pair(dim):
         out = _advance(_pair(dim, params, [0.0, speed] + [0.0] * (dim - 2)), params)
         _, area, _, _ = (float(v) for v in section(params.bond, jnp.asarray(R), jnp.asarray(R), dim))
         delta = speed * STEPS * DT
-        r = compute_forces(_at_rest(out), params)
+        r = compute_forces(out, params)  # at the final positions: the stored shear + the last move's increment
         force = np.asarray(r.force)
         np.testing.assert_allclose(force[0, 1], K_S * area * delta, rtol=1e-6)
         torque = np.asarray(r.torque)
@@ -258,3 +258,38 @@ def test_bond_pairs_must_be_distinct_whole_indices():
     with pytest.raises(ParameterError, match=r"pairs must be whole particle indices; got \[\[0.7, 1.2\]\]"):
         dem.bond_contacts(state, params, pairs=[[0.7, 1.2]])
     assert dem.bond_contacts(state, params, pairs=np.array([[1.0, 0.0]])).bonds.count == 1
+
+
+def test_bond_contacts_finds_a_pair_that_approached_since_the_last_list_rebuild():
+    """gap <= skin was read off the state's neighbour list, which is up to skin/2 per particle out of date: two discs
+    that each moved 0.09 < skin/2 = 0.1 towards each other (gap 0.25 -> 0.07) got no bond at gap = 0.1."""
+    with precision("float64"):
+        params = _params(2)
+        state = dem.init(np.array([[0.0, 0.0], [2 * R + 0.25, 0.0]]), R, params, dt=1e-3, skin=0.2, rotation=True,
+                         velocity=np.array([[0.9, 0.0], [-0.9, 0.0]]), box=[6.0, 6.0], origin=[-3.0, -3.0])
+        for _ in range(100):
+            state = dem.step(state, params.contact)
+        gap = float(jnp.linalg.norm(state.position[1] - state.position[0])) - 2 * R
+        assert 0.06 < gap < 0.08
+        assert dem.bond_contacts(state, params, gap=0.1, allow_unstable_dt=True).bonds.count == 1
+
+
+def test_a_bond_made_on_a_sliding_pair_carries_only_the_shear_of_the_motion_since_bonding():
+    """The first force pass after bond_contacts added k_s A v dt of the motion that brought the pair there (before
+    the bond existed), an offset the bond kept for good; now the shear is k_s A u_t with u_t the tangential
+    displacement since bonding, at each force pass (0 at the bonding positions)."""
+    with precision("float64"):
+        params = _params(2)
+        speed = 0.3
+        state = dem.init(np.array([[0.0, 0.0], [2 * R, 0.0]]), R, params, dt=DT, rotation=True, fixed=[True, True],
+                         velocity=np.array([[0.0, 0.0], [0.0, speed]]), box=[6.0, 6.0], origin=[-3.0, -3.0])
+        for _ in range(10):  # sliding before it is bonded
+            state = dem.step(state, params.contact)
+        state = dem.bond_contacts(state, params, gap=1e-6)
+        start = float(state.position[1, 1])
+        area = 2 * R  # 2D: unit-thickness slab of width 2 R
+        for _ in range(3):
+            state = dem.step(state, params)
+            # the force pass of this step ran at the positions before its move
+            displacement = float(state.position[1, 1] - speed * DT) - start
+            np.testing.assert_allclose(float(state.bonds.shear_force[1, 0]), K_S * area * displacement, atol=1e-9)

@@ -226,6 +226,10 @@ def make_bonds(first, second, rest_distance, dim: int) -> Bonds:
 def bond_contacts(state: DEMState, params, *, gap: float = 0.0, pairs=None, allow_unstable_dt: bool = False) -> DEMState:
     """Bond every pair whose surface gap is <= ``gap`` (or exactly ``pairs``, an (B, 2) array).
 
+    The rest state is the current one: the bonds' stored shear force and moments start at minus the increment
+    the next force pass adds from the current velocities (zero for a pair at rest), so the loads at the bonding
+    positions are zero and then follow the motion since bonding only.
+
     ``params`` must be a :class:`~particlejax.dem.params.DEMParams` with a ``bond``;
     the time step is re-checked against the bonded network's critical step
     (:func:`bond_critical_time_step`) and refused above it.
@@ -241,7 +245,11 @@ def bond_contacts(state: DEMState, params, *, gap: float = 0.0, pairs=None, allo
     if pairs is None:
         if gap > state.config.skin:
             raise ParameterError(f"gap must be in [0, skin = {state.config.skin:g}] (pairs farther apart are not in the neighbour list)")
-        idx = np.asarray(state.neighbors.idx)
+        # a list rebuilt at the current positions: the state's may be up to skin/2 per particle out of date, and
+        # missed a pair that approached within `gap` since its last rebuild (its cutoff 2 r + skin covers gap <= skin)
+        from particlejax.core.neighbors import grow
+
+        idx = np.asarray(grow(state.neighbors, state.position, factor=1.0).idx)
         i, k = np.nonzero(idx < n)
         j = idx[i, k]
         keep = i < j
@@ -278,6 +286,14 @@ def bond_contacts(state: DEMState, params, *, gap: float = 0.0, pairs=None, allo
     if state.angular_velocity is None:
         raise ParameterError("bonds need rotation=True in dem.init (bonds carry moments)")
     out = dataclasses.replace(state, bonds=bonds, allow_unstable_dt=bool(allow_unstable_dt))
+    # The next force pass is at the bonding positions but adds the increment of the half-step velocity, i.e. of the
+    # motion that brought the pair here, from before the bond existed (a pair sliding at v kept k_s A v dt of shear
+    # for good).  Starting the shear, bend and twist loads at minus that increment makes them zero there, and from
+    # then on the sum of the increments since bonding.
+    first = bond_loads(out, bond)
+    bonds = dataclasses.replace(bonds, shear_force=-first["shear_force"], bend_moment=-first["bend_moment"],
+                                twist_moment=-first["twist_moment"])
+    out = dataclasses.replace(out, bonds=bonds)
     from particlejax.dem.init import check_time_step
 
     check_time_step(out, params, allow_unstable_dt)
