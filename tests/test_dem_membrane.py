@@ -221,3 +221,27 @@ def test_grad_of_membrane_deflection_wrt_pressure_matches_fd():
         # stiffness_scale = 0 (allowed) stores no moment: the elastic energy is 0, not 0 / (k_n I = 0) = NaN
         soft = dataclasses.replace(state, membrane=dataclasses.replace(m, stiffness_scale=jnp.zeros_like(m.stiffness_scale)))
         assert float(dem.energy(soft, params)["elastic"]) == 0.0
+
+
+def test_a_membrane_radius_too_large_for_three_spaced_nodes_is_refused():
+    """add_membrane clamped a chain to 3 nodes: at radius 0.2 in a platen gap of 1 they were spaced 0.30 < 2 r_m and
+    started 50 % of r_m into each other, at the contact stiffness.  Now refused with the largest radius that fits."""
+    with precision("float64"):
+        contact = dem.LinearContact.create(normal_stiffness=1e4, shear_stiffness=3e3, gravity=(0.0, 0.0))
+        params = dem.DEMParams(contact, bond=dem.ParallelBond.create(1e6, 4e5))
+        state = dem.init(np.array([[0.5, 0.5], [1.5, 0.5]]), 0.5, params, dt=1e-5, rotation=True,
+                         walls=dem.box_walls([0.0, 0.0], [2.0, 1.0]), box=[4, 3], origin=[-1, -1])
+        largest = 1.0 / (2.002 + 4 * 1.1)  # platen gap H = 1 and the default spacing gap 0.1
+        with pytest.raises(ParameterError, match=r"membrane radius must be in \(0, 0\.1562\] .* got 0\.2"):
+            mem.add_membrane(state, params, 1.0, radius=0.2, allow_unstable_dt=True)
+        held = mem.add_membrane(state, params, 1.0, radius=0.999 * largest, allow_unstable_dt=True)
+        pos = np.asarray(held.position)[np.asarray(held.membrane.node)]
+        spacing = np.linalg.norm(np.diff(pos[:3], axis=0), axis=1)
+        assert np.all(spacing >= 2 * 0.999 * largest * 1.1 * (1 - 1e-9))
+
+
+def test_make_membrane_refuses_node_counts_for_chains():
+    """Its docstring offered 'a list of node counts': a count crashed with a numpy error (no geometry to pick the
+    inward side from).  It takes node positions only, and says so."""
+    with pytest.raises(ParameterError, match=r"chains\[0\] must be a \(K, 2\) array of node positions; got shape \(\)"):
+        mem.make_membrane([3, 4], 0, 1.0)

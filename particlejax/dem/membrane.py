@@ -208,8 +208,8 @@ def make_membrane(chains, first_index: int, pressure, *, closed=False, centre=No
     """A :class:`Membrane` for chains of consecutive particle indices starting at ``first_index``.
 
     Args:
-      chains: list of node counts, or of (K_c, 2) node positions (used to pick the inward side: the normal
-        that points towards ``centre``).
+      chains: list of (K_c, 2) node positions (used to pick the inward side: the normal that points towards
+        ``centre``).
       first_index: particle index of the first node of the first chain.
       closed: chains are closed rings (no ends); else open with both ends attached to platens when ``anchored``.
       loaded_ends: the attached ends carry their half-segment pressure load too (sliding ends, per-axis fixed);
@@ -220,6 +220,9 @@ def make_membrane(chains, first_index: int, pressure, *, closed=False, centre=No
     check_range("membrane pressure", pressure, 0.0)
     check_range("membrane stiffness_scale", stiffness_scale, 0.0)
     pos = [np.asarray(c, float) for c in chains]
+    for c, p in enumerate(pos):
+        if p.ndim != 2 or p.shape[1] != 2:  # a node count (once documented) gives no geometry to pick the side from
+            raise ParameterError(f"chains[{c}] must be a (K, 2) array of node positions; got shape {p.shape}")
     centre = np.mean(np.concatenate(pos), axis=0) if centre is None else np.asarray(centre, float)
     node, prev, nxt, side, free, ends = [], [], [], [], [], []
     start = first_index
@@ -313,7 +316,10 @@ def add_membrane(state: DEMState, params, pressure, *, radius: float | None = No
     y0, y1 = y_lo + 1.001 * r_m, y_hi - 1.001 * r_m
     if y1 <= y0:
         raise ParameterError(f"membrane radius {r_m:g} too large for the platen gap {y_hi - y_lo:g}")
-    k = max(int(math.floor((y1 - y0) / (2 * r_m * (1 + gap)))) + 1, 3)
+    k = int(math.floor((y1 - y0) / (2 * r_m * (1 + gap)))) + 1
+    if k < 3:  # clamping to 3 nodes overlapped them by up to r_m, at the rock's contact stiffness
+        raise ParameterError(f"membrane radius must be in (0, {(y_hi - y_lo) / (2.002 + 4 * (1 + gap)):.4g}] for the "
+                             f"platen gap {y_hi - y_lo:g} (a chain needs 3 nodes spaced 2 r_m (1 + gap), with the spacing gap={gap:g}); got {r_m:g}")
     left = chain(k, (x_lo - r_m, y0), (x_lo - r_m, y1))  # bottom -> top
     right = chain(k, (x_hi + r_m, y1), (x_hi + r_m, y0))  # top -> bottom: nodes in order trace the boundary
     n = state.n_particles
