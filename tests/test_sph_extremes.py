@@ -191,10 +191,10 @@ def test_bad_gamma_and_initial_density_are_refused(kw, match):
 
 
 def test_empty_and_coincident_fluid_are_refused():
-    sc = Scene(0.1, 2)
-    sc.add_fluid_block([1, 1], [0, 0]).add_tank([0, 0], [2, 2])
+    with pytest.raises(ParameterError, match=r"the fluid block holds no lattice point"):  # inverted: refused at once
+        Scene(0.1, 2).add_fluid_block([1, 1], [0, 0])
     with pytest.raises(ParameterError, match=r"no fluid particles \(n_fluid must be >= 1\)"):
-        sc.build(sound_speed=50.0, dt=1e-4)
+        Scene(0.1, 2).add_tank([0, 0], [2, 2]).build(sound_speed=50.0, dt=1e-4)
     sc = _box_scene().add_fluid_block([0, 0], [0.5, 0.5])  # the same block twice
     with pytest.raises(ParameterError, match=r"fluid particles must be at least 0\.01 dx=0\.001 apart: 50 fluid particles"):
         sc.build(sound_speed=50.0, dt=1e-4)

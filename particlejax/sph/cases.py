@@ -72,8 +72,9 @@ def hydrostatic_tank(particles_per_h: int = 20, depth: float = 1.0, width: float
                      dim: int = 2, **build_kw):
     """A resting layer of depth H in a closed-bottom tank (``dim`` = 2 or 3: a square box tank); c0 = 10 sqrt(2 g H).
 
-    Cubic spline at h = 1.3 dx: on a lattice its discrete gradient is exact to ~0.1%; Wendland C2 at the same
-    h under-estimates it by ~3.5%, so the settled pressure would exceed ρ g (H - y) by that much at the bottom.
+    Cubic spline at h = 1.3 dx: on a lattice its discrete gradient factor is 1.0105 (2D) / 0.9935 (3D); Wendland C2
+    at the same h gives 0.9739 / 0.9789, so its settled pressure would exceed ρ g (H - y) by ~2.6% at the bottom
+    (docs/sph.md, the kernel note below the verification table).
     The last axis is vertical; in 3D the tank is ``width`` x ``width`` with walls on all four sides.
     """
     dx = depth / particles_per_h

@@ -245,6 +245,15 @@ class State:
         cfg = self.config
         check_param_values(params, cfg.dim, scalar=True)
         check_eos_params(cfg.eos, params)
+        if cfg.density == "summation":
+            try:
+                delta = np.asarray(params.delta)
+            except Exception:  # traced
+                delta = np.zeros(())
+            if np.any(delta != 0):
+                from particlejax.core import ParameterError
+
+                raise ParameterError(f"{_DELTA_NEEDS_CONTINUITY}; got delta={_show_value(delta)}")
         _check_build_values(self, params)
         for name, flag, switch in _SWITCHED_TERMS:
             value = getattr(params, name, None)
@@ -336,10 +345,15 @@ def check_eos_params(eos: str, params) -> None:
                              f"term: the value would be ignored); got {_show_value(value)}")
 
 
+# Summation density is recomputed from the positions every step: the δ-SPH rate would be added for one step and
+# thrown away at the next, diffusing nothing.
+_DELTA_NEEDS_CONTINUITY = ("delta must be 0 with density='summation' (delta_sph needs density='continuity': a summation "
+                           "density is the kernel sum of the positions each step, the diffusion would be discarded)")
+
 _BAKED_INTO = {
     "reference_density": "the particle masses (rho0 dx^dim) and the start densities",
     "sound_speed": "the hydrostatic start densities (Tait, B = rho0 c0^2 / gamma)",
-    "gravity": "the hydrostatic start densities (p = rho0 |g| (H - y))",
+    "gravity": "the hydrostatic start densities (p = rho0 |g| times the depth below the column's surface)",
 }
 
 
@@ -707,6 +721,7 @@ def self_gravity(x, mass, params: Params, cfg: Config):
 
 def time_step_limits(state: State, params: Params) -> dict:
     """The CFL, force and viscous time-step limits at the current state (Monaghan 1992; Morris 1997)."""
+    check_precision(state, params)
     cfg = state.config
     nf = cfg.n_fluid
     v = state.velocity[:nf]
@@ -860,12 +875,14 @@ def initialise_forces(state: State, params: Params) -> State:
 
 
 def total_momentum(state: State):
+    check_precision(state)
     nf = state.config.n_fluid
     return jnp.sum(state.mass[:nf, None] * state.velocity[:nf], 0)
 
 
 def total_energy(state: State, params: Params):
     """Kinetic + internal (barotropic u(ρ)) + external gravity and confinement (½ν|x|²) potentials of the fluid."""
+    check_precision(state, params)
     cfg = state.config
     nf = cfg.n_fluid
     m, v, rho = state.mass[:nf], state.velocity[:nf], state.density[:nf]
@@ -886,6 +903,7 @@ def wall_force(state: State, params: Params, select) -> jax.Array:
     at the state's densities and pressures; the force on the walls is minus its mass-weighted sum (Newton's
     third law, exact for the symmetric pressure form; the transport-velocity terms are not linear in m_b).
     """
+    check_precision(state, params)
     cfg = state.config
     nf = cfg.n_fluid
     x, v, rho, p, idx = state.position, state.velocity, state.density, state.pressure, state.nbrs.idx

@@ -27,6 +27,7 @@ from particlejax.sph.model import (
     _Fns,
     check_eos_params,
     check_mach,
+    _DELTA_NEEDS_CONTINUITY,
     check_param_values,
     initialise_forces,
     make_params,
@@ -137,7 +138,11 @@ class Scene:
 
     # --- fluid -------------------------------------------------------------
     def add_fluid_block(self, lower, upper, velocity=None):
-        pts = lattice(*self._corners(lower, upper), self.dx)
+        lower, upper = self._corners(lower, upper)
+        pts = lattice(lower, upper, self.dx)
+        if len(pts) == 0:  # inverted or thinner than dx/2: the block was silently dropped
+            raise ParameterError(f"the fluid block holds no lattice point at dx={self.dx:g}: upper must exceed lower by at "
+                                 f"least dx/2 in every axis; got lower={_fmt(lower)}, upper={_fmt(upper)}")
         return self.add_fluid_points(pts, velocity)
 
     def add_fluid_points(self, points, velocity=None):
@@ -245,8 +250,13 @@ class Scene:
         if self.dim != 3:
             raise ParameterError(f"add_obstacle_mesh needs dim == 3 (2D: add_obstacle_polygon); got dim={self.dim}")
         vertices, faces, watertight = _load_mesh(mesh)
+        _check_finite_rows("mesh vertices", vertices)  # else reported as a non-finite lattice corner
         check_positive("scale", scale)
-        vertices = vertices * float(scale) + (np.zeros(3) if translate is None else np.asarray(translate, float).reshape(3))
+        shift = np.zeros(3) if translate is None else np.asarray(translate, float)
+        if shift.shape != (3,):  # a reshape raised a raw numpy ValueError
+            raise ParameterError(f"translate must have shape (3,) (a 3D shift); got {shift.shape}")
+        check_range("translate", shift)
+        vertices = vertices * float(scale) + shift
         if thickness is None:
             if not watertight:
                 raise ParameterError("thickness must be in (0, inf) for an open (not watertight) mesh: it has no inside to fill; "
@@ -363,6 +373,8 @@ class Scene:
         artificial_viscosity = on(artificial_viscosity, pv["alpha"])
         laminar_viscosity = on(laminar_viscosity, pv["viscosity"])
         delta_sph = on(delta_sph, pv["delta"])
+        if delta_sph and density == "summation":
+            raise ParameterError(_DELTA_NEEDS_CONTINUITY)
         xsph = on(xsph, pv["xsph_epsilon"])
         transport_velocity = on(transport_velocity, pv["transport_pressure"])
         if xsph and transport_velocity:
@@ -383,14 +395,16 @@ class Scene:
         self._check_fluid_in_periodic_domain(fluid)
         self._check_fluid_apart(fluid)
 
-        # Time-step limits at the start (c0-based CFL; gravity force limit).
+        # Time-step limits at the start (c0-based CFL; gravity force limit).  The polytropic step's sound speed is
+        # sqrt(gamma p / rho), capped every step (time_step_limits), and ignores c0 -- except in the delta-SPH term.
         c0 = float(np.max(pv["sound_speed"]))
         dt_cfl = cfl * self.h / c0
-        if float(np.max(pv["dt"])) > dt_cfl * (1 + 1e-5):
+        if (eos != "polytropic" or delta_sph) and float(np.max(pv["dt"])) > dt_cfl * (1 + 1e-5):
             raise ParameterError(f"dt must be in (0, {dt_cfl:.4g}] (CFL limit {cfl}*h/c0 with h={self.h:.4g}, c0={c0:.4g}); got {float(np.max(pv['dt'])):.4g}")
+        g_vec = _hydrostatic_gravity(pv["gravity"], self.periodic) if gravity else np.zeros(dim)
+        g = float(np.linalg.norm(g_vec))
         if expected_max_velocity is None:
-            g = float(np.linalg.norm(pv["gravity"])) if gravity else 0.0
-            height = float(np.ptp(fluid[:, -1]) + self.dx)
+            height = float(np.ptp(fluid @ g_vec) / g + self.dx) if g > 0 else 0.0
             expected_max_velocity = max(math.sqrt(2 * g * height), float(np.max(np.linalg.norm(fluid_v, axis=1), initial=0.0)))
         if expected_max_velocity > 0 and eos != "polytropic":
             check_mach(c0, expected_max_velocity, stacklevel=3)
@@ -457,11 +471,10 @@ class Scene:
         mass = jnp.asarray(mass_np, dtype)
         if initial_density is None:
             rho_init = np.full(len(fluid), rho0)
-            if gravity and density == "continuity" and eos == "tait":
-                # Hydrostatic start: p = ρ0 |g| (H - y) inverted through Tait.
-                g = float(np.linalg.norm(pv["gravity"]))
-                top = fluid[:, -1].max() + 0.5 * self.dx
-                p = rho0 * g * (top - fluid[:, -1])
+            if gravity and density == "continuity" and eos == "tait" and g > 0:
+                # Hydrostatic start: p = ρ0 |g| (depth below the free surface of the particle's column), inverted
+                # through Tait.
+                p = rho0 * g * _depth_below_surface(fluid, g_vec / g, self.dx)
                 b = rho0 * c0**2 / gamma
                 rho_init = rho0 * (p / b + 1.0) ** (1.0 / gamma)
         else:
@@ -590,6 +603,28 @@ def _build_values(pv, density, eos, gravity, dtype, *, walls, initial_density, p
     if expected_speed > 0 and eos != "polytropic":
         values["expected_speed"] = jnp.asarray(expected_speed, dtype)
     return values
+
+
+def _hydrostatic_gravity(gravity, periodic) -> np.ndarray:
+    """The part of ``gravity`` that a resting fluid balances (grad p = rho g): its non-periodic components.  Along
+    a periodic axis there is nothing to push against; gravity there is a body force driving a flow at uniform
+    pressure."""
+    g = np.broadcast_to(np.asarray(gravity, float), (len(periodic),))
+    return np.where(periodic, 0.0, g)
+
+
+def _depth_below_surface(fluid, g_hat, dx) -> np.ndarray:
+    """Depth of each fluid particle along ``g_hat`` below the free surface of its own column (its highest particle
+    + dx/2).  Columns: particles grouped by their coordinates across ``g_hat`` in cells of dx, so a shallow bed beside
+    a taller column gets its own surface (one surface for the whole scene started the bed at the column's pressure)."""
+    s = -fluid @ g_hat  # height against gravity
+    across = fluid - np.outer(fluid @ g_hat, g_hat)
+    # floor, not round: lattice points sit at (i + 1/2) dx, halfway between multiples of dx (the 1e-6: points on them)
+    _, column = np.unique(np.floor(across / dx + 1e-6).astype(np.int64), axis=0, return_inverse=True)
+    column = column.reshape(-1)
+    top = np.full(column.max() + 1, -np.inf)
+    np.maximum.at(top, column, s)
+    return top[column] + 0.5 * dx - s
 
 
 def _check_finite_rows(name, arr):
