@@ -67,7 +67,7 @@ def test_lbm_startup_series_and_recovery():
 
 
 def test_lbm_gradient_matches_finite_differences():
-    _grad_vs_fd(lambda: fluids.lbm_channel(nodes=8, times=(0.02, 0.04)))
+    _grad_vs_fd(lambda: fluids.lbm_channel(nodes=8, times=(0.0203125, 0.040625)))  # 13 and 26 steps of 1.5625 ms
 
 
 def test_sph_startup_series_and_recovery():

@@ -41,7 +41,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from particlejax.core import ParameterError
+from particlejax.core import ParameterError, check_integer
 from particlejax.dem.step import rebuild_with_history
 
 POLICIES = ("any", "exact")
@@ -134,6 +134,7 @@ def _scan_segments(segment, state, params, n_steps: int, save_every: int, drive,
     """``lax.scan`` of ``segment(state, params) -> (state, observed)`` over the ``n_steps // save_every``
     segments of ``batched_rollout`` and ``scenes.observed_rollout``, each set up first by
     ``drive(state, value)`` with its row of ``drive_values`` (when given); checks the arguments."""
+    check_integer("save_every", save_every, 1)
     if n_steps % save_every:
         raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
     n_segments = n_steps // save_every

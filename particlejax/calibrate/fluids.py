@@ -41,7 +41,7 @@ import numpy as np
 
 from particlejax.calibrate.scenes import CurveModel
 from particlejax.calibrate.spaces import Parameter, ParameterSpace
-from particlejax.core import ParameterError, check_integer, check_positive, replace
+from particlejax.core import ParameterError, check_integer, check_positive, check_range, replace
 
 
 def startup_poiseuille(y, t, width: float, pressure_gradient: float, viscosity: float, density: float = 1.0, terms: int = 200):
@@ -61,15 +61,38 @@ def curve_name(t: float) -> str:
     return f"u_{t:g}s"
 
 
-def _save_steps(times, dt: float) -> tuple[list[int], list[float]]:
-    """Save times -> step numbers on the dt grid (snapped to the nearest step) and the snapped times."""
+def _check_times(times) -> list[float]:
+    """``times`` as floats: finite, positive and increasing (ParameterError naming ``times`` otherwise)."""
     times = [float(t) for t in times]
-    if not times or any(t <= 0 for t in times) or any(b <= a for a, b in zip(times, times[1:])):
-        raise ParameterError(f"save times must be positive and increasing; got {times}")
-    steps = [int(round(t / dt)) for t in times]
-    if steps[0] < 1 or any(b <= a for a, b in zip(steps, steps[1:])):
-        raise ParameterError(f"save times must be at least one time step ({dt:g}) apart and after t = 0; got {times}")
-    return steps, [s * dt for s in steps]
+    if not times:
+        raise ParameterError("save times `times` must be a non-empty sequence of positive, increasing times; got []")
+    check_range("times", times, 0.0, None, low_inclusive=False)
+    if any(b <= a for a, b in zip(times, times[1:])):
+        raise ParameterError(f"save times `times` must be positive and increasing; got {times}")
+    return times
+
+
+def _save_steps(times, dt: float, rtol: float = 1e-6) -> tuple[list[int], list[float]]:
+    """Save times -> step numbers on the dt grid and the step times ``step * dt``.
+
+    Every time must be a whole number of steps (``t / dt`` within ``rtol`` relative of an integer >= 1):
+    a time between steps used to be moved to the nearest step while its curve kept the requested time's
+    name (``u_0.01s`` was the profile at 0.010156 s), so it is refused, naming the nearest allowed times.
+    """
+    times = _check_times(times)
+    steps = []
+    for t in times:
+        n = t / dt
+        k = int(round(n))
+        if k < 1 or abs(n - k) > rtol * k:
+            lo, hi = math.floor(n), math.floor(n) + 1
+            near = [f"{j * dt:.10g}" for j in (lo, hi) if j >= 1]
+            raise ParameterError(f"times must be whole multiples of the time step dt = {dt:.10g} s (within {rtol:g} relative); "
+                                 f"got t = {t:g} s = {n:.6g} steps; nearest allowed: {' or '.join(near)} s")
+        steps.append(k)
+    if any(b <= a for a, b in zip(steps, steps[1:])):
+        raise ParameterError(f"save times `times` must be at least one time step ({dt:.10g} s) apart; got {times}")
+    return steps, [k * dt for k in steps]
 
 
 def _profiles_at(step_fn, state, steps: list[int], observe):
@@ -105,6 +128,9 @@ def lbm_channel(
     initial: dict | None = None,
 ) -> CurveModel:
     """Force-driven D2Q9 channel started from rest; curves = ``u_x(y)`` [m/s] at ``times`` [s].
+
+    ``times`` must be whole multiples of the lattice time step ``dt`` (below; the defaults are 64, 128,
+    256 and 512 steps): a time between steps is refused (the error names the nearest allowed times).
 
     Physical units: a channel of ``width`` [m] resolved by ``nodes`` fluid nodes
     (``dx = width / nodes``), water-like ``viscosity`` [m^2/s] and ``density`` [kg/m^3],
@@ -173,6 +199,9 @@ def sph_channel(
 ) -> CurveModel:
     """WCSPH start-up channel (``particlejax.sph.cases.poiseuille``); curves = row-mean ``v_x`` at ``times``.
 
+    ``dt`` is chosen so that ``times[0]`` is a whole number of steps; the later times must be whole
+    multiples of that ``dt`` too (e.g. multiples of ``times[0]``), else they are refused.
+
     Units of the SPH verification case (width 1, rho0 = 1, body force F = 8 nu v_max / H^2 from
     the *true* viscosity, c0 = 10 v_max).  The time step is fixed at ``dt_fraction * h / c0``
     (below the CFL limit 0.25 h / (c0 + |v|) for |v| < 0.25 c0 and below the viscous limit
@@ -191,10 +220,8 @@ def sph_channel(
     cfg = state0.config
     c0 = float(params0.sound_speed)
     # the largest dt <= dt_fraction h / c0 that puts the first save time on the step grid (the later
-    # ones too when they are multiples of it; otherwise they are snapped to the nearest step)
-    times = [float(t) for t in times]
-    if not times or times[0] <= 0:
-        raise ParameterError(f"save times must be positive and increasing; got {times}")
+    # ones must be on it too: whole multiples of dt, else refused by _save_steps)
+    times = _check_times(times)
     dt = times[0] / math.ceil(times[0] / (dt_fraction * cfg.h / c0))
     params0 = replace(params0, dt=jnp.asarray(dt, params0.dt.dtype))
     steps, snapped = _save_steps(times, dt)

@@ -13,8 +13,15 @@ units and the analytic long-range corrections (Allen & Tildesley eq. 2.144-2.145
 :func:`particlejax.md.tail_corrections`).  Fixing ``r_c`` physically (instead of
 ``r_c = 3 sigma``) keeps ``U(R; theta)`` smooth in ``theta``: a cut-off that moves
 with sigma would put a delta function (the energy jump at r_c) into dU/dsigma.
-At the true sigma, ``r_c = 3 sigma`` reproduces NIST's set-up (truncated at
-3 sigma plus long-range corrections).
+At the true sigma, ``r_c = 3 sigma`` reproduces NIST's *potential* (truncated at
+3 sigma plus long-range corrections) but not NIST's *ensemble*: the averages here are
+plain MD means, and MD with truncated forces samples ``exp(-U_shift / T)`` (see
+:func:`observables`), while NIST's Monte Carlo samples ``exp(-U_trunc / T)``.  No
+reweighting is done (docs/md.md reweights each sample by ``exp(-U(r_c) N_within / T)``
+to compare with NIST in its verification), so a fit to NIST data carries that
+systematic offset (measured at N = 108, r_c = 2.5 sigma, rho* = 0.86, T* = 0.85:
+<u>_NIST - <u>_MD = -0.37 +- 0.10 K, <p>_NIST - <p>_MD = -0.062 +- 0.016 K/A^3, i.e.
+1.9% of p, each ~4 of its standard errors from zero; docs/calibration.md, "MD").
 
 Gradients: ensemble averages over long chaotic trajectories cannot be
 differentiated through the trajectory (the adjoint grows exponentially with
@@ -49,7 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError, check_integer, check_positive
+from particlejax.core import ParameterError, check_integer, check_positive, check_range
 
 K_B = 1.380649e-23  # J/K
 AVOGADRO = 6.02214076e23
@@ -208,9 +215,19 @@ def reweighted_average(samples, box, z, z0, system: LJSystem, temperature: float
     return jnp.sum(w[:, None] * A, 0)
 
 
-def block_error(series, blocks: int = 10) -> np.ndarray:
-    """Standard error of the mean of each column of ``series`` (K, C) from ``blocks`` block averages."""
+BLOCKS = 10  # block averages behind the MD standard errors of gauss_newton_ensemble (so n_samples >= BLOCKS)
+
+
+def block_error(series, blocks: int = BLOCKS) -> np.ndarray:
+    """Standard error of the mean of each column of ``series`` (K, C) from ``blocks`` block averages.
+
+    ``blocks`` must be an integer in [2, K] (one block has no scatter; more blocks than samples leave
+    empty blocks: NaN).  The blocks have ``K // blocks`` samples each; the last ``K % blocks`` are unused.
+    """
     series = np.asarray(series, float)
+    check_integer("blocks", blocks, 2)
+    if blocks > series.shape[0]:
+        raise ParameterError(f"blocks must be in [2, number of samples = {series.shape[0]}]; got {blocks}")
     k = (series.shape[0] // blocks) * blocks
     b = series[:k].reshape(blocks, -1, series.shape[1]).mean(1)
     return b.std(0, ddof=1) / math.sqrt(blocks)
@@ -246,12 +263,15 @@ class Sampler:
         eps, sig = float(values["epsilon"]), float(values["sigma"])
         check_positive("epsilon", eps)
         check_positive("sigma", sig)
+        _check_run_lengths(n_equilibrate, n_samples, every, 1)
         s = self.system
         t_lj = sig * math.sqrt(s.mass / eps)
         # A trial far from the optimum can be a very dense solid (sigma too large at fixed density) whose stiff
         # repulsion needs a smaller step: halve dt (a leaf: no recompilation) until the run stays finite,
         # and let it grow back on later calls.
-        for _ in range(6):
+        tries = 6
+        first_factor = self.dt_factor
+        for attempt in range(tries):
             params = _md_params(s, eps, sig, self.point.temperature, s.dt_reduced * self.dt_factor * t_lj, s.gamma_reduced / t_lj)
             self.seed += 1
             kw = dict(kT=self.point.temperature) if self.velocity is None else dict(velocity=self.velocity)
@@ -278,12 +298,19 @@ class Sampler:
                 self.velocity = np.asarray(state.velocity)
                 self.dt_factor = min(1.0, 2.0 * self.dt_factor)
                 return samples
-            self.dt_factor *= 0.5
             self.velocity = None  # restart from the last good configuration with fresh thermal velocities
             if not np.all(np.isfinite(self.position)):
                 self.position = self.start.copy()
-        raise ParameterError(f"MD sampling blew up at epsilon={eps:g}, sigma={sig:g} even with dt x{self.dt_factor:g}: "
-                             f"lower dt_reduced ({s.dt_reduced})")
+            if attempt + 1 < tries:  # halve only when another try follows: dt_factor stays the last one tried
+                self.dt_factor *= 0.5
+        raise ParameterError(f"MD sampling blew up at epsilon={eps:g}, sigma={sig:g} in {tries} tries with dt x{first_factor:g} "
+                             f"down to x{self.dt_factor:g}: lower dt_reduced ({s.dt_reduced})")
+
+
+def _check_run_lengths(n_equilibrate, n_samples, every, min_samples: int) -> None:
+    check_integer("n_equilibrate", n_equilibrate, 0)
+    check_integer("n_samples", n_samples, min_samples)
+    check_integer("every", every, 1)
 
 
 def _scan_impl(state, params, params_melt, n_melt, n_equilibrate, n_samples, every):
@@ -338,6 +365,10 @@ def gauss_newton_ensemble(
 ) -> EnsembleResult:
     """Fit (epsilon, sigma) so that <u>, <p> at ``points`` match ``target`` (points, 2).
 
+    ``target`` and ``target_std`` have shape ``(len(points), 2)``: one row per state point, columns u, p
+    (NaN in ``target_std``: no stated uncertainty, taken as 0); a transposed ``(2, points)`` table is refused.
+    ``scale`` (positive) is a scalar, one value per observable ``(2,)`` or ``(len(points), 2)``.
+    ``n_samples`` must be at least :data:`BLOCKS` (the block averages of the MD standard errors).
     Residuals are ``(<A> - A_target) / s`` with ``s = scale`` when given, else
     ``s = sqrt(target_std^2 + e^2)`` (``e``: the block-average standard error of the MD mean at the
     current parameters), i.e. z-scores, so that the Laplace covariance ``(J^T J)^-1`` (sigma = 1) is the
@@ -351,8 +382,25 @@ def gauss_newton_ensemble(
     amplifies the noise of a short evaluation into a random walk of the iterates (measured: +-3% in eps
     for 256 particles and 100 samples per point); precise final steps remove it.
     """
-    target = np.asarray(target, float).reshape(len(points), 2)
-    tstd = np.zeros_like(target) if target_std is None else np.nan_to_num(np.asarray(target_std, float).reshape(target.shape))
+    shape = (len(points), 2)
+    target = _table("target", target, shape)
+    check_range("target", target)
+    if target_std is None:
+        tstd = np.zeros_like(target)
+    else:
+        tstd = np.nan_to_num(_table("target_std", target_std, shape), nan=0.0)
+        check_range("target_std", tstd, 0.0)
+    if scale is not None:
+        scale = np.asarray(scale, float)
+        if scale.shape not in ((), (2,), shape):
+            raise ParameterError(f"scale must be a scalar or have shape (2,) (u, p) or (len(points), 2) = {shape}; "
+                                 f"got shape {scale.shape}")
+        check_positive("scale", scale)
+        scale = np.broadcast_to(scale, shape)
+    check_integer("iterations", iterations, 0)
+    _check_run_lengths(n_equilibrate, n_samples, every, BLOCKS)
+    for name in NAMES:
+        check_positive(f"initial {name}", float(initial[name]))
     cols = {"both": [0, 1], "energy": [0], "pressure": [1]}
     if use not in cols:
         raise ParameterError(f"use must be one of {sorted(cols)}; got {use!r}")
@@ -377,7 +425,7 @@ def gauss_newton_ensemble(
             jacs.append(np.asarray(jac, float))
             errs.append(block_error(np.asarray(per)))
         means, jacs, errs = np.stack(means), np.stack(jacs), np.stack(errs)
-        s = np.asarray(scale, float).reshape(target.shape) if scale is not None else np.sqrt(tstd**2 + errs**2)
+        s = scale if scale is not None else np.sqrt(tstd**2 + errs**2)
         r = ((means - target) / s)[:, keep].ravel()
         jac = (jacs / s[:, :, None])[:, keep, :].reshape(-1, 2)
         return means, errs, r, jac
@@ -415,3 +463,12 @@ def gauss_newton_ensemble(
                      f"loss there {r @ r:.4g})")
     return EnsembleResult({"epsilon": float(math.exp(z[0])), "sigma": float(math.exp(z[1]))},
                           {k: np.asarray(v) for k, v in hist.items()}, means, errs, jac, r, drawn)
+
+
+def _table(name: str, value, shape: tuple[int, int]) -> np.ndarray:
+    """``value`` as a float array of exactly ``shape`` (points, 2): no reshape, which would re-pair a transposed table."""
+    arr = np.asarray(value, float)
+    if arr.shape != shape:
+        raise ParameterError(f"{name} must have shape (len(points), 2) = {shape} (one row per state point, columns u, p); "
+                             f"got shape {arr.shape}")
+    return arr
