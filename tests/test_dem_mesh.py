@@ -344,6 +344,16 @@ def test_bad_meshes_are_refused(vertices, triangles, word):
         mesh.mesh_wall(vertices, triangles)
 
 
+@pytest.mark.parametrize("fraction", [-1.0, float("nan"), 1.0])
+def test_a_degenerate_face_check_that_cannot_fire_is_refused(fraction):
+    """A negative or NaN min_area_fraction / min_length_fraction made `area <= fraction x edge^2` never true: the
+    collinear triangle below (and a zero-length segment) were accepted, with no normal."""
+    with pytest.raises(ParameterError, match=r"mesh: min_area_fraction must be (finite and )?in \[0, 1\)"):
+        mesh.mesh_wall([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]], min_area_fraction=fraction)
+    with pytest.raises(ParameterError, match=r"polyline: min_length_fraction must be (finite and )?in \[0, 1\)"):
+        mesh.segment_wall([[0, 0], [1, 0], [1, 0]], [[0, 1], [1, 2]], min_length_fraction=fraction)
+
+
 def test_bad_mesh_scenes_are_refused(tmp_path):
     params = dem.LinearContact.create(normal_stiffness=1e4)
     floor = mesh.grid_mesh([-1.0, -1.0, 0.0], [1.0, 1.0, 0.0], (1, 1))

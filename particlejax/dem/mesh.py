@@ -82,7 +82,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError, pytree_dataclass, static_field
+from particlejax.core import ParameterError, check_range, pytree_dataclass, static_field
 
 # Contact points closer than this fraction of the particle radius are one contact.
 MERGE_TOLERANCE = 1e-2
@@ -224,6 +224,8 @@ def mesh_wall(vertices, triangles, *, velocity=None, angular_velocity=None, cent
     Coincident vertices are merged (trimesh ``merge_vertices``) so that
     neighbouring triangles share vertex ids, which the no-double-contact rule needs.
     """
+    # a negative or NaN fraction switched the degenerate-face check off (no comparison is true)
+    check_range(f"{name}: min_area_fraction", min_area_fraction, 0.0, 1.0, high_inclusive=False)
     try:
         v = np.asarray(vertices, dtype=float)
         t = np.asarray(triangles)
@@ -335,6 +337,7 @@ def segment_wall(vertices, segments, *, velocity=None, angular_velocity=None, ce
     vertices are merged, so that neighbouring segments share vertex ids (the
     one-contact-per-vertex rule needs it).  ``angular_velocity`` is a scalar (about z).
     """
+    check_range(f"{name}: min_length_fraction", min_length_fraction, 0.0, 1.0, high_inclusive=False)  # NaN: no check
     try:
         v = np.asarray(vertices, dtype=float)
         t = np.asarray(segments)
