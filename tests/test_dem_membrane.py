@@ -245,3 +245,30 @@ def test_make_membrane_refuses_node_counts_for_chains():
     inward side from).  It takes node positions only, and says so."""
     with pytest.raises(ParameterError, match=r"chains\[0\] must be a \(K, 2\) array of node positions; got shape \(\)"):
         mem.make_membrane([3, 4], 0, 1.0)
+
+
+def test_add_membrane_keeps_the_rolling_and_platen_contact_histories():
+    """Only the pair shear springs were carried over: the rolling springs and the platens' shear and rolling
+    histories restarted at zero (a resting sample lost its rolling moments and platen friction)."""
+    with precision("float64"):
+        contact = dem.LinearContact.create(normal_stiffness=1e4, shear_stiffness=5e3, friction=0.5, gravity=(0.0, -9.81))
+        params = dem.DEMParams(contact, bond=dem.ParallelBond.create(1e6, 4e5), rolling=dem.RollingResistance.create(0.1))
+        x = np.array([[0.5, 0.49], [1.49, 0.49], [1.0, 1.35]])  # two discs on the floor, touching, one on top
+        state = dem.init(x, 0.5, params, dt=1e-4, rotation=True, walls=dem.box_walls([0.0, 0.0], [2.0, 2.0]),
+                         velocity=[[0.1, 0.0], [-0.1, 0.0], [0.0, 0.0]])
+        for _ in range(50):
+            state = dem.step(state, params)
+        n = state.n_particles
+        platens = [2, 3]  # box_walls order: x-lower, x-upper, y-lower, y-upper
+        assert np.abs(np.asarray(state.wall_shear)[:, :, platens]).max() > 0
+        assert np.abs(np.asarray(state.rolling)).max() > 0 and np.abs(np.asarray(state.wall_rolling)).max() > 0
+        out = mem.add_membrane(state, params, 1.0, allow_unstable_dt=True)
+        np.testing.assert_array_equal(np.asarray(out.wall_shear)[:, :n], np.asarray(state.wall_shear)[:, :, platens])
+        np.testing.assert_array_equal(np.asarray(out.wall_rolling)[:, :n], np.asarray(state.wall_rolling)[:, :, platens])
+        # pair rolling springs, matched by partner id (the neighbour slots differ in the rebuilt list)
+        for i in range(n):
+            for slot_old, j in enumerate(np.asarray(state.neighbors.idx)[i]):
+                if j < n:
+                    slot_new = int(np.nonzero(np.asarray(out.neighbors.idx)[i] == j)[0][0])
+                    np.testing.assert_array_equal(np.asarray(out.rolling)[:, i, slot_new], np.asarray(state.rolling)[:, i, slot_old])
+        assert np.all(np.asarray(out.rolling)[:, n:] == 0) and np.all(np.asarray(out.wall_shear)[:, n:] == 0)

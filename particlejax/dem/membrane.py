@@ -279,7 +279,8 @@ def add_membrane(state: DEMState, params, pressure, *, radius: float | None = No
     ``2 radius (1 + gap)``, run from platen to platen; their ends are kinematic and follow the platens
     (:func:`set_platen_velocity`); neighbours are bonded (parallel bonds of ``params``, stiffness x
     ``stiffness_scale``, never breaking).  The lateral walls and any servo are removed; the platens stay.
-    Sample particles keep their indices, motion, contact shear history and bonds (the membrane is appended,
+    Sample particles keep their indices, motion, contact shear (and rolling) history, their platen contact
+    histories and bonds (the membrane is appended,
     one ``dem.init`` builds the neighbour list of all of them).  ``mass``: membrane disc mass (default: the
     smallest sample disc's).  ``ends``: "sliding" (default) -- an end node follows its platen along the
     platen normal (y) only and is free laterally (x), loaded by its half-tributary pressure like the other
@@ -329,7 +330,8 @@ def add_membrane(state: DEMState, params, pressure, *, radius: float | None = No
     m_mass = float(np.min(np.asarray(state.mass))) if mass is None else float(mass)
     check_positive("membrane mass", m_mass)
     masses = np.concatenate([np.asarray(state.mass, float), np.full(2 * k, m_mass)])
-    walls = make_walls(points[[lower[1], upper[1]]], np.asarray(state.walls.normal)[[lower[1], upper[1]]])
+    platens = [int(lower[1]), int(upper[1])]
+    walls = make_walls(points[platens], np.asarray(state.walls.normal)[platens])
     sample_fixed = np.repeat(np.asarray(state.fixed)[:, None], 2, axis=1)
     if state.fixed_axes is not None:
         sample_fixed |= np.asarray(state.fixed_axes)
@@ -358,6 +360,14 @@ def add_membrane(state: DEMState, params, pressure, *, radius: float | None = No
         # sample pairs keep their shear springs (matched by partner id; membrane partners start at zero)
         kept = remap_history(state.shear, state.neighbors.idx, jnp.minimum(fresh.neighbors.idx[:n], n))
         replace["shear"] = jnp.concatenate([kept, jnp.zeros((2, 2 * k, kept.shape[2]), dtype)], axis=1)
+    if fresh.rolling is not None and state.rolling is not None:  # rolling springs likewise (were reset to zero)
+        kept = remap_history(jnp.asarray(state.rolling, dtype), state.neighbors.idx, jnp.minimum(fresh.neighbors.idx[:n], n))
+        replace["rolling"] = jnp.concatenate([kept, jnp.zeros((kept.shape[0], 2 * k, kept.shape[2]), dtype)], axis=1)
+    for name in ("wall_shear", "wall_rolling"):  # the platens' histories: the new walls are the old walls `platens`
+        old_history, new_history = getattr(state, name), getattr(fresh, name)
+        if old_history is not None and new_history is not None:
+            kept = jnp.asarray(old_history, dtype)[:, :, platens]
+            replace[name] = jnp.concatenate([kept, jnp.zeros((kept.shape[0], 2 * k, kept.shape[2]), dtype)], axis=1)
     # membrane bonds: consecutive nodes of each chain
     first = np.concatenate([n + np.arange(k - 1), n + k + np.arange(k - 1)])
     second = first + 1
