@@ -293,3 +293,22 @@ def test_a_bond_made_on_a_sliding_pair_carries_only_the_shear_of_the_motion_sinc
             # the force pass of this step ran at the positions before its move
             displacement = float(state.position[1, 1] - speed * DT) - start
             np.testing.assert_allclose(float(state.bonds.shear_force[1, 0]), K_S * area * displacement, atol=1e-9)
+
+
+def test_bond_table_reports_the_shear_at_the_current_positions_like_the_normal_force():
+    """bond_table gave the normal force at the current positions but the stored shear of the last force pass, one
+    move behind (and analysis.contact_list evaluates contacts at the current positions)."""
+    from particlejax.dem import analysis
+    from particlejax.dem.bonds import bond_table
+
+    with precision("float64"):
+        params = _params(2, tensile=np.inf, shear=np.inf)
+        speed = 0.3
+        state = _pair(2, params, [0.0, speed])
+        start = float(state.position[1, 1])
+        for _ in range(5):
+            state = dem.step(state, params)
+        area = 2 * R
+        expected = K_S * area * (float(state.position[1, 1]) - start)
+        assert float(bond_table(state, params)["shear_force"][0, 1]) == pytest.approx(expected, rel=1e-9)
+        assert float(analysis.bond_list(state, params)["shear_force"][0, 1]) == pytest.approx(-expected, rel=1e-9)

@@ -359,7 +359,8 @@ def bond_critical_time_step(state: DEMState, params) -> float:
 
 
 def bond_table(state: DEMState, params) -> dict[str, np.ndarray]:
-    """Host-side table of the bonds: indices, intact flag, failure mode/step, loads and stresses."""
+    """Host-side table of the bonds: indices, intact flag, failure mode/step, and the normal and shear forces at
+    the current positions (zero on broken bonds)."""
     _, _, bond = split(params)
     loads = bond_loads(state, bond)
     b = state.bonds
@@ -371,5 +372,7 @@ def bond_table(state: DEMState, params) -> dict[str, np.ndarray]:
         "broken_step": np.asarray(b.broken_step),
         "normal_force": np.asarray(jnp.where(b.intact, loads["normal_force"], 0.0)),
         "normal": np.asarray(loads["normal"]).T,
-        "shear_force": np.asarray(b.shear_force).T,
+        # at the current positions, like the normal force (and analysis.contact_list's contacts): the stored shear
+        # is the last force pass's, one move behind; the trial load adds the pending increment
+        "shear_force": np.asarray(jnp.where(b.intact, loads["shear_force"], 0.0)).T,
     }
