@@ -127,3 +127,23 @@ _TETRA = (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float), np.arra
 def test_bad_mesh_translate_is_refused_by_name(translate, match):
     with pytest.raises(ParameterError, match=match):
         Scene(0.1, 3).add_obstacle_mesh(_TETRA, translate=translate)
+
+
+def test_splash_headroom_is_left_against_gravity_whatever_its_direction():
+    """The domain got half a fluid height of headroom above the last axis only: with gravity pointing up (or
+    sideways) the side the fluid splashes towards had just the two cut-off margin."""
+    def room(gravity):
+        sc = Scene(0.1, 2)
+        sc.add_fluid_block([0, 0], [1.0, 0.4])
+        state, _ = sc.build(sound_speed=50.0, reference_density=RHO0, gravity=gravity, dt=1e-4)
+        cfg = state.config
+        lo, hi = np.asarray(cfg.origin), np.asarray(cfg.origin) + np.asarray(cfg.box)
+        x = np.asarray(state.frame()["position"])
+        return x.min(0) - lo, hi - x.max(0)  # free space below / above the fluid on each axis
+
+    below, above = room([0.0, -G])  # below: the two cut-off margin only
+    assert above[1] >= 0.5 * 0.3 + below[1] - 1e-9  # 0.3: the height between the extreme particle rows
+    below, above = room([0.0, G])
+    assert below[1] >= 0.5 * 0.3 + above[1] - 1e-9
+    below, above = room([-G, 0.0])
+    assert above[0] >= 0.5 * 0.9 + below[0] - 1e-9

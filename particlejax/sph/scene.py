@@ -417,8 +417,14 @@ class Scene:
         if self.domain is not None:
             lo = np.where(self.periodic, self.domain[0], lo)
             hi = np.where(self.periodic, self.domain[1], hi)
-        if gravity and not self.periodic[-1]:
-            hi[-1] = max(hi[-1], pts[:, -1].max() + 0.5 * np.ptp(fluid[:, -1]) + margin)  # headroom for splashes
+        # headroom for splashes, against gravity on each non-periodic axis it has a part along (g_vec: periodic
+        # parts zeroed); the last axis only, whatever gravity's direction, left none for gravity pointing up or sideways
+        for axis in np.nonzero(g_vec)[0]:
+            room = 0.5 * np.ptp(fluid[:, axis]) + margin
+            if g_vec[axis] < 0:
+                hi[axis] = max(hi[axis], pts[:, axis].max() + room)
+            else:
+                lo[axis] = min(lo[axis], pts[:, axis].min() - room)
         box = hi - lo
         origin = lo
         cutoff = self.kernel.support * self.h
