@@ -68,3 +68,32 @@ def test_rolling_gradients_match_finite_differences():
             fd = (float(value_and_grad(shifted(h))[0]) - float(value_and_grad(shifted(-h))[0])) / (2 * h)
             assert fd != 0.0, f"{name}: no dependence, the test would prove nothing"
             np.testing.assert_allclose(float(getattr(grad, name)), fd, rtol=1e-5, err_msg=name)
+
+
+def test_critical_time_step_bounds_the_rolling_spring_mode():
+    """The rolling spring k_r = f_r k_s R^2 (on a wall) spins a sphere at omega_r^2 = f_r k_s R^2 / I: with f_r = 20
+    it is faster than the contact modes, and a resting sphere at 0.45 of the old limit gained spin (omega_r dt = 3.4)
+    with no error.  The step now takes 2 / omega_r, and a sphere at 0.45 of it spins down."""
+    import math
+
+    from particlejax.core.runner import run
+
+    with precision("float64"):
+        r, rho, k, g, f_r = 0.01, 2500.0, 1e5, 9.81, 20.0
+        m = rho * 4 / 3 * math.pi * r**3
+        contact = dem.LinearContact.create(normal_stiffness=k, shear_stiffness=k, friction=0.5, normal_damping=0.3,
+                                           gravity=(0.0, 0.0, -g))
+        params = dem.DEMParams(contact, rolling=dem.RollingResistance.create(0.5, f_r))
+        floor = dem.make_walls([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])
+
+        def sphere(dt):
+            return dem.init([[0.0, 0.0, r - m * g / k]], r, params, dt=dt, density=rho, walls=floor,
+                            angular_velocity=[[0.0, 0.1, 0.0]])
+
+        limit = 2.0 / math.sqrt(f_r * k * r**2 / (0.4 * m * r**2))
+        assert float(dem.critical_time_step(sphere(1e-6), params)) == pytest.approx(limit, rel=1e-9)
+        assert float(dem.critical_time_step(sphere(1e-6), contact)) > 3 * limit  # the contact modes alone
+        with pytest.raises(ParameterError, match="dt"):
+            sphere(1.5 * limit)
+        final = run(dem.step, sphere(0.45 * limit), params, 2000, save_every=500, keep_frames=False).state
+        assert float(np.linalg.norm(np.asarray(final.angular_velocity))) < 1e-3

@@ -11,7 +11,8 @@ the runner's NaN check catches that, and the message points here.  With
 friction the tangential mode is bounded the same way: the slip of the contact
 point feels the inverse mass 1/m* + R^2/I*, so omega_t = sqrt(f k_s / m*) and
 zeta_t = beta_s sqrt(f), f = 3.5 (spheres), 3 (discs), 1 without rotation; the
-smaller of the two limits is returned.
+smaller of the two limits is returned.  With rolling resistance the rolling spring's mode
+(omega_r^2 = f_r k_s R^2 / I, :func:`_rolling_limit`) is a third limit.
 
 Hertz contact: stiffness grows with overlap, so we use the Rayleigh-wave time
 step dt_R = pi R_min sqrt(rho / G) / (0.1631 nu + 0.8766) that DEM codes
@@ -32,8 +33,10 @@ def critical_time_step(state, params):
     With bonds (``state.bonds``) the bonded-network bound of
     :func:`particlejax.dem.bonds.bond_critical_time_step` is taken when smaller.
     """
-    contact, _, bond = split(params)
+    contact, rolling, bond = split(params)
     dt = _contact_critical_time_step(state, contact)
+    if rolling is not None and isinstance(contact, LinearContact) and getattr(state, "inertia", None) is not None:
+        dt = jnp.minimum(dt, _rolling_limit(state, contact, rolling))
     if bond is not None and getattr(state, "bonds", None) is not None:
         from particlejax.dem.bonds import bond_critical_time_step
 
@@ -72,6 +75,20 @@ def _moving_limit(state, params: ContactParams, moving, m_min):
         r_min = jnp.min(jnp.where(moving, state.radius, jnp.inf))
         return rayleigh_time_step(r_min, rho, params.shear_modulus, params.poisson_ratio)
     raise TypeError(f"unknown contact parameters {type(params).__name__}")
+
+
+def _rolling_limit(state, contact: LinearContact, rolling):
+    """Leapfrog limit ``2 / omega_r`` of the rolling spring ``k_r = f_r k_s R~^2`` (rolling.py; no dashpot).
+
+    On a wall (R~ = R) a particle's spin obeys I theta'' = -k_r theta: omega_r^2 = f_r k_s R^2 / I, i.e.
+    2.5 f_r k_s / m for a sphere (2 f_r k_s / m a disc); a pair of equal particles (R~ = R/2, relative spin) has half
+    that, so the wall value bounds both.  Below the tangential mode's 3.5 k_s / m* for f_r <= 1.4 (PFC's f_r = 1
+    changes nothing); above it, a resting sphere at 0.45 of the contact step gained spin (f_r = 20: omega_r dt = 3.4).
+    """
+    moving = ~state.fixed
+    arm2_over_inertia = jnp.where(moving, state.radius**2 / jnp.where(moving, state.inertia, 1.0), 0.0)
+    omega2 = rolling.rolling_stiffness_factor * contact.shear_stiffness * jnp.max(arm2_over_inertia, initial=0.0)
+    return jnp.where(omega2 > 0, 2.0 / jnp.sqrt(jnp.where(omega2 > 0, omega2, 1.0)), jnp.inf)
 
 
 def rayleigh_time_step(r_min, density, shear_modulus, poisson_ratio):
