@@ -14,6 +14,9 @@ def _cmd_demo(args) -> int:
     check_out_dir(args.out, "--out")  # before anything runs: an existing file raised FileExistsError
     out = Path(args.out)
     if args.settle:
+        if args.quick:  # it was ignored: the full settling scene ran
+            raise ParameterError("--quick shortens the calibration demo; it does not apply to --settle (the settling scene "
+                                 "runs as written: use `particlejax run SCENE.toml` with fewer steps)")
         return _run_scene_text(_default_scene(), out, args.progress)
     from particlejax.calibrate.demo import run_demo
 

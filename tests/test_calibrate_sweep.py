@@ -471,3 +471,22 @@ def test_sweep_and_write_refuse_an_output_name_with_a_directory_part_before_eval
     with pytest.raises(ParameterError, match=r"name must be a (plain|non-empty) file name"):
         sweep.write(res, tmp_path / "out", name)
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("extra, match", [
+    ('model = ["bouncing_sphere"]\n', r"model must be one of .*; got \['bouncing_sphere'\]"),  # was TypeError: unhashable
+    ('[distributed]\ncoordinator_address = 1234\nnum_processes = 2\nprocess_id = 0\n',
+     r"\[distributed\] coordinator_address must be a 'host:port' string; got 1234"),
+    ('[distributed]\ncoordinator_address = "10.0.0.1:1234"\nnum_processes = 2\nprocess_id = 2\n',
+     r"\[distributed\] process_id must be in \[0, num_processes - 1 = 1\]; got 2"),
+])
+def test_config_model_and_distributed_table_are_checked(tmp_path, monkeypatch, extra, match):
+    """A non-string model raised a raw TypeError; a bad coordinator address or process_id >= num_processes passed
+    the dry run and would only have failed (or waited) inside jax.distributed.initialize."""
+    monkeypatch.setattr(jax.distributed, "initialize", lambda **k: pytest.fail("no cluster may be joined"))
+    text = _GOOD.format(out=tmp_path / "out")
+    text = text.replace('model = "bouncing_sphere"\n', extra) if extra.startswith("model") else text + extra
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(text)
+    with pytest.raises(ParameterError, match=match):
+        sweep.main_from_toml(cfg, dry_run=True)

@@ -235,3 +235,11 @@ def test_keys_the_scene_would_ignore_or_misread_are_refused(edit, match):
     open_top without walls) was silently ignored, seed = -1 raised a raw numpy error."""
     with pytest.raises(SceneError, match=match):
         load_scene_text(SMALL.replace(*edit, 1))
+
+
+def test_demo_settle_refuses_quick_which_it_ignored(tmp_path, capsys, monkeypatch):
+    """`demo --settle --quick` ran the full settling scene: --quick was never read on that path."""
+    monkeypatch.setattr(cli, "_run_scene_text", lambda *a, **k: (_ for _ in ()).throw(AssertionError("must not run")))
+    assert cli.main(["demo", "--settle", "--quick", "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert "--quick shortens the calibration demo; it does not apply to --settle" in err and "Traceback" not in err

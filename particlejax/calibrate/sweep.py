@@ -651,7 +651,7 @@ def run_config(config: Mapping, *, dry_run: bool = False) -> tuple[SweepResult |
     check_config(config)
     factories = scene_factories()
     model_name = config.get("model")
-    if model_name not in factories:
+    if not isinstance(model_name, str) or model_name not in factories:  # a list raised a raw TypeError (unhashable)
         raise ParameterError(f"model must be one of {sorted(factories)}; got {model_name!r}")
     options = _scene_options(factories[model_name], model_name, _table(config, "model_options"))
     entries = _table(config, "parameters")
@@ -711,6 +711,14 @@ def main_from_toml(path: str | os.PathLike, *, dry_run: bool = False) -> int:
                 raise ParameterError(f"[distributed] needs {list(CONFIG_TABLES['distributed'])}; missing {missing}")
             check_integer("[distributed] num_processes", dist["num_processes"], 1)
             check_integer("[distributed] process_id", dist["process_id"], 0)
+            # checked here, not left to jax.distributed.initialize (a dry run passed them; a real run would wait)
+            if dist["process_id"] >= dist["num_processes"]:
+                raise ParameterError(f"[distributed] process_id must be in [0, num_processes - 1 = {dist['num_processes'] - 1}]; "
+                                     f"got {dist['process_id']}")
+            address = dist["coordinator_address"]
+            host, _, port = address.rpartition(":") if isinstance(address, str) else ("", "", "")
+            if not host or not port.isdigit():
+                raise ParameterError(f"[distributed] coordinator_address must be a 'host:port' string; got {address!r}")
         if dist and not dry_run:  # a dry run checks the table but joins no cluster (it would wait for the others)
             jax.distributed.initialize(coordinator_address=dist["coordinator_address"],
                                        num_processes=int(dist["num_processes"]), process_id=int(dist["process_id"]))
