@@ -517,3 +517,21 @@ def test_porosity_of_a_clump_sample_counts_the_union_of_its_pebbles():
     np.testing.assert_allclose(np.asarray(state.volume), union, rtol=1e-2)
     np.testing.assert_allclose(analysis.porosity(state), 1.0 - 2 * union / 16.0, rtol=1e-2)
     np.testing.assert_allclose(analysis.porosity(state.pebbles), 1.0 - 4 * math.pi * r**2 / 16.0, rtol=1e-6)
+
+
+def test_voxel_mass_properties_are_centred_and_refuse_a_grid_too_coarse():
+    """The voxel grid was anchored at the lower corner of the bounding box, so a symmetric dimer (pebbles r = 0.5 at
+    x = +-2) got its centre ~h/2 off the axis and unequal transverse moments at resolution 16; a pebble too small to
+    hold a voxel gave zero mass and a NaN centre (reported later as a non-finite position); 8.7 was truncated."""
+    offsets, radii = np.array([[-2.0, 0.0, 0.0], [2.0, 0.0, 0.0]]), np.array([0.5, 0.5])
+    props = clumps.clump_properties(offsets, radii, resolution=16)
+    np.testing.assert_allclose(props["centre"], 0.0, atol=1e-12)
+    principal = np.sort(props["principal"])
+    assert principal[2] == pytest.approx(principal[1], rel=1e-12)
+    exact = clumps.clump_properties(offsets, radii, method="pebbles")  # no overlap: the pebble sum is exact
+    assert props["mass"] == pytest.approx(exact["mass"], rel=0.2)
+    assert clumps.clump_properties(offsets, radii, resolution=128)["mass"] == pytest.approx(exact["mass"], rel=0.01)
+    with pytest.raises(ParameterError, match=r"resolution must be larger: pebble 0 \(radius 0\.01\) holds no voxel"):
+        clumps.clump_properties([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]], [0.01, 0.5])  # cells 0.039 wide
+    with pytest.raises(ParameterError, match=r"resolution must be an integer"):
+        clumps.clump_properties(offsets, radii, resolution=8.7)

@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError, check_positive, check_range, pytree_dataclass, static_field
+from particlejax.core import ParameterError, check_integer, check_positive, pytree_dataclass, static_field
 from particlejax.core import clock
 from particlejax.core.pytree import fit_buffer_widths
 from particlejax.dem.init import init
@@ -101,16 +101,24 @@ def clump_properties(offsets, radii, density: float = 1.0, *, method: str = "vox
                                                                                       - d[:, :, None] * d[:, None, :]), axis=0)
         volume = float(vol.sum())
     else:
-        check_range("resolution", resolution, 8)
+        check_integer("resolution", resolution, 8)  # 8.7 was truncated to 8
         lo = (offsets - radii[:, None]).min(0)
         hi = (offsets + radii[:, None]).max(0)
         h = float((hi - lo).max()) / int(resolution)
-        axes = [lo[a] + h * (np.arange(int(np.ceil((hi[a] - lo[a]) / h))) + 0.5) for a in range(dim)]
+        # cells centred on the bounding box (anchored at `lo`, the overhang fell on the upper side only and moved the
+        # centre of a symmetric dimer by ~h/2 off its axis, with unequal moments that should be equal)
+        counts = [int(np.ceil((hi[a] - lo[a]) / h - 1e-9)) for a in range(dim)]
+        axes = [0.5 * (lo[a] + hi[a]) + h * (np.arange(counts[a]) - 0.5 * (counts[a] - 1)) for a in range(dim)]
         grids = np.meshgrid(*axes, indexing="ij")
         pts = np.stack([g.ravel() for g in grids], axis=1)
         inside = np.zeros(len(pts), bool)
-        for c, r in zip(offsets, radii):
-            inside |= np.sum((pts - c) ** 2, axis=1) <= r * r
+        for p_index, (c, r) in enumerate(zip(offsets, radii)):
+            held = np.sum((pts - c) ** 2, axis=1) <= r * r
+            if not held.any():  # else zero mass and a NaN centre, reported later as a non-finite position
+                raise ParameterError(f"resolution must be larger: pebble {p_index} (radius {r:g}) holds no voxel of the "
+                                     f"{int(resolution)}-cell grid across the clump (cell {h:g}); use resolution >= "
+                                     f"{int(np.ceil(2 * float((hi - lo).max()) / r))} or method='pebbles'")
+            inside |= held
         pts = pts[inside]
         cell = h**dim
         volume = float(len(pts) * cell)
