@@ -535,3 +535,22 @@ def test_voxel_mass_properties_are_centred_and_refuse_a_grid_too_coarse():
         clumps.clump_properties([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]], [0.01, 0.5])  # cells 0.039 wide
     with pytest.raises(ParameterError, match=r"resolution must be an integer"):
         clumps.clump_properties(offsets, radii, resolution=8.7)
+
+
+def test_clump_time_step_bounds_the_rolling_spring_like_the_sphere():
+    """clump_critical_time_step had no rolling-spring limit (dem.critical_time_step has one): with f_r = 20 a
+    one-pebble clump got the contact modes' step, 2.6 times the sphere's 2 / omega_r (omega_r^2 = f_r k_s R^2 / I)."""
+    from particlejax.dem.timestep import clump_critical_time_step
+
+    r, k = 0.05, 1e5
+    floor = dem.make_walls([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])
+    contact = dem.LinearContact.create(normal_stiffness=k, shear_stiffness=k, friction=0.5, gravity=(0.0, 0.0, -9.81))
+    params = dem.DEMParams(contact, rolling=dem.RollingResistance.create(0.5, 20.0))
+    state = clumps.init_clumps([[0.0, 0.0, r]], [[0.0, 0.0, 0.0]], r, params, dt=1e-6, density=2500.0, walls=floor,
+                               method="pebbles", rotation=True, box=[1.0, 1.0, 1.0], origin=[-0.5, -0.5, -0.1])
+    sphere = dem.init([[0.0, 0.0, r]], r, params, dt=1e-6, density=2500.0, walls=floor, rotation=True)
+    m = 2500.0 * 4.0 / 3.0 * math.pi * r**3
+    rolling_limit = 2.0 / math.sqrt(20.0 * k * r**2 / (0.4 * m * r**2))
+    assert float(dem.critical_time_step(sphere, params)) == pytest.approx(rolling_limit, rel=1e-6)  # float32 state
+    assert clump_critical_time_step(state, params) == pytest.approx(rolling_limit, rel=1e-6)
+    assert clump_critical_time_step(state, contact) > 2 * rolling_limit  # the contact modes alone

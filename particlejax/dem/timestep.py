@@ -21,6 +21,8 @@ step dt_R = pi R_min sqrt(rho / G) / (0.1631 nu + 0.8766) that DEM codes
 
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
 
 from particlejax.core.validation import ParameterError
@@ -183,4 +185,13 @@ def clump_critical_time_step(state, params, density=None) -> float:
     if peb.config.friction:
         arm = np.sqrt(lever2) + (np.asarray(peb.radius, float) if peb.config.rotation else 0.0)
         dt = min(dt, limit(contact.shear_stiffness, contact.shear_damping, 1.0 / mass[body] + arm**2 * inverse_inertia_max))
+    rolling = split(params)[1]
+    if rolling is not None:
+        # the rolling springs f_r k_s R_p^2 (on a wall) turn the body: omega_r^2 <= f_r k_s sum_p R_p^2 / I_min, the
+        # sphere's f_r k_s R^2 / I for a one-pebble clump (_rolling_limit)
+        per_clump = np.bincount(body, weights=np.asarray(peb.radius, float) ** 2 * inverse_inertia_max, minlength=len(mass))
+        omega2 = (float(np.max(np.asarray(rolling.rolling_stiffness_factor))) * float(np.max(np.asarray(contact.shear_stiffness)))
+                  * float(per_clump.max()))
+        if omega2 > 0:
+            dt = min(dt, 2.0 / math.sqrt(omega2))
     return dt
