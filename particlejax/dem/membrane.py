@@ -356,18 +356,19 @@ def add_membrane(state: DEMState, params, pressure, *, radius: float | None = No
         replace["acceleration"] = pad(state.acceleration)
     if fresh.angular_acceleration is not None and state.angular_acceleration is not None:
         replace["angular_acceleration"] = pad(state.angular_acceleration)
-    if fresh.shear is not None and state.shear is not None:
-        # sample pairs keep their shear springs (matched by partner id; membrane partners start at zero)
-        kept = remap_history(state.shear, state.neighbors.idx, jnp.minimum(fresh.neighbors.idx[:n], n))
-        replace["shear"] = jnp.concatenate([kept, jnp.zeros((2, 2 * k, kept.shape[2]), dtype)], axis=1)
-    if fresh.rolling is not None and state.rolling is not None:  # rolling springs likewise (were reset to zero)
-        kept = remap_history(jnp.asarray(state.rolling, dtype), state.neighbors.idx, jnp.minimum(fresh.neighbors.idx[:n], n))
-        replace["rolling"] = jnp.concatenate([kept, jnp.zeros((kept.shape[0], 2 * k, kept.shape[2]), dtype)], axis=1)
-    for name in ("wall_shear", "wall_rolling"):  # the platens' histories: the new walls are the old walls `platens`
-        old_history, new_history = getattr(state, name), getattr(fresh, name)
-        if old_history is not None and new_history is not None:
-            kept = jnp.asarray(old_history, dtype)[:, :, platens]
-            replace[name] = jnp.concatenate([kept, jnp.zeros((kept.shape[0], 2 * k, kept.shape[2]), dtype)], axis=1)
+    def with_membrane_rows(kept):  # (C, n, M) sample histories + zero rows for the 2k membrane discs
+        return jnp.concatenate([kept, jnp.zeros((kept.shape[0], 2 * k, kept.shape[2]), dtype)], axis=1)
+
+    # the sample keeps its pair springs, shear and rolling (matched by partner id; membrane partners start at zero),
+    # and its platen histories (the new walls are the old walls `platens`); rolling and platens were reset to zero
+    sample_idx = jnp.minimum(fresh.neighbors.idx[:n], n)
+    for name in ("shear", "rolling"):
+        if getattr(fresh, name) is not None and getattr(state, name) is not None:
+            kept = remap_history(jnp.asarray(getattr(state, name), dtype), state.neighbors.idx, sample_idx)
+            replace[name] = with_membrane_rows(kept)
+    for name in ("wall_shear", "wall_rolling"):
+        if getattr(fresh, name) is not None and getattr(state, name) is not None:
+            replace[name] = with_membrane_rows(jnp.asarray(getattr(state, name), dtype)[:, :, platens])
     # membrane bonds: consecutive nodes of each chain
     first = np.concatenate([n + np.arange(k - 1), n + k + np.arange(k - 1)])
     second = first + 1
