@@ -1,4 +1,4 @@
-"""Lid-driven cavity at Re = 100 (D2Q9, TRT), compared with Ghia, Ghia & Shin (1982).
+"""Lid-driven cavity at Re = 100 (D2Q9, TRT), compared with Ghia, Ghia & Shin (1982) (another ``--re``: no comparison).
 
     python examples/cavity.py [--n 128] [--lid-times 20] [--out output/lbm]
 
@@ -33,8 +33,12 @@ def main():
     with GridWriter(os.path.join(args.out, "cavity.h5"), geometry=state.geometry) as out:
         result = lbm.run(state, params, n_steps, save_every=steps_per_frame, output=out)
     print(f"{n_steps} steps in {result.wall_time:.1f} s, of which {result.compile_time:.1f} s in the first chunk (compilation)")
-    eu, ev = flows.cavity_error_vs_ghia(result.state, params)
-    print(f"max |u - u_Ghia| / U = {eu:.4f}, max |v - v_Ghia| / U = {ev:.4f}  (Ghia et al. 1982, Table I-II)")
+    ghia = args.re == 100.0  # the only Reynolds number of the shipped table
+    if ghia:
+        eu, ev = flows.cavity_error_vs_ghia(result.state, params)
+        print(f"max |u - u_Ghia| / U = {eu:.4f}, max |v - v_Ghia| / U = {ev:.4f}  (Ghia et al. 1982, Table I-II)")
+    else:
+        print(f"no Ghia et al. table shipped for Re = {args.re:g} (only Re = 100): centrelines plotted without it")
 
     rho, u = lbm.macroscopic(result.state, params)
     plot_flow(rho, u, os.path.join(args.out, "cavity.png"), solid=state.geometry.solid, title=f"lid-driven cavity, Re = {args.re:g}")
@@ -45,11 +49,13 @@ def main():
     y, uc, x, vc = flows.cavity_centrelines(result.state, params)
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4))
     a.plot(uc, y, label="particlejax LBM")
-    a.plot(ref["u"], ref["y"], "o", label="Ghia et al. 1982")
+    if ghia:
+        a.plot(ref["u"], ref["y"], "o", label="Ghia et al. 1982")
     a.set_xlabel("u / U at x = 0.5")
     a.set_ylabel("y")
     b.plot(x, vc)
-    b.plot(ref["x"], ref["v"], "o")
+    if ghia:
+        b.plot(ref["x"], ref["v"], "o")
     b.set_xlabel("x")
     b.set_ylabel("v / U at y = 0.5")
     a.legend()

@@ -41,6 +41,11 @@ def test_units_converter_checks_tau_and_mach():
     conv = lbm.UnitConverter.from_viscosity(dx=1e-3, viscosity=1e-6, tau=0.8)
     assert conv.tau(1e-6) == pytest.approx(0.8)
     assert conv.physical_viscosity(0.8) == pytest.approx(1e-6)
+    np.testing.assert_allclose(conv.physical_viscosity(np.array([0.8, 1.1])), [1e-6, 2e-6])  # per-node tau
+    for bad in (0.5, 0.3, float("nan"), np.array([0.8, 0.4])):  # returned zero or negative viscosities
+        with pytest.raises(ParameterError, match=r"tau must be in \(0\.5, inf\) \(physical_viscosity"):
+            conv.physical_viscosity(bad)
+    assert float(jax.jit(conv.physical_viscosity)(0.8)) == pytest.approx(1e-6)  # traced: unchecked
     u = conv.lattice_velocity(1e-4)  # dt = 0.1 s: u_lat = 0.01
     assert u == pytest.approx(0.01)
     assert conv.physical_velocity(u) == pytest.approx(1e-4)

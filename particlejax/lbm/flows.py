@@ -80,9 +80,20 @@ def _interp_with_walls(coord, values, at, wall_lo, wall_hi):
 
 
 def cavity_error_vs_ghia(state, params) -> tuple[float, float]:
-    """Max |u - u_Ghia| and max |v - v_Ghia| at Ghia's 17 + 17 points, in units of the lid speed."""
+    """Max |u - u_Ghia| and max |v - v_Ghia| at Ghia's 17 + 17 points, in units of the lid speed.
+
+    Ghia's shipped table is Re = 100: a cavity at another Reynolds number U n / nu is refused (its error
+    against the Re = 100 profile measured the Reynolds number, not the solver).
+    """
     ref = ghia_re100()
     y, u_c, x, v_c = cavity_centrelines(state, params)
+    tau = np.asarray(params.tau)
+    if tau.ndim != 0:
+        raise ParameterError(f"cavity_error_vs_ghia needs one tau for the cavity; got tau of shape {tau.shape}")
+    reynolds = abs(float(params.wall_velocity[0])) * y.size / float(M.viscosity(tau))
+    if not abs(reynolds - 100.0) <= 1e-3 * 100.0:  # float32 tau rounds Re by ~1e-6
+        raise ParameterError(f"cavity_error_vs_ghia compares with Ghia et al.'s Re = 100 table: the cavity's "
+                             f"Reynolds number U n / nu must be 100 (within 0.1 %); got {reynolds:.6g}")
     u_at = _interp_with_walls(y, u_c, ref["y"], 0.0, 1.0)
     v_at = _interp_with_walls(x, v_c, ref["x"], 0.0, 0.0)
     return float(np.max(np.abs(u_at - ref["u"]))), float(np.max(np.abs(v_at - ref["v"])))

@@ -21,6 +21,9 @@ import dataclasses
 import math
 import warnings
 
+import jax
+import numpy as np
+
 from particlejax.core import ParameterError, check_integer, check_positive, check_range
 
 CS = 1.0 / math.sqrt(3.0)
@@ -111,6 +114,10 @@ class UnitConverter:
         return u_lattice * self.dx / self.dt
 
     def physical_viscosity(self, tau: float) -> float:
+        """Kinematic viscosity [m^2/s] of relaxation time ``tau`` (> 1/2; a traced tau is not checked)."""
+        if not isinstance(tau, jax.core.Tracer):
+            worst = np.min(np.where(np.isfinite(np.asarray(tau, float)), tau, -np.inf))  # NaN counts as bad
+            _check_tau(float(worst), " (physical_viscosity: (tau - 1/2)/3 dx^2/dt would be zero or negative)")
         return (tau - 0.5) / 3.0 * self.dx**2 / self.dt
 
     def physical_pressure(self, rho_lattice):
