@@ -197,3 +197,13 @@ def test_hertz_mindlin_stiffnesses_are_the_textbook_ones():
     np.testing.assert_allclose(k_n, 2.0 * e_star * a, rtol=1e-6)
     np.testing.assert_allclose(k_t, 8.0 * g_star * a, rtol=1e-6)
     np.testing.assert_allclose(k_t / k_n, 2.0 * (1.0 - nu) / (2.0 - nu), rtol=1e-6)  # Mindlin's ratio
+
+
+def test_fixed_must_be_a_mask():
+    """fixed=[0.2, 0] was cast to [True, False] without a word; 0/1 and bools are masks."""
+    contact = dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0))
+    pos = np.array([[0.3, 0.3], [0.7, 0.7]])
+    with pytest.raises(ParameterError, match=r"fixed must be a boolean mask .*got values \[0\.  0\.2\]"):
+        dem.init(pos, 0.1, contact, dt=1e-4, fixed=[0.2, 0])
+    for mask in ([1, 0], [True, False], [1.0, 0.0]):
+        assert np.asarray(dem.init(pos, 0.1, contact, dt=1e-4, fixed=mask).fixed).tolist() == [True, False]

@@ -387,7 +387,12 @@ def fixed_masks(fixed, n: int, dim: int):
     """(fully fixed (N,) bool, per-axis mask (N, dim) bool or None) from ``init``'s ``fixed`` argument."""
     if fixed is None:
         return jnp.zeros(n, bool), None
-    arr = np.asarray(fixed).astype(bool)
+    arr = np.asarray(fixed)
+    # a mask: bools, or integers 0/1 (fixed=[0.2, 0] was cast to [True, False] without a word)
+    if arr.dtype != bool and not (arr.dtype.kind in "iuf" and np.all((arr == 0) | (arr == 1))):
+        raise ParameterError(f"fixed must be a boolean mask (True/False or 0/1 per particle or per axis); "
+                             f"got values {np.unique(arr)[:5]} of dtype {arr.dtype}")
+    arr = arr.astype(bool)
     if arr.shape == (n,):
         return jnp.asarray(arr), None
     if arr.shape != (n, dim):
