@@ -84,3 +84,16 @@ def test_a_left_out_transform_is_the_models_in_a_model_sweep(tmp_path, monkeypat
     # without a model nothing says otherwise: linear, as before
     bare = spaces.ParameterSpace.from_config({"k": {"low": 5e3, "high": 5e5}})
     np.testing.assert_allclose(sweep.design_points(bare, "grid", 3)["k"], [5e3, 2.525e5, 5e5])
+
+
+def test_params_for_fills_in_the_truth_and_names_a_bad_restitution():
+    """A partial dict raised a bare KeyError; restitution = 1.2 was refused as a negative normal_damping."""
+    model = scenes.bouncing_sphere(duration=0.05)
+    contact = scenes.params_for(model, {"normal_stiffness": 3e4})
+    assert float(contact.normal_stiffness) == pytest.approx(3e4)
+    beta = float(scenes.restitution_to_damping_ratio(model.truth["restitution"]))
+    assert float(contact.normal_damping) == pytest.approx(beta, rel=1e-6)
+    with pytest.raises(ParameterError, match=r"restitution must be in \(0, 1\]; got 1\.2"):
+        scenes.params_for(model, {"restitution": 1.2})
+    with pytest.raises(ParameterError, match=r"\['friction'\] are not parameters of model 'bouncing_sphere'"):
+        scenes.params_for(model, {"friction": 0.5})

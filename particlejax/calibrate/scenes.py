@@ -488,9 +488,17 @@ def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: 
 
 
 def params_for(model: CurveModel, values: Mapping[str, float]) -> dem.LinearContact:
-    """The ``dem.LinearContact`` that ``model.curves(values)`` simulates (validated; for runs and trajectories)."""
+    """The ``dem.LinearContact`` that ``model.curves(values)`` simulates (validated; for runs and trajectories).
+
+    A parameter of the model that is not given takes its ``truth`` value, as in :meth:`CurveModel.check_values`."""
+    unknown = sorted(set(values) - set(model.space.names))
+    if unknown:
+        raise ParameterError(f"{unknown} are not parameters of model {model.name!r} (allowed: {model.space.names})")
+    values = {**model.truth, **values}  # a partial dict raised a bare KeyError
     t = model.setup["template"]
     if model.name == "bouncing_sphere":
+        # e > 1 was refused under the name of the damping it maps to (normal_damping < 0)
+        check_range("restitution", float(values["restitution"]), 0.0, 1.0, low_inclusive=False)
         beta = float(restitution_to_damping_ratio(jnp.asarray(values["restitution"])))
         return dem.LinearContact.create(normal_stiffness=float(values["normal_stiffness"]), normal_damping=beta, gravity=np.asarray(t.gravity))
     if model.name == "compression":
