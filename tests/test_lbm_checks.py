@@ -12,6 +12,7 @@ import pytest
 
 from particlejax import lbm
 from particlejax.core import ParameterError, precision, replace
+from particlejax.lbm import flows
 from particlejax.lbm import lattice as L
 from particlejax.lbm import model as M
 from particlejax.lbm.io import solid_from_image
@@ -69,6 +70,27 @@ def _grey_columns(dtype, full):
     img[:, 4:] = full
     img[:, 2:4] = round(0.46 * full)  # mid-grey, darker than 0.5 of full scale: solid
     return img
+
+
+def test_two_component_body_force_is_shared_by_mass_fraction():
+    """A uniform 0.7/0.3 mixture under body_force F: both components gain F t / rho (no relative drift).
+
+    All of F went on component 1, which then moved through component 2: u_1 = 5.013e-4, u_2 = 4.970e-4 after
+    50 steps (0.9 % apart) where both are 50 F / rho = 5e-4 exactly (momentum balance of a uniform periodic box).
+    """
+    geo = lbm.make_geometry((4, 6))
+    with precision("float64"):
+        state = lbm.init(geo, np.full((4, 6), 0.7), density_2=np.full((4, 6), 0.3), shan_chen="two")
+        params = lbm.make_params(0.8, body_force=(1e-5, -2e-6), sc_coupling=0.5)  # uniform: no Shan-Chen force
+        state = flows.advance_jit(state, params, 50)
+        d1, jx1, jy1 = L.moments(state.f)
+        d2, jx2, jy2 = L.moments(state.g)
+        for j, d in ((jx1, d1), (jx2, d2)):
+            np.testing.assert_allclose(np.asarray(j / (1.0 + d)), 50 * 1e-5, rtol=1e-10)
+        for j, d in ((jy1, d1), (jy2, d2)):
+            np.testing.assert_allclose(np.asarray(j / (1.0 + d)), -50 * 2e-6, rtol=1e-10)
+        rho, u = lbm.macroscopic(state, params)  # with the Guo half-force shift of the whole force
+        np.testing.assert_allclose(np.asarray(u[..., 0]), 50.5 * 1e-5, rtol=1e-10)
 
 
 def test_solid_from_image_uses_the_dtype_full_scale(tmp_path):

@@ -643,8 +643,15 @@ def _forces(state: State, params: Params, rho, rho2=None):
         sx, sy = shan_chen_force(params.sc_coupling, psi, psi)
         fx, fy = fx + sx, fy + sy
     if state.shan_chen == "two":
-        gx = params.body_force[0] * 0.0 + rho2 * params.gravity[0]
-        gy = params.body_force[1] * 0.0 + rho2 * params.gravity[1]
+        # the body force (a pressure-gradient drive per unit volume) is shared by mass fraction rho_s / rho,
+        # as gravity is: all of it on component 1 pushed component 1 through component 2 (a relative velocity
+        # ~ tau F rho_2 / (rho_1 rho), spurious diffusion along the drive)
+        total = rho + rho2
+        share2 = rho2 / jnp.where(total > 0, total, 1.0)  # an empty node (a solid's stored 0) shares nothing
+        fx = params.body_force[0] * (1.0 - share2) + rho * params.gravity[0]
+        fy = params.body_force[1] * (1.0 - share2) + rho * params.gravity[1]
+        gx = params.body_force[0] * share2 + rho2 * params.gravity[0]
+        gy = params.body_force[1] * share2 + rho2 * params.gravity[1]
         psi1, psi2 = rho, rho2  # two components: psi_sigma = rho_sigma (Shan & Chen 1993)
         if state.geometry.has_solid:
             # walls carry no psi (docs/lbm.md): solid nodes hold init's density at step 0 and the stored
