@@ -57,6 +57,17 @@ def write_target() -> None:
                        f"temperature: T={T_REDUCED * eps:.6g}"])
 
 
+def select_rows(reduced_densities, wanted) -> list[int]:
+    """Rows of the target at the ``wanted`` reduced densities, each one of the target's (to 1e-6) and distinct;
+    the nearest row used to be fitted without a word (0.82, not in the target, ran the 0.86 state point)."""
+    shipped = np.asarray(reduced_densities, float)
+    rows = [np.flatnonzero(np.abs(shipped - d) <= 1e-6) for d in wanted]
+    if any(r.size == 0 for r in rows) or len(set(wanted)) != len(wanted):
+        raise SystemExit(f"--densities must be distinct reduced densities of the target, "
+                         f"{[round(float(d), 6) for d in shipped]}; got {list(wanted)}")
+    return [int(r[0]) for r in rows]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=os.path.join(HERE, "results", "lj_nist"))
@@ -77,7 +88,7 @@ def main() -> None:
     temperature = T_REDUCED * truth["epsilon"]
     wanted = [float(d) for d in args.densities.split(",")]
     rho_all = curves["u"].x
-    sel = [int(np.argmin(np.abs(rho_all * truth["sigma"] ** 3 - d))) for d in wanted]
+    sel = select_rows(rho_all * truth["sigma"] ** 3, wanted)
     conv_p = 1.0 / cmd.PRESSURE_MPA_PER_K_A3  # MPa -> K/A^3
     target = np.stack([curves["u"].y[sel], curves["p"].y[sel] * conv_p], -1)
     target_std = np.stack([curves["u_std"].y[sel], curves["p_std"].y[sel] * conv_p], -1)

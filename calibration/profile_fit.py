@@ -19,10 +19,10 @@ from particlejax.calibrate.uncertainty import laplace
 
 
 def header_values(comments, key: str) -> dict[str, float]:
-    """``# key: name=value, ...`` line of a target file."""
+    """``# key: name=value, ...`` line of a target file (spaces around ``=`` allowed: the shipped targets have them)."""
     for line in comments:
         if line.startswith(key + ":"):
-            return {k: float(v) for k, v in re.findall(r"(\w+)=([-+0-9.eE]+)", line)}
+            return {k: float(v) for k, v in re.findall(r"(\w+)\s*=\s*([-+0-9.eE]+)", line)}
     return {}
 
 

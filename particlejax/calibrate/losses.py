@@ -137,8 +137,10 @@ def multi_curve_loss(predictions: Mapping[str, jnp.ndarray], targets: Mapping[st
 
 
 def parameter_error(estimate: Mapping[str, float], truth: Mapping[str, float]) -> float:
-    """Largest relative error over the parameters (the recovery tests' metric)."""
-    return max(abs(float(np.asarray(estimate[k])) - float(truth[k])) / abs(float(truth[k])) for k in truth)
+    """Largest relative error over the parameters (the recovery tests' metric); inf if an estimate is not finite
+    (Python's max skips a NaN that is not first: a diverged fit scored 0)."""
+    errors = [abs(float(np.asarray(estimate[k])) - float(truth[k])) / abs(float(truth[k])) for k in truth]
+    return max(errors) if all(np.isfinite(errors)) else float("inf")
 
 
 def stack_residuals(parts: Sequence[jnp.ndarray]) -> jnp.ndarray:
