@@ -8,6 +8,7 @@ import h5py
 import ml_dtypes
 import numpy as np
 import pytest
+import jax
 import jax.numpy as jnp
 from jax_md import partition
 
@@ -128,3 +129,15 @@ def test_neighbor_list_checks_box_origin_and_capacities():
     a = nbr.neighbor_list(nbr.FREE_DISPLACEMENT, 4.0, 0.5, 0.1, origin=0.0).allocate(pos)
     b = nbr.neighbor_list(nbr.FREE_DISPLACEMENT, [4.0, 4.0], 0.5, 0.1, origin=[0.0, 0.0], min_capacity=np.int64(0)).allocate(pos)
     assert a.update_fn.grid == b.update_fn.grid and np.array_equal(np.asarray(a.idx), np.asarray(b.idx))
+
+
+def test_is_real_number_is_the_one_number_check():
+    """The number check that md.Cutoff, md's dt/kT/gamma/tau and the optimiser settings share."""
+    from particlejax.core.validation import is_real_number
+
+    for good in (1, 2.5, np.float32(1.0), np.int64(3), np.array(0.5), jnp.asarray(2.0)):
+        assert is_real_number(good), good
+    for bad in (True, np.bool_(False), "1.0", b"1", 1 + 2j, None, object(), np.array([1.0])):
+        assert not is_real_number(bad), bad
+    assert is_real_number(np.array([1.0, 2.0]), scalar=False) and not is_real_number([True], scalar=False)
+    assert jax.jit(lambda x: jnp.asarray(is_real_number(x)))(1.0)  # a tracer cannot be inspected: passes

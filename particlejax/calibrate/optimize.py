@@ -39,6 +39,7 @@ import optax
 from particlejax.calibrate.spaces import ParameterSpace
 from particlejax.core import ParameterError, check_integer, check_range
 from particlejax.core.validation import check_output_file  # noqa: F401  (also importable from here, as before)
+from particlejax.core.validation import is_real_number
 
 METHODS = ("adam", "lbfgs")
 # what a NaN/Inf loss or output means, in the messages of the optimisers and the sweep
@@ -169,14 +170,10 @@ def _warn_invalid(result: CalibrationResult, best: int = 0) -> None:
 def check_setting(name: str, value, low: float | None = None, *, inclusive: bool = True) -> None:
     """Refuse an optimiser setting that is not a finite real number (``>= low``, or ``> low`` unless
     ``inclusive``): a NaN tolerance or step silently never stopped, or stopped at once."""
-    try:  # a Python or numpy number, or a 0-d array
-        number = None if isinstance(value, bool) or np.ndim(value) != 0 else float(value)
-    except (TypeError, ValueError):
-        number = None
-    if number is None:
+    if not is_real_number(value):  # a Python or numpy number, or a 0-d array
         bound = "" if low is None else f" {'>=' if inclusive else '>'} {low:g}"
         raise ParameterError(f"{name} must be a finite number{bound}; got {value!r}")
-    check_range(name, number, low, None, low_inclusive=inclusive)
+    check_range(name, float(value), low, None, low_inclusive=inclusive)
 
 
 def check_initial_keys(space: ParameterSpace, initial) -> None:

@@ -6,6 +6,7 @@ import math
 import os
 from typing import Any
 
+import jax
 import numpy as np
 
 
@@ -18,6 +19,21 @@ class SimulationError(RuntimeError):
 
     The message says which quantity blew up, at which step, and the likely cause.
     """
+
+
+def is_real_number(value: Any, *, scalar: bool = True) -> bool:
+    """Whether ``value`` is a real number: a Python or numpy int or float, a 0-d array of one, or (``scalar=False``)
+    an array of them.  Booleans, strings, complex numbers and objects are not (``"1.0"`` and ``True`` pass numpy's
+    conversion in the range checks and were read as 1.0).  A jax tracer counts as one: it cannot be inspected."""
+    if isinstance(value, jax.core.Tracer):
+        return True
+    if isinstance(value, (bool, np.bool_, str, bytes)):
+        return False
+    try:
+        arr = np.asarray(value)
+    except Exception:
+        return False
+    return arr.dtype.kind in "iuf" and (not scalar or arr.ndim == 0)
 
 
 def _as_array(value: Any) -> np.ndarray | None:

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import ParameterError, check_positive, check_range, pytree_dataclass, static_field
+from particlejax.core.validation import is_real_number
 
 CUTOFF_MODES = ("truncate", "shift", "switch", "none")
 COULOMB_METHODS = ("cut", "shifted_force", "reaction_field")
@@ -273,7 +274,7 @@ class Cutoff:
     def __post_init__(self):
         for name in ("r_cut", "r_onset"):  # Cutoff("2.5") raised a raw TypeError from the comparison below
             value = getattr(self, name)
-            if isinstance(value, (str, bytes, bool, np.bool_)) or not _is_real(value):
+            if not is_real_number(value):
                 raise ParameterError(f"{name} must be a number in (0, inf); got {value!r} of type {type(value).__name__}")
         if self.mode not in CUTOFF_MODES:
             raise ParameterError(f"cut-off mode must be one of {CUTOFF_MODES}; got {self.mode!r}")
@@ -283,14 +284,6 @@ class Cutoff:
             raise ParameterError(f"r_onset must be in (0, r_cut={self.r_cut}); got {self.r_onset!r}")
         if self.tail_correction and self.mode in ("switch", "none"):
             raise ParameterError("tail_correction needs cut-off mode 'truncate' or 'shift' (the tail is the integral of U beyond rc)")
-
-
-def _is_real(value) -> bool:
-    try:
-        float(value)
-    except (TypeError, ValueError):
-        return False
-    return True
 
 
 # Terms without tail_integrals, with tail_correction=True (they were silently left out: tail energy 0).  A long-range

@@ -31,6 +31,7 @@ from particlejax.core import clock
 from particlejax.core import neighbors as _neighbors
 from particlejax.core.pytree import fit_buffer_widths
 from particlejax.core.precision import require_scope
+from particlejax.core.validation import is_real_number
 from particlejax.md import potentials as pot
 from particlejax.md.potentials import Cutoff, Pairs, cutoff_energy, tail_corrections
 
@@ -83,13 +84,9 @@ def _check_positive_scalar(name: str, value) -> None:
     if isinstance(value, Cutoff):  # MDParams.create(lj, md.Cutoff(3.0)): the second positional argument is dt
         raise ParameterError(f"{name} must be a number in (0, inf); got the cut-off {value!r}: pass it by keyword, "
                              "MDParams.create(terms, cutoff=md.Cutoff(...))")
-    if not isinstance(value, jax.core.Tracer):
-        try:  # an object raised a raw TypeError (jnp.asarray), a string was parsed, a bool taken as 1
-            bad = isinstance(value, (str, bytes)) or np.asarray(value).dtype.kind not in "iuf"
-        except Exception:
-            bad = True
-        if bad:
-            raise ParameterError(f"{name} must be a number in (0, inf); got {value!r} of type {type(value).__name__}")
+    # an object raised a raw TypeError (jnp.asarray), a string was parsed, a bool taken as 1
+    if not is_real_number(value, scalar=False):
+        raise ParameterError(f"{name} must be a number in (0, inf); got {value!r} of type {type(value).__name__}")
     check_positive(name, value)
     if not isinstance(value, jax.core.Tracer) and np.ndim(value) != 0:
         raise ParameterError(f"{name} must be a scalar; got shape {np.shape(value)} (sweep several values with jax.vmap)")
