@@ -152,6 +152,32 @@ def wall_contact_list(state: DEMState, params) -> dict[str, np.ndarray]:
     }
 
 
+def mesh_contact_list(state: DEMState, params) -> dict[str, np.ndarray]:
+    """Particle-mesh contacts: ``particle``, ``triangle`` (element id), ``point`` (at the lever r - u/2 from the
+    centre, as :func:`wall_contact_list`'s), ``force`` (on the particle), ``normal_force`` (compression > 0)."""
+    dim = state.config.dim
+    if state.meshes is None:
+        return {k: np.zeros((0,) + s) for k, s in (("particle", ()), ("triangle", ()), ("point", (dim,)),
+                                                     ("force", (dim,)), ("normal_force", ()))}
+    from particlejax.dem.mesh import mesh_contacts
+
+    history = state.meshes.history
+    *_, info = mesh_contacts(state, split(params)[0], history, details=True)
+    active = np.asarray(info["active"])
+    p, slot = np.nonzero(active)
+    x = np.asarray(state.position)[p]
+    q = np.asarray(info["point"])[p, slot]
+    dist = np.linalg.norm(q - x, axis=-1)
+    radius = np.asarray(state.radius)[p]
+    lever = radius - 0.5 * (radius - dist)  # r - u/2 with the overlap u = r - dist
+    force = np.asarray(info["normal_force"])[:, p, slot].T
+    if info["tangential_force"] is not None:
+        force = force + np.asarray(info["tangential_force"])[:, p, slot].T
+    return {"particle": p, "triangle": np.asarray(state.meshes.candidates)[p, slot],
+            "point": x + lever[:, None] * np.asarray(info["normal"])[p, slot],
+            "force": force, "normal_force": np.asarray(info["normal_force_magnitude"])[p, slot]}
+
+
 def bond_list(state: DEMState, params) -> dict[str, np.ndarray]:
     """Intact bonds: ``i``, ``j``, ``normal`` (i -> j), ``normal_force`` (tension > 0), ``shear_force`` (on j)."""
     if state.bonds is None:
@@ -217,10 +243,13 @@ def love_weber_stress(state: DEMState, params, volume: float | None = None, incl
         b = bond_list(state, params)
         f_on_j = -b["normal_force"][:, None] * b["normal"] + b["shear_force"]
         sigma += np.einsum("ma,mb->ab", f_on_j, branch_of(b["i"], b["j"]))
-    if include_walls and state.walls is not None:
-        w = wall_contact_list(state, params)
-        arm = w["point"] - pos[w["particle"]]
-        sigma -= np.einsum("ma,mb->ab", w["force"], arm)
+    if include_walls:
+        # plane walls and mesh walls alike: the boundary tractions (a mesh container's were left out, half the
+        # stress of a two-disc column between polyline floor and lid)
+        for w in ([wall_contact_list(state, params)] if state.walls is not None else []) + \
+                 ([mesh_contact_list(state, params)] if state.meshes is not None else []):
+            arm = w["point"] - pos[w["particle"]]
+            sigma -= np.einsum("ma,mb->ab", w["force"], arm)
     sigma = sigma / volume
     return 0.5 * (sigma + sigma.T)
 

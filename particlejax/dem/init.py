@@ -145,7 +145,7 @@ def init(
         for STL/OBJ, ``mesh_wall``, ``box_mesh``, ``grid_mesh``; ``polyline_wall``, ``segment_wall``,
         ``rectangle_polyline`` in 2D), each with its prescribed velocity and angular velocity; their shear
         (and, with rolling resistance, rolling) history follows ``friction`` and ``wall_friction`` like
-        the plane walls'.
+        the plane walls'.  Not with ``periodic=True`` (mesh contacts take no periodic image).
       backend: "xla" (the jitted JAX step, every feature) or "native" (the fused C++ step of
         :mod:`particlejax.dem.native`: 2D/3D, linear or Hertz-Mindlin, friction, plane walls,
         gravity, fixed particles; anything else is refused here with a ParameterError).
@@ -233,6 +233,11 @@ def init(
     if walls is not None and walls.point.shape[1] != dim:  # before the domain bounds mix their coordinates
         raise ParameterError(f"walls are {walls.point.shape[1]}D but particles are {dim}D")
     mesh_specs = _mesh_specs(meshes, dim, rolling_params is not None)
+    if mesh_specs and periodic:
+        # the mesh contacts and their candidate lists take no periodic image: a particle wrapped across the
+        # boundary passed through a mesh 0.45 R inside the other side without a force
+        raise ParameterError("meshes cannot be used with periodic=True (mesh contacts take no periodic image); use "
+                             "plane walls (dem.make_walls), which are infinite, or a free-space box")
     walls_np = None if walls is None else np.asarray(walls.point)
     if mesh_specs:
         mesh_points = np.concatenate([s.vertices for s in mesh_specs])

@@ -618,7 +618,9 @@ def _rotation_matrix(rotation_vector):
     small = theta2 < 1e-12
     theta = jnp.sqrt(jnp.where(small, 1.0, theta2))
     sin_c = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
-    cos_c = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / jnp.where(small, 1.0, theta2))
+    # (1 - cos t)/t^2 as 2 sin^2(t/2)/t^2: 1 - cos t cancels to 0 in float32 below t ~ 3e-4 (a step of I + skew)
+    half_sinc = jnp.sin(0.5 * theta) / theta
+    cos_c = jnp.where(small, 0.5 - theta2 / 24.0, 2.0 * half_sinc * half_sinc)
     x, y, z = rotation_vector[..., 0], rotation_vector[..., 1], rotation_vector[..., 2]
     zero = jnp.zeros_like(x)
     skew = jnp.stack([jnp.stack([zero, -z, y], -1), jnp.stack([z, zero, -x], -1), jnp.stack([-y, x, zero], -1)], -2)
@@ -642,6 +644,10 @@ def advance(meshes: MeshWalls, dt) -> MeshWalls:
         orientation = _rotation_matrix_2d(meshes.angular_velocity * dt) @ meshes.orientation
     else:
         orientation = _rotation_matrix(meshes.angular_velocity * dt) @ meshes.orientation
+    # One Newton-Schulz step back to the rotations, R (3 I - R^T R)/2: a product of float32 step rotations is not
+    # orthogonal (cos t rounds to 1 for t < 3e-4: det 1 + t^2 per step), and a turning drum grew 0.8 % in 2e5 steps.
+    gram = jnp.einsum("kji,kjl->kil", orientation, orientation)
+    orientation = orientation @ (1.5 * jnp.eye(meshes.dim, dtype=orientation.dtype) - 0.5 * gram)
     centre = meshes.centre + meshes.velocity * dt
     rot = orientation[meshes.vertex_mesh]
     vertices = centre[meshes.vertex_mesh] + jnp.einsum("vij,vj->vi", rot, meshes.body_vertices)
@@ -671,6 +677,13 @@ def _geometry(meshes: MeshWalls, position, radius):
     has = (feature[:, :, None, :, None] == tri_ids[:, None, :, None, :]).any(-1)  # (N, C, C, 2)
     contains = has.all(-1)
     tol2 = (MERGE_TOLERANCE * r[:, :, None]) ** 2
+    # ... or holds its point geometrically: at a T-junction (a vertex on another element's edge, common in CAD
+    # exports), an unmerged seam or two meshes that abut, the edge point of one element lies on its neighbour
+    # without sharing vertex ids, and was a second, tilted contact (+75 % on F_z beside a flat seam).  An element
+    # l that holds q_k and has a closer point means q_k is not a local minimum of the distance (l is convex).
+    q_on_l, _ = _closest_point_on_element(jax.lax.stop_gradient(q)[:, :, None, :], corners[:, None, :, :, :])
+    off = q_on_l - jax.lax.stop_gradient(q)[:, :, None, :]
+    contains = contains | (_dot(off, off) < tol2)
     dq = q[:, :, None, :] - q[:, None, :, :]
     same_point = _dot(dq, dq) < tol2  # (N, C, C)
     # [k, l]: l closer than k.  d_k^2 - d_l^2 = (q_l - q_k) . (2 x - q_k - q_l), from the small difference of the
