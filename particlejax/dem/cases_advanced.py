@@ -1,4 +1,5 @@
-"""Verification cases for rolling resistance, parallel bonds and analysis (appended to ``verification.CASES``).
+"""Verification cases for rolling resistance, parallel bonds, 2D polylines and clumps on meshes (appended to
+``verification.CASES``).
 
 Tolerances and why:
 
@@ -10,7 +11,8 @@ Tolerances and why:
 * bonds: a pair pulled at constant speed breaks within one step's force
   increment of sigma_c A (k_n A v dt / (sigma_c A) = 1e-4 here); statics under
   prescribed motion are exact to float64 round-off (1e-6 allows for the
-  second-order geometry of a small but finite displacement).
+  second-order geometry of a small but finite displacement); both in float64 (a float32 position of 1.0
+  resolves 1.2e-7, which would bias the 1e-6 increment per step by 10 %).
 """
 
 from __future__ import annotations
@@ -91,6 +93,55 @@ def rolling_resistance(size: str = "full") -> list[Row]:
 
 CASES = [
     Case(METHOD, "rolling resistance", rolling_resistance),
+]
+
+
+def parallel_bond(size: str = "full") -> list[Row]:
+    """A parallel bond (Potyondy & Cundall 2004) between two spheres R = 0.5 with prescribed motion (both fixed):
+    pulled apart at v, the bond force k_n A v t reaches sigma_c A at step sigma_c / (k_n v dt) (= 1000) and it breaks
+    in tension there; opposite spins omega bend it by theta = 2 omega t, M = E I theta / L with E = k_n L, I = pi R_b^4/4."""
+    from particlejax.core.precision import precision
+    from particlejax.dem.bonds import bond_contacts
+    from particlejax.dem.params import ParallelBond
+    from particlejax.dem.step import compute_forces
+
+    radius, dt, steps, k_n, sigma_c = 0.5, 1e-5, 1200, 1e6, 1e3
+    src = "Potyondy & Cundall (2004) parallel bond: F_n = k_n A du, break at sigma_c A; M = k_n I dtheta"
+    rows = []
+    with precision("float64"):
+        contact = LinearContact.create(normal_stiffness=1e4, shear_stiffness=3e3, gravity=(0.0, 0.0, 0.0))
+        bond = ParallelBond.create(normal_stiffness=k_n, shear_stiffness=4e5, tensile_strength=sigma_c,
+                                   shear_strength=1.5e3)
+        params = DEMParams(contact, bond=bond)
+        inertia = 0.25 * math.pi * radius**4  # R_b = 1 x min(R1, R2); the break step does not depend on A
+
+        def pair(velocity, spin):
+            state = init([[0.0, 0.0, 0.0], [2 * radius, 0.0, 0.0]], radius, params, dt=dt,
+                         velocity=[[0.0, 0.0, 0.0], velocity], angular_velocity=spin, fixed=[True, True],
+                         rotation=True, box=[6.0] * 3, origin=[-3.0] * 3)
+            return bond_contacts(state, params, gap=0.0)
+
+        speed = 0.1
+        pulled = run(step, pair([speed, 0.0, 0.0], np.zeros((2, 3))), params, steps, save_every=steps).state
+        broke = int(pulled.bonds.broken_step[0])
+        expected = sigma_c / (k_n * speed * dt)
+        # within one step: the force of step k is k increments (broken_step counts the step that broke it)
+        rows.append(Row.compare(METHOD, "parallel bond", "tensile break step", expected, float(broke), 1.5 / expected, src))
+        rows.append(Row.compare(METHOD, "parallel bond", "broken in tension (mode 1)", 1.0,
+                                float(int(pulled.bonds.broken_mode[0]) == 1), 0.0, src))
+        omega, n_bend = 1e-2, 400
+        bent = run(step, pair([0.0, 0.0, 0.0], np.array([[0.0, 0.0, -omega], [0.0, 0.0, omega]])), params, n_bend,
+                   save_every=n_bend).state
+        theta = 2 * omega * n_bend * dt
+        length = 2 * radius
+        moment = float(np.asarray(compute_forces(bent, params).torque)[0, 2])
+        rows.append(Row.compare(METHOD, "parallel bond", "bending moment", k_n * length * inertia * theta / length,
+                                moment, 1e-6, src))
+    return rows
+
+
+CASES += [
+    Case(METHOD, "parallel bond", parallel_bond),
 ]
 
 

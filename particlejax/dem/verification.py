@@ -96,7 +96,11 @@ def hertz_impact(size: str = "full") -> list[Row]:
         x = result.frames["position"][:, :, 0].astype(float)
         gap = x[:, 1] - x[:, 0] - 2 * radius if case == "sphere-sphere" else x[:, 0] - radius
         overlap = np.maximum(-gap, 0.0)
-        force = 4.0 / 3.0 * e_star * math.sqrt(r_star) * overlap**1.5
+        # the code's own contact force, from the leapfrog velocity change m (v_{n+1/2} - v_{n-1/2}) / dt of the
+        # particle pushed along +x (the Hertz formula applied to the measured overlap could only repeat that row)
+        pushed = 1 if case == "sphere-sphere" else 0
+        v_x = result.frames["velocity"][:, pushed, 0].astype(float)
+        force = float(state.mass[pushed]) * np.diff(v_x) / dt
         duration = float(np.sum(overlap > 0)) * dt
         src = "Hertz theory (Johnson 1985): d_max = (15 m* v^2 / (16 E* sqrt R*))^(2/5), t_c = 2.943 d_max / v"
         rows.append(Row.compare(METHOD, f"hertz {case}", "max overlap", overlap_ref, overlap.max(), 1e-2, src))
@@ -249,7 +253,8 @@ def conservation(size: str = "full") -> list[Row]:
     rows.append(Row.at_least(METHOD, "conservation (periodic gas)", "particles that collided (guard: >= N/2)", n / 2,
                              int(moved.sum()), "a conservation check without collisions proves nothing"))
     p_scale = float(np.sum(np.asarray(state.mass)[:, None] * np.abs(vel)))
-    rows.append(Row.compare(METHOD, "conservation (periodic gas)", "momentum |p1 - p0| / sum m|v|", 0.0, float(np.max(np.abs(p1 - p0))), 1e-10, src, scale=p_scale))
+    rows.append(Row.compare(METHOD, "conservation (periodic gas)", "momentum max |p1 - p0| (error / sum m|v|)", 0.0,
+                            float(np.max(np.abs(p1 - p0))), 1e-10, src, scale=p_scale))
     return rows
 
 
@@ -316,7 +321,7 @@ CASES = [
     Case(METHOD, "mesh incline", mesh_incline),
 ]
 
-# Rolling resistance, bonds, analysis (particlejax/dem/cases_advanced.py).
+# Rolling resistance, parallel bonds, polylines, clumps on meshes (particlejax/dem/cases_advanced.py).
 from particlejax.dem.cases_advanced import CASES as _ADVANCED_CASES  # noqa: E402
 
 CASES += _ADVANCED_CASES
