@@ -106,7 +106,7 @@ def _nve_energies(state, params, n_steps, every):
 
 def nve_melt(size: str) -> list[Row]:
     cells = 10 if size == "full" else 6
-    factor = 3.0 if size == "full" else 5.0  # small systems: relative fluctuation ~ 1/sqrt(N) larger
+    drift_factor = 3.0 if size == "full" else 5.0  # the drift of one run is noisy (float32: 1.6-2x LAMMPS's)
     rows = []
     for dtype in ("float32", "float64"):
         with precision(dtype):
@@ -121,8 +121,13 @@ def nve_melt(size: str) -> list[Row]:
             fluct = np.std(window) / abs(np.mean(window))
             n = pos.shape[0]
             src = "LAMMPS in.melt 4000 atoms (steps 100-1000); different random velocities, so a bound, not an equality"
-            rows.append(_bound_row("nve_melt", f"|drift| E(100->1000), {n} atoms, {dtype}", LAMMPS_DRIFT, drift, factor, src))
-            rows.append(_bound_row("nve_melt", f"fluctuation std(E)/|E|, {n} atoms, {dtype}", LAMMPS_FLUCTUATION, fluct, factor, src))
+            rows.append(_bound_row("nve_melt", f"drift E(100->1000) (bound on its size), {n} atoms, {dtype}", LAMMPS_DRIFT,
+                                   drift, drift_factor, src))
+            # std(E)/|E| falls as 1/sqrt(N) (measured 3.6e-4 at 864 atoms, 2.0e-4 at 4000): LAMMPS's 4000-atom figure
+            # scaled to N.  Measured 0.4x (4000) and 0.7-0.9x (864) of it; a first-order integrator (symplectic Euler
+            # in place of velocity Verlet) gives 3.8-4.6x at 864 atoms and fails, where the old 5x bound passed it.
+            rows.append(_bound_row("nve_melt", f"fluctuation std(E)/|E|, {n} atoms, {dtype}", LAMMPS_FLUCTUATION, fluct,
+                                   math.sqrt(4000.0 / n), src))
             if bool(final.overflow):
                 rows.append(Row(METHOD, "nve_melt", f"neighbour overflow {dtype}", 0.0, 1.0, 0.0, "capacity", 1.0, False))
     return rows
