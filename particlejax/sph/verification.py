@@ -188,7 +188,7 @@ def taylor_green(size: str) -> list[Row]:
     t_final = float(res.state.time)
     field = taylor_green_field_vs_jax_cfd(res.state.position, res.state.velocity, t_final, nu)
     return [
-        Row.compare(M, "taylor_green", f"KE decay rate, t in [0, {t_end}], {n}x{n}", rate, fit, 0.05, "Taylor-Green: KE ∝ exp(-16π²νt)"),
+        Row.compare(M, "taylor_green", f"KE decay rate, t in [0, {t[-1]:.2f}], {n}x{n}", rate, fit, 0.05, "Taylor-Green: KE ∝ exp(-16π²νt)"),
         Row.compare(M, "taylor_green", f"KE / analytic KE at t={t[-1]:.2f}", 1.0, ke[-1] / ke[0] / math.exp(-rate * t[-1]), 0.05, "Taylor-Green: KE ∝ exp(-16π²νt)"),
         Row.compare(M, "taylor_green", f"peak speed at t={t[-1]:.2f}", math.exp(-8 * math.pi**2 * nu * t[-1]), vmax, 0.10, "Taylor-Green: |u|max = U exp(-8π²νt); noise of the jittered start"),
         Row.compare(M, "taylor_green", f"rms |u - u_jax-cfd| / amplitude at t={t_final:.2f}", 0.0, field, TAYLOR_GREEN_FIELD_TOLERANCE,
@@ -354,13 +354,16 @@ def toy_star(size: str) -> list[Row]:
         Row.compare(M, "toy_star", f"max ring |ρ - ρ_exact| / ρ_c for r < 0.7 R, {state.config.n_fluid} particles", 0.0, max(errs),
                     TOY_STAR_PROFILE_TOLERANCE, src, scale=1.0),
         Row.compare(M, "toy_star", "rms radius", radius / math.sqrt(3.0), rms, TOY_STAR_RMS_TOLERANCE, src + "; <r²> = R²/3"),
-        Row.compare(M, "toy_star", f"rms |v| / c_centre at t={t_end:g}", 0.0, v_rms / c_c, TOY_STAR_SPEED_TOLERANCE,
+        Row.compare(M, "toy_star", f"rms |v| / c_centre at t={float(res.state.time):.3g}", 0.0, v_rms / c_c, TOY_STAR_SPEED_TOLERANCE,
                     "equilibrium: at rest", scale=1.0),
     ]
 
 
 # --------------------------------------------------------------------------- sloshing
 SLOSHING_PERIOD_TOLERANCE = 0.05
+# One-sided: the SPH period is short at every resolution measured (-2.2 .. -4.6 %), so a period longer than linear
+# theory by more than 1 % is a weaker restoring force, not the known bias: 0.85 g gave +4.6 % and passed the 5 % band.
+SLOSHING_LONG_TOLERANCE = 0.01
 
 
 def sloshing_run(particles_per_depth: int = 10, periods: float = 1.6, **overrides):
@@ -401,9 +404,13 @@ def sloshing(size: str) -> list[Row]:
     """
     n, periods = (20, 3.0) if size == "full" else (10, 1.6)
     t, xc, measured, fit, period, res = sloshing_run(n, periods)
+    src = "linear theory ω² = g k tanh(k h), k = π/L (Lamb 1932 §257)"
+    excess = max(0.0, (measured - period) / period)
     return [
         Row.compare(M, "sloshing", f"first-mode period, {n} particles per depth, {periods:g} periods", period, measured,
-                    SLOSHING_PERIOD_TOLERANCE, "linear theory ω² = g k tanh(k h), k = π/L (Lamb 1932 §257)"),
+                    SLOSHING_PERIOD_TOLERANCE, src),
+        Row(M, "sloshing", "period longer than theory by (one-sided: SPH's runs 2-5 % short)", period, measured,
+            SLOSHING_LONG_TOLERANCE, src, excess, excess <= SLOSHING_LONG_TOLERANCE),
     ]
 
 
@@ -568,7 +575,7 @@ def polytrope(size: str) -> list[Row]:
                     POLYTROPE_PROFILE_TOLERANCE, src, scale=1.0),
         Row.compare(M, "polytrope", "rms radius", polytrope_n1_rms_radius(), float(np.sqrt(np.mean(r**2))), POLYTROPE_RMS_TOLERANCE,
                     src + "; <r²> = R²(1 - 6/π²)"),
-        Row.compare(M, "polytrope", f"max |v| / c_centre at t={t_end:g}", 0.0, float(np.max(np.linalg.norm(v, axis=1))) / c_c, 0.02,
+        Row.compare(M, "polytrope", f"max |v| / c_centre at t={float(res.state.time):.3g}", 0.0, float(np.max(np.linalg.norm(v, axis=1))) / c_c, 0.02,
                     "equilibrium: at rest", scale=1.0),
     ]
 
