@@ -140,8 +140,14 @@ def test_h5md_layout(reference):
     assert result.reallocations == 2  # the fake buffer really was reallocated mid-run
     with h5py.File(path, "r") as f:
         assert list(f["h5md"].attrs["version"]) == [1, 1]
-        assert f["h5md/author"].attrs["name"] == "particlejax"
-        assert f["h5md/creator"].attrs["name"] == "particlejax" and "version" in f["h5md/creator"].attrs
+        assert f["h5md/author"].attrs["name"] == b"particlejax"
+        assert f["h5md/creator"].attrs["name"] == b"particlejax" and "version" in f["h5md/creator"].attrs
+        # H5MD 1.1: fixed-length strings (h5py wrote variable-length ones); the box's step and time hard-linked to
+        # position's ("which must be accomplished by hard-linking the respective datasets"; they were copies)
+        for group, name in (("author", "name"), ("creator", "name"), ("creator", "version")):
+            assert not f[f"h5md/{group}"].attrs.get_id(name).get_type().is_variable_str(), (group, name)
+        for name in ("step", "time"):
+            assert f[f"particles/all/box/edges/{name}"] == f[f"particles/all/position/{name}"], name
         box = f["particles/all/box"]
         assert int(box.attrs["dimension"]) == 3
         assert [b.decode() for b in box.attrs["boundary"]] == ["periodic", "periodic", "none"]

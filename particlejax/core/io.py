@@ -3,16 +3,19 @@
 Layout written by :class:`H5MDWriter` (H5MD 1.1, https://nongnu.org/h5md/h5md.html)::
 
     /h5md                      version = [1, 1]
-      author                   name
+      author                   name (fixed-length string, as H5MD asks)
       creator                  name, version
+      modules/units            version = [1, 0], with ``units``: "unit" attributes (ASCII) on the datasets
     /particles/<group>
       box                      dimension, boundary = ["periodic" | "none"] * D
-        edges/{step,time,value}  value (F, D), written with every frame
+        edges/{step,time,value}  value (F, D), written with every frame; step and time hard-linked
+                                 to position's (H5MD 1.1's box rule)
       <key>/{step,time,value}  one time-dependent element per per-particle frame key,
                                value (F, N, ...), chunked, resizable along axis 0
     /observables/<name>/{step,time,value}   frame keys "observables/<name>", value (F, ...)
     /parameters                attrs: "__json__" (the whole nested dict as JSON) and one
-                               flat attribute per leaf ("contact.normal_stiffness")
+                               flat attribute per leaf ("contact.normal_stiffness"; a numeric
+                               table such as (N, 3) positions is one array)
     /checkpoint                not part of H5MD (readers ignore it): the full state pytree
       slot_a/leaf_0000 ...     of the last chunk, double-buffered; attr "current" names the
       slot_b/leaf_0000 ...     complete slot
@@ -58,6 +61,8 @@ __all__ = [
 
 _OBSERVABLE_PREFIX = "observables/"
 _BOX_EDGES = "box/edges"
+_RESULT_KEYS = frozenset({"step", "time", "observables", "parameters", "checkpoint_step"})  # read_trajectory's
+_ASCII = h5py.string_dtype("ascii")
 _JSON_ATTR = "__json__"
 _MAX_ATTR_BYTES = 16_000  # larger parameter values become datasets (HDF5 object headers hold ~64 KiB)
 _MAX_REALLOCATIONS = 8
@@ -200,10 +205,15 @@ class H5MDWriter:
         self._file = f
         h5md = f.create_group("h5md")
         h5md.attrs["version"] = np.array([1, 1], dtype=np.int32)
-        h5md.create_group("author").attrs["name"] = author
+        # H5MD 1.1: fixed-length strings with a scalar dataspace (h5py writes a str as variable-length)
+        h5md.create_group("author").attrs["name"] = np.bytes_(str(author).encode("utf-8"))
         creator = h5md.create_group("creator")
-        creator.attrs["name"] = "particlejax"
-        creator.attrs["version"] = _version()
+        creator.attrs["name"] = np.bytes_(b"particlejax")
+        creator.attrs["version"] = np.bytes_(_version().encode("utf-8"))
+        if self.units:  # the units module (H5MD 1.1 modules/units: version 1.0, "unit" attributes on the datasets)
+            module = h5md.create_group("modules/units")
+            module.attrs["version"] = np.array([1, 0], dtype=np.int32)
+            module.attrs["system"] = np.bytes_(b"custom")
         box = f.create_group(f"particles/{self.group}/box")
         box.attrs["dimension"] = np.int32(self.dimension)
         box.attrs["boundary"] = np.array([b"periodic" if p else b"none" for p in self.periodic], dtype="S8")
@@ -254,8 +264,8 @@ class H5MDWriter:
             for element in elements.values():
                 steps = element["step"][:]
                 keep = int(np.searchsorted(steps, checkpoint, side="right"))
-                if keep < steps.shape[0]:
-                    for name in ("step", "time", "value"):
+                for name in ("step", "time", "value"):  # a hard-linked step/time may be short already
+                    if element[name].shape[0] > keep:
                         element[name].resize(keep, axis=0)
         keys = tuple(k for k in elements if k != _BOX_EDGES)
         if keys:
@@ -285,6 +295,9 @@ class H5MDWriter:
             )
         values: dict[str, np.ndarray] = {}
         for key in keys:
+            if key in _RESULT_KEYS:  # read_trajectory's own keys: a frame named 'time' replaced the time axis
+                raise ParameterError(f"frames[{key!r}]: {sorted(_RESULT_KEYS)} are the names read_trajectory gives "
+                                     "the step and time axes, observables, parameters and checkpoint; rename it")
             if key == "box" or key.startswith("box/"):
                 raise ParameterError(f"frames[{key!r}]: 'box' is the H5MD box group; its only time-dependent "
                                      "element is 'box/edges' (the box edges per frame)")
@@ -462,8 +475,16 @@ class H5MDWriter:
         n = steps.shape[0]
         if path not in f:
             element = f.create_group(path)
-            element.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(1024,))
-            time_ds = element.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(1024,))
+            position = self._element_path("position")
+            if key == _BOX_EDGES and position in f and f[position]["value"].shape[0] == n:
+                # H5MD 1.1: the box's step and time "exactly match those of the corresponding position groups, which
+                # must be accomplished by hard-linking the respective datasets" (position is appended first)
+                element["step"] = f[position]["step"]
+                element["time"] = f[position]["time"]
+                time_ds = element["time"]
+            else:
+                element.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(1024,))
+                time_ds = element.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(1024,))
             value = element.create_dataset(
                 "value",
                 shape=(0, *arr.shape[1:]),
@@ -472,16 +493,18 @@ class H5MDWriter:
                 chunks=_chunk_shape(arr.shape[1:], arr.dtype.itemsize),
                 compression=self.compression,
             )
-            if "time" in self.units:
-                time_ds.attrs["unit"] = self.units["time"]
+            if "time" in self.units and "unit" not in time_ds.attrs:
+                time_ds.attrs.create("unit", self.units["time"], dtype=_ASCII)
             unit = self.units.get(key)
             if unit is None and key in ("position", _BOX_EDGES):
                 unit = self.units.get("length")
             if unit is not None:
-                value.attrs["unit"] = unit
+                value.attrs.create("unit", unit, dtype=_ASCII)  # the units module: variable-length ASCII
         element = f[path]
         old = element["value"].shape[0]
         for name, data in (("step", steps), ("time", times), ("value", arr)):
+            if element[name].shape[0] >= old + n:  # a step/time hard-linked to position's, grown with it already
+                continue
             element[name].resize(old + n, axis=0)
             element[name][old : old + n] = data
 
@@ -611,13 +634,26 @@ def _parameters_json(attrs) -> str | None:
         raise ParameterError(f"attrs must hold only numbers, strings, bools, lists, arrays and dicts: {err}") from None
 
 
+def _numeric_table(value) -> np.ndarray | None:
+    """``value`` (nested lists) as one rectangular numeric array, or None (ragged, strings, tables)."""
+    try:
+        arr = np.asarray(value)
+    except (ValueError, TypeError):
+        return None
+    return arr if arr.dtype.kind in "biuf" else None
+
+
 def _flatten(attrs: Mapping[str, Any], prefix: str = ""):
     for key, value in attrs.items():
         name = f"{prefix}{key}"
         if isinstance(value, Mapping):
             yield from _flatten(value, name + ".")
         elif isinstance(value, (list, tuple)) and any(isinstance(v, (Mapping, list, tuple, str)) for v in value):
-            yield from _flatten({str(i): v for i, v in enumerate(value)}, name + ".")
+            table = _numeric_table(value)
+            if table is not None:  # (N, 3) positions: one array, not N attributes (quadratic in N: 17 s at 20000)
+                yield name, table
+            else:
+                yield from _flatten({str(i): v for i, v in enumerate(value)}, name + ".")
         else:
             yield name, value
 

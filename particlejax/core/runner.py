@@ -327,6 +327,11 @@ def check_run(state, params, n_steps: int, *, save_every: int = 100, frames_per_
     itself (``H5MDWriter`` mode "w" truncates an existing file) calls this first."""
     check_integer("n_steps", n_steps, 0)
     check_integer("save_every", save_every, 1)
+    count = getattr(state, "step_count", None)
+    start = 0 if count is None or isinstance(count, jax.core.Tracer) else int(np.max(np.asarray(count)))
+    if start + n_steps > 2**31 - 1:  # the int32 counter: 2^31 steps raised a raw OverflowError mid-setup
+        raise ParameterError(f"n_steps must be at most 2^31 - 1 - step_count = {2**31 - 1 - start} (the step counter is "
+                             f"int32; step_count = {start}); got {n_steps}")
     if n_steps % save_every:
         raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
     check_integer("frames_per_chunk", frames_per_chunk, 1)

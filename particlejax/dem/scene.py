@@ -11,8 +11,8 @@ Format (all lengths, times and masses in one consistent unit system)::
     [scene]
     dimension = 3            # 2 (discs) or 3 (spheres)
     dt = 1e-4                # or dt_fraction = 0.2 (of the critical time step)
-    steps = 20000
-    save_every = 1000
+    steps = 20000            # at most 2^31 - 1 (the int32 step counter)
+    save_every = 1000        # divides steps (default: its largest divisor <= steps/20, about 20 frames)
     gravity = [0, 0, -9.81]
     periodic = false         # periodic box = [domain] upper - lower
     damping_form = "ratio"   # "ratio" (beta) or "per_unit_mass" (LAMMPS gamma)
@@ -58,7 +58,7 @@ Format (all lengths, times and masses in one consistent unit system)::
     [contact]
     model = "linear"         # "linear" (normal_stiffness, shear_stiffness) or "hertz" (shear_modulus, poisson_ratio)
     normal_stiffness = 1e5
-    shear_stiffness = 3e4
+    shear_stiffness = 3e4    # default 0: then friction > 0 is refused (no tangential force) unless shear_damping > 0
     normal_damping = 0.2
     shear_damping = 0.0
     friction = 0.5
@@ -85,6 +85,16 @@ import numpy as np
 
 from particlejax.core import ParameterError
 from particlejax.core.validation import check_out_dir, is_plain_file_name
+
+
+_MAX_STEPS = 2**31 - 1
+
+
+def _default_save_every(steps: int) -> int:
+    """The largest divisor of ``steps`` that is at most ``steps // 20`` (about 20 frames; 1 for < 40 steps)."""
+    target = max(1, steps // 20)
+    divisors = {d for k in range(1, math.isqrt(steps) + 1) if steps % k == 0 for d in (k, steps // k)}
+    return max(d for d in divisors if d <= target)
 
 
 class SceneError(ParameterError):
@@ -175,9 +185,11 @@ def _positive(path: str, value: float) -> float:
 def load_scene(path: str | Path) -> Scene:
     """Parse and check a scene file."""
     try:
-        text = Path(path).read_text()
+        text = Path(path).read_bytes().decode("utf-8")  # TOML is UTF-8 (read_text used the locale's encoding)
     except OSError as exc:
         raise SceneError(f"cannot read scene file {path}: {exc.strerror}") from None
+    except UnicodeDecodeError:  # an .h5 passed by mistake raised a raw traceback
+        raise SceneError(f"scene file {path} is not UTF-8 text (a TOML scene file)") from None
     return load_scene_text(text)
 
 
@@ -210,9 +222,10 @@ def scene_from_dict(data: dict) -> Scene:
     if dim not in (2, 3):
         raise SceneError(f"scene.dimension must be 2 or 3; got {dim}")
     steps = scene["steps"]
-    if steps < 1:
-        raise SceneError(f"scene.steps must be >= 1; got {steps}")
-    save_every = scene.get("save_every", max(1, steps // 20))
+    if not 1 <= steps <= _MAX_STEPS:  # the step counter is int32: 2^31 steps crashed after the output was opened
+        raise SceneError(f"scene.steps must be in [1, {_MAX_STEPS}] (2^31 - 1, the int32 step counter); got {steps}")
+    # default: about 20 frames, at a divisor of steps (steps // 20 need not divide it: 45 steps gave save_every = 2)
+    save_every = scene.get("save_every", _default_save_every(steps))
     if save_every < 1 or steps % save_every:
         raise SceneError(f"scene.save_every must be >= 1 and divide scene.steps ({steps}); got {save_every}")
     gravity = _vector("scene.gravity", scene.get("gravity", [0.0] * dim), dim)
@@ -232,6 +245,11 @@ def scene_from_dict(data: dict) -> Scene:
             for k in ("shear_modulus", "poisson_ratio"):
                 if k in contact:
                     raise SceneError(f"contact.{k} belongs to model = 'hertz', not 'linear'")
+            if contact.get("friction", 0.0) > 0 and contact.get("shear_stiffness", 0.0) == 0 \
+                    and contact.get("shear_damping", 0.0) == 0:
+                # k_s = 0 (the default) and no shear dashpot: no tangential force, a sphere slid on at friction 0.5
+                raise SceneError(f"contact.friction = {contact['friction']} needs contact.shear_stiffness > 0 "
+                                 f"(model = 'linear': without it there is no tangential force to cap)")
             params = dem.LinearContact.create(normal_stiffness=contact["normal_stiffness"],
                                               shear_stiffness=contact.get("shear_stiffness", 0.0),
                                               gravity=gravity, damping=damping_form, **common)

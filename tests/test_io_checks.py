@@ -1,0 +1,130 @@
+"""Checks from the scene/H5MD audit: H5MD 1.1 details (box step/time hard-linked to position's, fixed-length
+author/creator strings, the units module), frame names read_trajectory reserves, resume truncation with shared
+datasets, numeric tables in /parameters, and DEM scene files (friction without a shear spring, int32 step counts,
+non-UTF-8 files, the default save_every)."""
+
+from typing import NamedTuple
+
+import h5py
+import numpy as np
+import pytest
+
+from particlejax.core import ParameterError
+from particlejax.core.io import H5MDWriter, read_trajectory
+from particlejax.dem.scene import SceneError, load_scene, load_scene_text
+
+
+class _Checkpoint(NamedTuple):
+    step_count: np.ndarray
+    time: np.ndarray
+
+
+def _frames(k0, n, rng):
+    steps = np.arange(k0, k0 + n) * 10
+    return steps, 0.1 * steps, {"position": rng.random((n, 3, 2)), "box/edges": np.full((n, 2), 2.0)}
+
+
+def test_box_step_and_time_are_position_s_and_resume_truncates_both(tmp_path):
+    rng = np.random.default_rng(0)
+    path = tmp_path / "t.h5"
+    with H5MDWriter(path, dimension=2, periodic=[True, True], box_edges=[2.0, 2.0], xdmf=False) as w:
+        w.append_frames(*_frames(0, 3, rng))
+        w.write_checkpoint(_Checkpoint(np.int32(20), np.float64(2.0)))
+        w.append_frames(*_frames(3, 2, rng))  # steps 30, 40: dropped on resume
+    with h5py.File(path, "r") as f:
+        for name in ("step", "time"):
+            assert f[f"particles/all/box/edges/{name}"] == f[f"particles/all/position/{name}"]  # one dataset
+    with H5MDWriter(path, dimension=2, periodic=[True, True], box_edges=[2.0, 2.0], mode="a", xdmf=False) as w:
+        w.append_frames(*_frames(3, 1, rng))
+    out = read_trajectory(path)
+    # the shared step was shortened once; position's and the box's values both lost the two frames after step 20
+    np.testing.assert_array_equal(out["step"], [0, 10, 20, 30])
+    assert out["position"].shape[0] == 4 and out["box"]["edges"].shape == (4, 2)
+
+
+def test_h5md_strings_and_the_units_module(tmp_path):
+    path = tmp_path / "u.h5"
+    with H5MDWriter(path, dimension=2, units={"length": "nm", "time": "ps"}, author="A. User", xdmf=False) as w:
+        w.append_frames([0], [0.0], {"position": np.zeros((1, 2, 2))})
+    with h5py.File(path, "r") as f:
+        assert f["h5md/author"].attrs["name"] == b"A. User"
+        assert not f["h5md/author"].attrs.get_id("name").get_type().is_variable_str()
+        assert list(f["h5md/modules/units"].attrs["version"]) == [1, 0]
+        unit = f["particles/all/position/value"].attrs.get_id("unit").get_type()
+        assert unit.is_variable_str() and unit.get_cset() == h5py.h5t.CSET_ASCII
+        assert f["particles/all/position/value"].attrs["unit"] == "nm"
+
+
+@pytest.mark.parametrize("key", ["time", "step", "observables", "parameters", "checkpoint_step"])
+def test_frame_names_read_trajectory_uses_are_refused(tmp_path, key):
+    """A frame named 'time' was written, and read_trajectory's time axis became that (F, N) array."""
+    with H5MDWriter(tmp_path / "r.h5", dimension=2, xdmf=False) as w:
+        with pytest.raises(ParameterError, match=rf"frames\['{key}'\].*read_trajectory"):
+            w.append_frames([0], [0.0], {"position": np.zeros((1, 2, 2)), key: np.ones((1, 2))})
+        w.append_frames([0], [0.0], {"position": np.zeros((1, 2, 2))})  # nothing was written by the refused call
+
+
+def test_a_numeric_table_in_attrs_is_one_parameter(tmp_path):
+    """(N, 3) positions became N attributes (quadratic in N: 17 s before frame 0 at 20000)."""
+    positions = np.random.default_rng(1).random((500, 3)).tolist()
+    with H5MDWriter(tmp_path / "p.h5", dimension=3, attrs={"particles": {"positions": positions, "names": ["a", "b"]}},
+                    xdmf=False) as w:
+        w.append_frames([0], [0.0], {"position": np.zeros((1, 2, 3))})
+    with h5py.File(tmp_path / "p.h5", "r") as f:
+        params = f["parameters"]
+        np.testing.assert_array_equal(params.attrs["particles.positions"], positions)
+        assert "particles.positions.0" not in params.attrs and params.attrs["particles.names.1"] == "b"
+    assert read_trajectory(tmp_path / "p.h5")["parameters"]["particles"]["positions"] == positions
+
+
+_SCENE = """
+[scene]
+dimension = 2
+dt = 1e-4
+steps = {steps}
+{extra}
+[domain]
+lower = [0.0, 0.0]
+upper = [1.0, 1.0]
+[particles]
+generator = "lattice"
+counts = [2, 2]
+radius = 0.1
+spacing = 0.3
+[contact]
+model = "linear"
+normal_stiffness = 1e4
+{contact}
+"""
+
+
+def test_scene_friction_needs_a_shear_spring():
+    """k_s defaulted to 0: a scene with friction = 0.5 and no shear_stiffness ran frictionless."""
+    with pytest.raises(SceneError, match=r"contact.friction = 0.5 needs contact.shear_stiffness > 0"):
+        load_scene_text(_SCENE.format(steps=40, extra="", contact="friction = 0.5"))
+    load_scene_text(_SCENE.format(steps=40, extra="", contact="friction = 0.5\nshear_stiffness = 3e3"))
+
+
+def test_scene_steps_fit_the_int32_counter_and_the_default_save_every_divides_them():
+    """2^31 steps passed every check and crashed with a raw OverflowError after the output file was opened;
+    45 steps took the default save_every 45 // 20 = 2, which does not divide them, and blamed scene.save_every."""
+    with pytest.raises(SceneError, match=r"scene.steps must be in \[1, 2147483647\]"):
+        load_scene_text(_SCENE.format(steps=2**31, extra="", contact=""))
+    assert load_scene_text(_SCENE.format(steps=45, extra="", contact="")).save_every == 1  # 45 = 3^2 5: <= 2 -> 1
+    assert load_scene_text(_SCENE.format(steps=400, extra="", contact="")).save_every == 20
+    assert load_scene_text(_SCENE.format(steps=420, extra="", contact="")).save_every == 21
+
+
+def test_a_scene_file_that_is_not_utf8_is_named(tmp_path):
+    """An .h5 passed as the scene raised a raw UnicodeDecodeError traceback."""
+    path = tmp_path / "not_a_scene.h5"
+    path.write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(range(256)))
+    with pytest.raises(SceneError, match=r"is not UTF-8 text \(a TOML scene file\)"):
+        load_scene(path)
+
+
+def test_run_refuses_a_step_count_past_the_int32_counter():
+    from particlejax.core.runner import check_run
+
+    with pytest.raises(ParameterError, match=r"n_steps must be at most 2\^31 - 1 - step_count = 2147483637"):
+        check_run(_Checkpoint(np.int32(10), np.float64(0.0)), None, 2**31 - 10, save_every=1)
