@@ -53,6 +53,9 @@ def test_h5md_strings_and_the_units_module(tmp_path):
         unit = f["particles/all/position/value"].attrs.get_id("unit").get_type()
         assert unit.is_variable_str() and unit.get_cset() == h5py.h5t.CSET_ASCII
         assert f["particles/all/position/value"].attrs["unit"] == "nm"
+    with pytest.raises(ParameterError, match=r"units must be ASCII strings"):
+        H5MDWriter(path, dimension=2, units={"length": "µm"})
+    assert h5py.is_hdf5(path)  # refused before the existing file was truncated
 
 
 @pytest.mark.parametrize("key", ["time", "step", "observables", "parameters", "checkpoint_step"])

@@ -176,6 +176,9 @@ class H5MDWriter:
                 isinstance(k, str) and k and isinstance(v, str) for k, v in units.items())):
             raise ParameterError(f"units must map frame keys ('time', 'length', 'velocity', ...) to unit strings, "
                                  f"e.g. {{'length': 'nm'}}; got {units!r}")
+        bad_units = {k: v for k, v in (units or {}).items() if not v.isascii()}
+        if bad_units:  # the H5MD units module stores ASCII strings (h5py would raise mid-write)
+            raise ParameterError(f"units must be ASCII strings (H5MD's units module), e.g. 'A' or 'um'; got {bad_units}")
         self.path = os.fspath(path)
         self.group = group
         self.compression = compression
