@@ -7,7 +7,26 @@ from importlib import resources
 
 import numpy as np
 
+from particlejax.core import ParameterError, check_integer, check_positive
 from particlejax.sph.scene import Scene, lattice
+
+
+def _check(counts=(), **positive) -> None:
+    """Particle counts whole numbers >= 1, the physical inputs > 0 (finite): a zero g or viscosity raised a bare
+    ZeroDivisionError, a negative one a math domain error, and a negative mass gave a complex radius."""
+    for name, value in counts:
+        check_integer(name, value, 1)
+    for name, value in positive.items():
+        check_positive(name, value)
+
+
+def _whole_cells(name: str, length: float, dx: float) -> None:
+    """``length`` a whole number of ``dx``: the lattice rounds the cell count, so the fluid (and the reference built
+    from the requested size) moved by up to dx/2 (sloshing(length=0.93) built a 0.95 tank: period -1.3 %)."""
+    cells = length / dx
+    if abs(cells - round(cells)) > 1e-6 * max(cells, 1.0):
+        raise ParameterError(f"{name} = {length:g} must be a whole number of particle spacings dx = {dx:g} "
+                             f"({cells:.4g} of them); change it or the particle count")
 
 
 def martin_moyce(a_inch: float = 2.25) -> tuple[np.ndarray, np.ndarray]:
@@ -15,6 +34,9 @@ def martin_moyce(a_inch: float = 2.25) -> tuple[np.ndarray, np.ndarray]:
     path = resources.files("particlejax.data").joinpath("martin_moyce_1952.csv")
     rows = np.loadtxt(str(path), delimiter=",", comments="#", skiprows=7)
     sel = np.isclose(rows[:, 0], a_inch)
+    if not sel.any():  # other column widths returned empty arrays
+        raise ParameterError(f"a_inch must be one of Martin & Moyce's column widths {sorted(set(rows[:, 0].tolist()))}; "
+                             f"got {a_inch!r}")
     return rows[sel, 1], rows[sel, 2]
 
 
@@ -41,7 +63,9 @@ def dam_break(
     dt at the CFL limit 0.25 h / c0 (capped further by the force limit).
     ``obstacle``: optional ``(lower, upper)`` box of wall particles on the floor.
     """
+    _check([("particles_per_a", particles_per_a)], a=a, g=g, tank_length=tank_length)
     dx = a / particles_per_a
+    _whole_cells("tank_length * a", tank_length * a, dx)
     c0 = 10.0 * math.sqrt(2.0 * g * 2.0 * a)
     scene = Scene(dx, 2, h_factor=h_factor, kernel=kernel)
     scene.add_fluid_block([0.0, 0.0], [a, 2.0 * a])
@@ -77,7 +101,9 @@ def hydrostatic_tank(particles_per_h: int = 20, depth: float = 1.0, width: float
     (docs/sph.md, the kernel note below the verification table).
     The last axis is vertical; in 3D the tank is ``width`` x ``width`` with walls on all four sides.
     """
+    _check([("particles_per_h", particles_per_h)], depth=depth, width=width, g=g)
     dx = depth / particles_per_h
+    _whole_cells("width", width, dx)
     c0 = 10.0 * math.sqrt(2.0 * g * depth)
     scene = Scene(dx, dim, h_factor=1.3, kernel=kernel)
     scene.add_fluid_block([0.0] * dim, [width] * (dim - 1) + [depth])
@@ -92,6 +118,7 @@ def poiseuille_series(y, t, width: float, force: float, nu: float, terms: int = 
 
     v_x = F/(2ν) y (L - y) - Σ_{n odd} 4 F L² / (ν π³ n³) sin(nπ y/L) exp(-n² π² ν t / L²)
     """
+    _check(width=width, nu=nu)
     y = np.asarray(y, float)
     v = force / (2 * nu) * y * (width - y)
     for k in range(terms):
@@ -105,6 +132,7 @@ def poiseuille(particles_across: int = 20, width: float = 1.0, nu: float = 0.1, 
 
     Summation density, Morris viscosity, no artificial viscosity.
     """
+    _check([("particles_across", particles_across)], width=width, nu=nu, v_max=v_max, length_cutoffs=length_cutoffs)
     dx = width / particles_across
     h = 1.3 * dx
     force = 8.0 * nu * v_max / width**2
@@ -155,6 +183,7 @@ def taylor_green(
     ``background * ρ0 c0²``; with ``density="continuity"`` the initial density carries the analytic pressure
     (ρ = ρ0 + p / c0²).  Morris viscosity; optional transport-velocity correction (Adami et al. 2013, p_b = ρ0 c0²).
     """
+    _check([("n", n)], reynolds=reynolds, u0=u0)
     dx = 1.0 / n
     h = h_factor * dx
     nu = u0 / reynolds
@@ -202,6 +231,7 @@ def toy_star_density(r, confinement: float = 1.0, polytropic_constant: float = 0
     Hydrostatic balance 2K dρ/dr = -ν r gives the parabola; the mass M = π ν R⁴ / (8K) fixes R.
     Returns ``(ρ(r), R)`` (ρ = 0 outside R).
     """
+    _check(confinement=confinement, polytropic_constant=polytropic_constant, mass=mass)
     nu, k = confinement, polytropic_constant
     radius = (8.0 * k * mass / (math.pi * nu)) ** 0.25
     r = np.asarray(r, float)
@@ -218,6 +248,7 @@ def toy_star(particles_across: int = 30, confinement: float = 1.0, polytropic_co
     compressed 2x (spacing / sqrt 2, h/dx 1.3 -> 1.8), where the cubic spline pairs up.
     Returns ``(state, params)``.
     """
+    check_integer("particles_across", particles_across, 1)
     _, radius = toy_star_density(0.0, confinement, polytropic_constant, mass)
     dx = 2.0 * radius / particles_across
     pts = lattice([-radius, -radius], [radius, radius], dx)
@@ -241,6 +272,7 @@ def toy_star(particles_across: int = 30, confinement: float = 1.0, polytropic_co
 
 def sloshing_period(length: float = 1.0, depth: float = 0.5, g: float = 9.81) -> float:
     """Linear first sloshing mode of a 2D tank: ω² = g k tanh(k h), k = π / L (Lamb 1932, §257)."""
+    _check(length=length, depth=depth, g=g)
     k = math.pi / length
     return 2.0 * math.pi / math.sqrt(g * k * math.tanh(k * depth))
 
@@ -257,7 +289,9 @@ def sloshing(particles_per_depth: int = 10, length: float = 1.0, depth: float = 
     g h / c0² = 1% over the depth), free-slip walls, Tait EOS, α = 0.02, δ-SPH 0.1.  Cubic spline: exact
     lattice gradient at h = 1.3 dx (see ``hydrostatic_tank``).  Returns ``(state, params)``.
     """
+    _check([("particles_per_depth", particles_per_depth)], length=length, depth=depth, g=g)
     dx = depth / particles_per_depth
+    _whole_cells("length", length, dx)
     k = math.pi / length
     a = amplitude * depth
     c0 = 10.0 * math.sqrt(g * depth)
@@ -295,6 +329,7 @@ def polytrope_n1_density(r, mass: float = 1.0, gravitational_constant: float = 1
 
     R = sqrt(π K / (2 G)) fixes K = 2 G R² / π; M = 4 ρ_c R³ / π fixes ρ_c.  Returns ``(ρ(r), ρ_c, K)``
     (ρ = 0 outside R)."""
+    _check(mass=mass, gravitational_constant=gravitational_constant, radius=radius)
     rho_c = math.pi * mass / (4.0 * radius**3)
     k = 2.0 * gravitational_constant * radius**2 / math.pi
     xi = math.pi * np.asarray(r, float) / radius
@@ -326,6 +361,8 @@ def polytrope(particles_across: int = 12, mass: float = 1.0, gravitational_const
     3.3x denser than the mean), summation density, damping -λv; Plummer softening ``softening`` x spacing.
     Returns ``(state, params)``.
     """
+    _check([("particles_across", particles_across)], mass=mass, gravitational_constant=gravitational_constant,
+           radius=radius)
     dx = 2.0 * radius / particles_across
     pts = lattice([-radius] * 3, [radius] * 3, dx)
     r0 = np.linalg.norm(pts, axis=1)

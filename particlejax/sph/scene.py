@@ -390,6 +390,7 @@ class Scene:
         fluid = np.concatenate(self._fluid)
         fluid_v = np.concatenate(self._fluid_v)
         walls = np.concatenate(self._walls) if self._walls else np.zeros((0, dim))
+        self._check_walls_in_periodic_domain(walls)
         walls = _dedupe(walls, self.dx)
         self._check_fluid_outside_walls(fluid, walls)
         self._check_fluid_in_periodic_domain(fluid)
@@ -477,12 +478,15 @@ class Scene:
         mass = jnp.asarray(mass_np, dtype)
         if initial_density is None:
             rho_init = np.full(len(fluid), rho0)
-            if gravity and density == "continuity" and eos == "tait" and g > 0:
+            if gravity and density == "continuity" and eos in ("tait", "linear") and g > 0:
                 # Hydrostatic start: p = ρ0 |g| (depth below the free surface of the particle's column), inverted
-                # through Tait.
+                # through the EOS (the linear one started at p = 0 everywhere: an acoustic transient)
                 p = rho0 * g * _depth_below_surface(fluid, g_vec / g, self.dx)
-                b = rho0 * c0**2 / gamma
-                rho_init = rho0 * (p / b + 1.0) ** (1.0 / gamma)
+                if eos == "tait":
+                    b = rho0 * c0**2 / gamma
+                    rho_init = rho0 * (p / b + 1.0) ** (1.0 / gamma)
+                else:
+                    rho_init = rho0 + p / c0**2
         else:
             rho_init = np.asarray(initial_density(fluid) if callable(initial_density) else initial_density, float)
             if rho_init.shape not in ((), (1,), (len(fluid),)):
@@ -546,6 +550,20 @@ class Scene:
                     f"number: the lattice leaves a gap at the seam (the density there is off); use a multiple of dx",
                     UserWarning, stacklevel=3)
 
+    def _check_walls_in_periodic_domain(self, walls: np.ndarray) -> None:
+        """On a periodic axis the walls must lie in ``[lower, upper)`` too: a tank or obstacle longer than the domain
+        wrapped onto itself and doubled the wall mass (summation density 1227 where 1010)."""
+        if not any(self.periodic) or len(walls) == 0:
+            return
+        lower, upper = self.domain
+        for axis in (i for i in range(self.dim) if self.periodic[i]):
+            outside = (walls[:, axis] < lower[axis] - 1e-9 * self.dx) | (walls[:, axis] >= upper[axis] - 1e-9 * self.dx)
+            if np.any(outside):
+                k = int(np.argmax(outside))
+                raise ParameterError(
+                    f"wall particle {k} at {walls[k].tolist()} lies outside the periodic domain on axis {axis} "
+                    f"([{lower[axis]:g}, {upper[axis]:g})): on a periodic axis tanks and obstacles must fit in the domain")
+
     def _check_resolution(self):
         """Each fluid block needs MIN_PARTICLES_ACROSS particles across its thinnest side (non-periodic axes).
 
@@ -603,7 +621,7 @@ def _build_values(pv, density, eos, gravity, dtype, *, walls, initial_density, p
     baked = []
     if particle_mass is None or walls or (density == "continuity" and initial_density is None):
         baked.append("reference_density")
-    if gravity and density == "continuity" and eos == "tait" and initial_density is None:
+    if gravity and density == "continuity" and eos in ("tait", "linear") and initial_density is None:
         baked += ["sound_speed", "gravity"]
     values = {name: jnp.asarray(pv[name], dtype) for name in baked}
     if expected_speed > 0 and eos != "polytropic":
@@ -620,17 +638,24 @@ def _hydrostatic_gravity(gravity, periodic) -> np.ndarray:
 
 
 def _depth_below_surface(fluid, g_hat, dx) -> np.ndarray:
-    """Depth of each fluid particle along ``g_hat`` below the free surface of its own column (its highest particle
-    + dx/2).  Columns: particles grouped by their coordinates across ``g_hat`` in cells of dx, so a shallow bed beside
-    a taller column gets its own surface (one surface for the whole scene started the bed at the column's pressure)."""
+    """Depth of each fluid particle along ``g_hat`` below the free surface of its own column and run (the highest
+    particle of its run + dx/2).  Columns: particles grouped by their coordinates across ``g_hat`` in cells of dx, so a
+    shallow bed beside a taller column gets its own surface (one surface for the whole scene started the bed at the
+    column's pressure).  Runs: a column is split where consecutive particles are more than 1.5 dx apart, so a pool
+    under a drop takes its own surface (it started with the head of the air gap and the drop: 8584 Pa for 3679)."""
     s = -fluid @ g_hat  # height against gravity
     across = fluid - np.outer(fluid @ g_hat, g_hat)
     # floor, not round: lattice points sit at (i + 1/2) dx, halfway between multiples of dx (the 1e-6: points on them)
     _, column = np.unique(np.floor(across / dx + 1e-6).astype(np.int64), axis=0, return_inverse=True)
     column = column.reshape(-1)
-    top = np.full(column.max() + 1, -np.inf)
-    np.maximum.at(top, column, s)
-    return top[column] + 0.5 * dx - s
+    order = np.lexsort((-s, column))  # by column, then from the top down
+    cs, ss = column[order], s[order]
+    new_run = np.ones(len(s), bool)
+    new_run[1:] = (cs[1:] != cs[:-1]) | (ss[:-1] - ss[1:] > 1.5 * dx)
+    run_top = ss[new_run][np.cumsum(new_run) - 1]
+    depth = np.empty(len(s))
+    depth[order] = run_top + 0.5 * dx - ss
+    return depth
 
 
 def _check_finite_rows(name, arr):
