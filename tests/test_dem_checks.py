@@ -207,3 +207,38 @@ def test_fixed_must_be_a_mask():
         dem.init(pos, 0.1, contact, dt=1e-4, fixed=[0.2, 0])
     for mask in ([1, 0], [True, False], [1.0, 0.0]):
         assert np.asarray(dem.init(pos, 0.1, contact, dt=1e-4, fixed=mask).fixed).tolist() == [True, False]
+
+
+def test_unbalanced_force_ratio_counts_gravity():
+    """Two discs resting on the floor at the static overlap m g / k: the ratio read 1.0 (contact forces only), so a
+    sample prepared under gravity never converged; PFC's unbalanced force includes the body forces."""
+    from particlejax.core import precision
+    from particlejax.dem.preparation import unbalanced_force_ratio
+
+    with precision("float64"):
+        k, r, g = 1e4, 0.5, 9.81
+        contact = dem.LinearContact.create(normal_stiffness=k, gravity=(0.0, -g))
+        mass = math.pi * r**2  # density 1, per unit thickness
+        d = mass * g / k
+        state = dem.init([[2.0, r - d], [4.0, r - d]], r, contact, dt=1e-4, density=1.0,
+                         walls=dem.box_walls((0, 0), (6, 6)), max_initial_overlap=1.0)
+        assert unbalanced_force_ratio(state, contact) < 1e-10
+
+
+def test_compact_retargets_an_existing_servo_and_names_max_steps():
+    """compact(s1, p, 20) on the state a compact(.., 10) returned held 10 and reported success; max_steps = 0 (what
+    install_stress passed when the expansion used the whole budget) raised an UnboundLocalError."""
+    from particlejax.dem.preparation import compact
+
+    contact = dem.LinearContact.create(normal_stiffness=1e4, shear_stiffness=5e3, friction=0.5, normal_damping=0.3,
+                                       gravity=(0.0, 0.0))
+    radii = np.random.default_rng(0).uniform(0.4, 0.6, 30)
+    pos = generate.random_packing(radii, (0, 0), (8.0, 8.0), seed=1)
+    state = dem.init(pos, radii, contact, dt=2e-3, density=1.0, walls=dem.box_walls((0, 0), (8.0, 8.0)), rotation=True,
+                     friction=True, local_damping=True)
+    with pytest.raises(ParameterError, match=r"max_steps must be an integer >= 1; got 0"):
+        compact(state, contact, 10.0, max_steps=0)
+    first, _ = compact(state, contact, 10.0, chunk=500, balance_tolerance=1e-2)
+    second, _ = compact(first, contact, 20.0, chunk=500, balance_tolerance=1e-2)
+    np.testing.assert_allclose(np.asarray(second.servo.target), 20.0)
+    np.testing.assert_allclose(np.asarray(second.servo.stress), 20.0, rtol=0.011)  # compact's own tolerance, 1 %

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.core import ParameterError, check_positive, check_range, pytree_dataclass
+from particlejax.core import ParameterError, check_integer, check_positive, check_range, pytree_dataclass
 from particlejax.core.runner import run
 from particlejax.dem.contact import stiffness
 from particlejax.dem.init import init
@@ -60,9 +60,15 @@ def expand_to_porosity(position, radius, params, *, walls, volume: float, target
 
 @jax.jit  # eagerly, the force computation compiles ~40 small programs on the first call
 def _net_force(state, params) -> jax.Array:
+    """Net force on each free particle: contacts and body forces (gravity), as PFC's unbalanced force.  The contact
+    forces alone made a sample resting under gravity read 1.0 (never converged); fixed rows carry reactions."""
     from particlejax.dem.step import compute_forces
 
-    return compute_forces(state, params).force
+    contact = split(params)[0]
+    force = compute_forces(state, params).force + state.mass[:, None] * contact.gravity
+    if state.fixed_axes is not None:
+        force = jnp.where(state.fixed_axes, 0.0, force)
+    return jnp.where(state.fixed[:, None], 0.0, force)
 
 
 def unbalanced_force_ratio(state, params) -> float:
@@ -80,9 +86,16 @@ def compact(state, params, target_stress, *, relaxation: float = 0.5, tolerance:
     unbalanced-force ratio (:func:`unbalanced_force_ratio`) is below ``balance_tolerance``;
     returns (state, steps taken)."""
     check_positive("tolerance", tolerance)
+    check_integer("max_steps", max_steps, 1)  # 0 raised an UnboundLocalError
     if state.servo is None:
         state = add_servo(state, params, target_stress, relaxation=relaxation)
+    else:  # re-target the servo, keeping its walls, gain and speed cap (target_stress was silently ignored)
+        old = state.servo
+        fresh = add_servo(dataclasses.replace(state, servo=None), params, target_stress,
+                          walls=np.flatnonzero(np.asarray(old.active)).tolist(), relaxation=relaxation).servo
+        state = dataclasses.replace(state, servo=dataclasses.replace(old, target=fresh.target, relaxation=fresh.relaxation))
     target = np.asarray(state.servo.target)
+    stress = np.asarray(state.servo.stress)
     done = 0
     while done < max_steps:
         # run() counts n_steps from step 0 of the scene: ask for the total
@@ -307,6 +320,9 @@ def install_stress(state: DEMState, params, target_stress: float, *, genesis_por
             if wall_tolerance is None:
                 return state, done, history
             # phase 3: the box walls under servo control remove the small anisotropy the fixed box leaves
+            if done >= max_steps:  # phase 2 used the whole budget (compact(max_steps=0) raised UnboundLocalError)
+                raise ParameterError(f"install_stress: max_steps = {max_steps} was used up by the radius expansion "
+                                     f"(mean stress {p:.4g} reached); give more steps for the wall servo phase")
             held, steps = compact(state, params, target_stress, relaxation=relaxation, tolerance=wall_tolerance,
                                   chunk=chunk, max_steps=max_steps - done, balance_tolerance=balance_tolerance)
             walls = dataclasses.replace(held.walls, velocity=jnp.zeros_like(held.walls.velocity))
