@@ -533,16 +533,9 @@ class Scene:
         """On a periodic axis the fluid must lie in ``[lower, upper)``: a block longer than the domain wrapped onto
         itself (78 particles where the box holds 60) and was NaN after one step.  A length that is not a whole
         number of dx leaves a gap (or a crowd) at the seam, so it warns."""
-        if not any(self.periodic):
-            return
-        lower, upper = self.domain
+        self._refuse_outside_periodic_domain(fluid, "fluid particle", "the fluid blocks")
+        lower, upper = self.domain if any(self.periodic) else (None, None)
         for axis in (i for i in range(self.dim) if self.periodic[i]):
-            outside = (fluid[:, axis] < lower[axis] - 1e-9 * self.dx) | (fluid[:, axis] >= upper[axis] - 1e-9 * self.dx)
-            if np.any(outside):
-                k = int(np.argmax(outside))
-                raise ParameterError(
-                    f"fluid particle {k} at {fluid[k].tolist()} lies outside the periodic domain on axis {axis} "
-                    f"([{lower[axis]:g}, {upper[axis]:g})): on a periodic axis the fluid blocks must fit in the domain")
             cells = (upper[axis] - lower[axis]) / self.dx
             if abs(cells - round(cells)) > 1e-6 * max(cells, 1.0):
                 warnings.warn(
@@ -553,16 +546,19 @@ class Scene:
     def _check_walls_in_periodic_domain(self, walls: np.ndarray) -> None:
         """On a periodic axis the walls must lie in ``[lower, upper)`` too: a tank or obstacle longer than the domain
         wrapped onto itself and doubled the wall mass (summation density 1227 where 1010)."""
-        if not any(self.periodic) or len(walls) == 0:
+        self._refuse_outside_periodic_domain(walls, "wall particle", "tanks and obstacles")
+
+    def _refuse_outside_periodic_domain(self, points: np.ndarray, what: str, which: str) -> None:
+        if not any(self.periodic) or len(points) == 0:
             return
         lower, upper = self.domain
         for axis in (i for i in range(self.dim) if self.periodic[i]):
-            outside = (walls[:, axis] < lower[axis] - 1e-9 * self.dx) | (walls[:, axis] >= upper[axis] - 1e-9 * self.dx)
+            outside = (points[:, axis] < lower[axis] - 1e-9 * self.dx) | (points[:, axis] >= upper[axis] - 1e-9 * self.dx)
             if np.any(outside):
                 k = int(np.argmax(outside))
                 raise ParameterError(
-                    f"wall particle {k} at {walls[k].tolist()} lies outside the periodic domain on axis {axis} "
-                    f"([{lower[axis]:g}, {upper[axis]:g})): on a periodic axis tanks and obstacles must fit in the domain")
+                    f"{what} {k} at {points[k].tolist()} lies outside the periodic domain on axis {axis} "
+                    f"([{lower[axis]:g}, {upper[axis]:g})): on a periodic axis {which} must fit in the domain")
 
     def _check_resolution(self):
         """Each fluid block needs MIN_PARTICLES_ACROSS particles across its thinnest side (non-periodic axes).
