@@ -498,8 +498,8 @@ def test_ghia_comparison_refuses_a_reynolds_number_without_a_table():
     with pytest.raises(ParameterError, match=r"reynolds must be 100"):
         accuracy.errors(8, "trt", "float32", reynolds=400.0)  # before its Poiseuille run
     # the low-level comparison too: it scored a Re = 400 cavity against the Re = 100 table without a word
-    state, params = flows.cavity(8, 400.0, 0.1)
-    with pytest.raises(ParameterError, match=r"Reynolds number U n / nu must be 100 \(within 0\.1 %\); got 400"):
+    state, params = flows.cavity(16, 400.0, 0.1)  # grid Re = Re / n = 25: no under-resolution warning
+    with pytest.raises(ParameterError, match=r"Reynolds number U n / nu must be 100 \(within 0\.1 %\); got (400|399\.99)"):
         flows.cavity_error_vs_ghia(state, params)
     state, params = flows.cavity(8, 100.0, 0.05)  # Re = 100 at another lid speed: compared
     assert all(np.isfinite(flows.cavity_error_vs_ghia(state, params)))
