@@ -681,7 +681,9 @@ def _geometry(meshes: MeshWalls, position, radius):
     # exports), an unmerged seam or two meshes that abut, the edge point of one element lies on its neighbour
     # without sharing vertex ids, and was a second, tilted contact (+75 % on F_z beside a flat seam).  An element
     # l that holds q_k and has a closer point means q_k is not a local minimum of the distance (l is convex).
-    q_on_l, _ = _closest_point_on_element(jax.lax.stop_gradient(q)[:, :, None, :], corners[:, None, :, :, :])
+    # (a mask: no gradient flows through it, so none is traced)
+    q_on_l, _ = _closest_point_on_element(jax.lax.stop_gradient(q)[:, :, None, :],
+                                          jax.lax.stop_gradient(corners)[:, None, :, :, :])
     off = q_on_l - jax.lax.stop_gradient(q)[:, :, None, :]
     contains = contains | (_dot(off, off) < tol2)
     dq = q[:, :, None, :] - q[:, None, :, :]
