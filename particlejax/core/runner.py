@@ -320,6 +320,9 @@ def run(
     return _result(state, frames, steps_list, times_list, reallocations, t_start, compile_time)
 
 
+MAX_STEPS = 2**31 - 1  # the states' step counters are int32
+
+
 def check_run(state, params, n_steps: int, *, save_every: int = 100, frames_per_chunk: int = 10,
               max_reallocations: int = 8, fresh: bool = True) -> None:
     """The checks :func:`run` makes before it writes anything: the step counts, the state's ``check_params`` on
@@ -329,8 +332,8 @@ def check_run(state, params, n_steps: int, *, save_every: int = 100, frames_per_
     check_integer("save_every", save_every, 1)
     count = getattr(state, "step_count", None)
     start = 0 if count is None or isinstance(count, jax.core.Tracer) else int(np.max(np.asarray(count)))
-    if start + n_steps > 2**31 - 1:  # the int32 counter: 2^31 steps raised a raw OverflowError mid-setup
-        raise ParameterError(f"n_steps must be at most 2^31 - 1 - step_count = {2**31 - 1 - start} (the step counter is "
+    if start + n_steps > MAX_STEPS:  # the int32 counter: 2^31 steps raised a raw OverflowError mid-setup
+        raise ParameterError(f"n_steps must be at most 2^31 - 1 - step_count = {MAX_STEPS - start} (the step counter is "
                              f"int32; step_count = {start}); got {n_steps}")
     if n_steps % save_every:
         raise ParameterError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")

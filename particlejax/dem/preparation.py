@@ -95,7 +95,6 @@ def compact(state, params, target_stress, *, relaxation: float = 0.5, tolerance:
                           walls=np.flatnonzero(np.asarray(old.active)).tolist(), relaxation=relaxation).servo
         state = dataclasses.replace(state, servo=dataclasses.replace(old, target=fresh.target, relaxation=fresh.relaxation))
     target = np.asarray(state.servo.target)
-    stress = np.asarray(state.servo.stress)
     done = 0
     while done < max_steps:
         # run() counts n_steps from step 0 of the scene: ask for the total

@@ -84,10 +84,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import ParameterError
+from particlejax.core.runner import MAX_STEPS
 from particlejax.core.validation import check_out_dir, is_plain_file_name
-
-
-_MAX_STEPS = 2**31 - 1
 
 
 def _default_save_every(steps: int) -> int:
@@ -222,8 +220,8 @@ def scene_from_dict(data: dict) -> Scene:
     if dim not in (2, 3):
         raise SceneError(f"scene.dimension must be 2 or 3; got {dim}")
     steps = scene["steps"]
-    if not 1 <= steps <= _MAX_STEPS:  # the step counter is int32: 2^31 steps crashed after the output was opened
-        raise SceneError(f"scene.steps must be in [1, {_MAX_STEPS}] (2^31 - 1, the int32 step counter); got {steps}")
+    if not 1 <= steps <= MAX_STEPS:  # the step counter is int32: 2^31 steps crashed after the output was opened
+        raise SceneError(f"scene.steps must be in [1, {MAX_STEPS}] (2^31 - 1, the int32 step counter); got {steps}")
     # default: about 20 frames, at a divisor of steps (steps // 20 need not divide it: 45 steps gave save_every = 2)
     save_every = scene.get("save_every", _default_save_every(steps))
     if save_every < 1 or steps % save_every:

@@ -534,7 +534,9 @@ class Scene:
         itself (78 particles where the box holds 60) and was NaN after one step.  A length that is not a whole
         number of dx leaves a gap (or a crowd) at the seam, so it warns."""
         self._refuse_outside_periodic_domain(fluid, "fluid particle", "the fluid blocks")
-        lower, upper = self.domain if any(self.periodic) else (None, None)
+        if not any(self.periodic):
+            return
+        lower, upper = self.domain
         for axis in (i for i in range(self.dim) if self.periodic[i]):
             cells = (upper[axis] - lower[axis]) / self.dx
             if abs(cells - round(cells)) > 1e-6 * max(cells, 1.0):
