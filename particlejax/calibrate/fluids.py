@@ -45,20 +45,18 @@ from particlejax.core import ParameterError, check_integer, check_positive, chec
 
 
 def startup_poiseuille(y, t, width: float, pressure_gradient: float, viscosity: float, density: float = 1.0, terms: int = 200):
-    """Start-up plane Poiseuille velocity (Morris, Fox & Zhu 1997, eq. 22), walls at 0 and ``width``; numpy."""
+    """Start-up plane Poiseuille velocity (Morris, Fox & Zhu 1997, eq. 22), walls at 0 and ``width``; numpy.
+
+    The series of :func:`particlejax.sph.cases.poiseuille_series`, driven by the acceleration
+    ``pressure_gradient / density``."""
+    from particlejax.sph.cases import poiseuille_series
+
     for name, value in (("width", width), ("viscosity", viscosity), ("density", density)):
         check_positive(name, value)  # 0 raised a bare ZeroDivisionError, a negative viscosity gave finite garbage
     check_range("t", t, 0.0, None)  # NaN gave NaN, t < 0 a bare OverflowError
     check_range("pressure_gradient", pressure_gradient)
     check_integer("terms", terms, 1)
-    y = np.asarray(y, float)
-    force = pressure_gradient / density  # acceleration
-    u = force / (2.0 * viscosity) * y * (width - y)
-    for k in range(terms):
-        n = 2 * k + 1
-        u = u - (4.0 * force * width**2 / (viscosity * math.pi**3 * n**3) * np.sin(n * math.pi * y / width)
-                 * math.exp(-(n**2) * math.pi**2 * viscosity * t / width**2))
-    return u
+    return poiseuille_series(y, t, width, pressure_gradient / density, viscosity, terms)
 
 
 def curve_name(t: float) -> str:
