@@ -8,7 +8,7 @@ from importlib import resources
 import numpy as np
 
 from particlejax.core import ParameterError, check_integer, check_positive
-from particlejax.sph.scene import Scene, lattice
+from particlejax.sph.scene import Scene, is_whole_cells, lattice
 
 
 def _check(counts=(), **positive) -> None:
@@ -23,10 +23,9 @@ def _check(counts=(), **positive) -> None:
 def _whole_cells(name: str, length: float, dx: float) -> None:
     """``length`` a whole number of ``dx``: the lattice rounds the cell count, so the fluid (and the reference built
     from the requested size) moved by up to dx/2 (sloshing(length=0.93) built a 0.95 tank: period -1.3 %)."""
-    cells = length / dx
-    if abs(cells - round(cells)) > 1e-6 * max(cells, 1.0):
+    if not is_whole_cells(length, dx):
         raise ParameterError(f"{name} = {length:g} must be a whole number of particle spacings dx = {dx:g} "
-                             f"({cells:.4g} of them); change it or the particle count")
+                             f"({length / dx:.4g} of them); change it or the particle count")
 
 
 def martin_moyce(a_inch: float = 2.25) -> tuple[np.ndarray, np.ndarray]:

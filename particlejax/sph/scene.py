@@ -38,6 +38,12 @@ MIN_PARTICLES_ACROSS = 4  # fewest particles across a fluid block (see Scene._ch
 FLUID_MIN_SEPARATION = 0.01  # in dx; closer fluid particles are duplicates (the wall de-duplication tolerance)
 
 
+def is_whole_cells(length: float, dx: float) -> bool:
+    """Whether ``length`` is a whole number of lattice spacings ``dx`` (to 1e-6 relative)."""
+    cells = length / dx
+    return abs(cells - round(cells)) <= 1e-6 * max(cells, 1.0)
+
+
 def lattice(lower, upper, dx) -> np.ndarray:
     """Cell-centred lattice points filling the box [lower, upper]."""
     check_positive("dx", dx)  # dx <= 0 gave an empty lattice and RuntimeWarnings
@@ -539,7 +545,7 @@ class Scene:
         lower, upper = self.domain
         for axis in (i for i in range(self.dim) if self.periodic[i]):
             cells = (upper[axis] - lower[axis]) / self.dx
-            if abs(cells - round(cells)) > 1e-6 * max(cells, 1.0):
+            if not is_whole_cells(upper[axis] - lower[axis], self.dx):
                 warnings.warn(
                     f"the periodic length {upper[axis] - lower[axis]:g} on axis {axis} is {cells:.4g} dx, not a whole "
                     f"number: the lattice leaves a gap at the seam (the density there is off); use a multiple of dx",
