@@ -151,3 +151,38 @@ def test_run_refuses_a_step_count_past_the_int32_counter():
     # n_steps is the step the run ends at: continuing from step 2^30 to 2^30 + 10 runs 10 steps (it was refused,
     # as if the 2^30 done were to be run again)
     check_run(_Checkpoint(np.int32(2**30), np.float64(0.0)), None, 2**30 + 10, save_every=1, fresh=False)
+
+
+def test_units_that_label_nothing_are_refused(tmp_path):
+    """A unit for no element (a typo) was dropped silently; mode "a" ignored units altogether."""
+    path = tmp_path / "units.h5"
+    frame = {"position": np.zeros((1, 2, 2)), "velocity": np.zeros((1, 2, 2))}
+    w = H5MDWriter(path, dimension=2, units={"length": "nm", "velocty": "nm ps-1"}, xdmf=False)
+    with pytest.raises(ParameterError, match=r"units has keys \['velocty'\] that are not 'time', 'length' or a frame key"):
+        w.append_frames([0], [0.0], frame)
+    w.close()
+    units = {"length": "nm", "time": "ps", "velocity": "nm ps-1"}
+    with H5MDWriter(path, dimension=2, units=units, xdmf=False) as w:
+        w.append_frames([0], [0.0], frame)
+    with H5MDWriter(path, mode="a", units=units, xdmf=False) as w:  # the same units: fine
+        w.append_frames([1], [0.1], frame)
+    with H5MDWriter(path, mode="a", xdmf=False) as w:  # none given: the file's stay
+        w.append_frames([2], [0.2], frame)
+    with pytest.raises(ParameterError, match=r"units differ from those stored in .*length: 'um' \(file: 'nm'\)"):
+        H5MDWriter(path, mode="a", units={"length": "um"})
+    with pytest.raises(ParameterError, match=r"force: 'N' \(file: None\)"):
+        H5MDWriter(path, mode="a", units={"force": "N"})
+    with h5py.File(path, "r") as f:
+        assert f["particles/all/velocity/value"].attrs["unit"] == "nm ps-1"
+        assert f["particles/all/position/value"].shape[0] == 3
+
+
+def test_xdmf_leaves_out_dtypes_it_cannot_describe(tmp_path):
+    """Complex frames are stored, but close() raised writing the sidecar (no XDMF number type) and wrote none."""
+    path = tmp_path / "c.h5"
+    with H5MDWriter(path, dimension=2) as w:
+        w.append_frames([0, 1], [0.0, 1.0], {"position": np.zeros((2, 4, 2)), "phase": np.ones((2, 4), np.complex64),
+                                             "half": np.ones((2, 4), np.float16), "mass": np.ones((2, 4))})
+    text = (tmp_path / "c.xdmf").read_text()
+    assert 'Name="mass"' in text and 'Name="phase"' not in text and 'Name="half"' not in text
+    assert read_trajectory(path)["phase"].dtype == np.complex64

@@ -280,6 +280,14 @@ class H5MDWriter:
             self.box_edges = None
         self._reopened_checkpoint = _checkpoint_step(f)
         elements = _elements(f, self.group)
+        if self.units and elements:  # the file's units stay (elements are made once); different ones would label nothing
+            stored = _stored_units(elements)
+            differ = {k: (v, stored.get(k)) for k, v in self.units.items() if stored.get(k) != v}
+            if differ:
+                f.close()
+                shown = ", ".join(f"{k}: {v!r} (file: {w!r})" for k, (v, w) in sorted(differ.items()))
+                raise ParameterError(f"units differ from those stored in {self.path}: {shown}; a resumed run must use "
+                                     "the file's units (or pass units=None)")
         keys = tuple(k for k in elements if k != _BOX_EDGES)
         if keys:
             self._keys = tuple(sorted(keys))
@@ -353,6 +361,11 @@ class H5MDWriter:
                     f"frames['box/edges'] is missing, but the file holds {held} frames of 'box/edges': every frame of a "
                     "file must save the same quantities; give frames['box/edges'] with every call (or make the writer "
                     "with box_edges=... for a fixed box)")
+        if self._keys is None:  # a unit for no element was dropped silently (a typo such as "velocty")
+            unused = sorted(set(self.units) - {"time", "length", _BOX_EDGES} - set(keys))
+            if unused:
+                raise ParameterError(f"units has keys {unused} that are not 'time', 'length' or a frame key "
+                                     f"({list(keys)}): they would be ignored")
         # every check before the first write: a refused call leaves the file as it was (it used to write the
         # elements sorted before the bad one, and the file then refused every later frame as a repeated step)
         for key, arr in values.items():
@@ -607,6 +620,20 @@ def _scalar(value, kind):
 
 def _decode(value) -> str:
     return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def _stored_units(elements: Mapping[str, h5py.Group]) -> dict[str, str]:
+    """The ``unit`` attributes of a file's elements, keyed as the writer's ``units`` ("time", "length", frame keys)."""
+    out: dict[str, str] = {}
+    for key, element in elements.items():
+        unit = element["value"].attrs.get("unit")
+        if unit is not None:
+            out[key] = _decode(unit)
+        if "unit" in element["time"].attrs:
+            out["time"] = _decode(element["time"].attrs["unit"])
+    if "position" in out:
+        out["length"] = out["position"]
+    return out
 
 
 def _elements(f: h5py.File, group: str) -> dict[str, h5py.Group]:
@@ -933,10 +960,11 @@ def read_trajectory(path: str | os.PathLike, group: str = "all") -> dict[str, An
 # --------------------------------------------------------------------------- XDMF
 
 
-def _number_type(dtype: np.dtype) -> tuple[str, int]:
+def _number_type(dtype: np.dtype) -> tuple[str, int] | None:
+    """XDMF's NumberType and Precision, or None where XDMF has none (complex; float16: Float is 4 or 8 bytes)."""
     kind = {"f": "Float", "i": "Int", "u": "UInt", "b": "UChar"}.get(dtype.kind)
-    if kind is None:
-        raise ParameterError(f"XDMF cannot describe dtype {dtype}")
+    if kind is None or (kind == "Float" and dtype.itemsize not in (4, 8)):
+        return None
     if kind == "UInt" and dtype.itemsize == 1:
         kind = "UChar"
     if kind == "Int" and dtype.itemsize == 1:
@@ -950,7 +978,7 @@ def _hyperslab(parent: ET.Element, source: str, shape: tuple[int, ...], dtype: n
     rank = len(shape)
     select = ET.SubElement(slab, "DataItem", Dimensions=f"3 {rank}", Format="XML", NumberType="Int")
     select.text = " ".join(str(v) for v in (*start, *([1] * rank), *count))
-    kind, precision = _number_type(dtype)
+    kind, precision = _number_type(dtype)  # described dtypes only (write_xdmf leaves the others out)
     data = ET.SubElement(
         slab, "DataItem", Dimensions=" ".join(str(d) for d in shape), NumberType=kind, Precision=str(precision), Format="HDF"
     )
@@ -964,6 +992,8 @@ def write_xdmf(h5_path: str | os.PathLike, xdmf_path: str | os.PathLike | None =
     element becomes a node attribute (scalar, vector, tensor, or one scalar per
     component otherwise, e.g. ``velocity_x``/``velocity_y`` in 2D) and scalar
     observables become grid attributes.  Data stay in the HDF5 file (hyperslabs).
+    Elements of a dtype XDMF has no number type for (complex, float16) are left out
+    of the sidecar (they stay in the HDF5 file); float16 positions are refused.
     """
     h5_path = os.fspath(h5_path)
     if xdmf_path is None:
@@ -980,13 +1010,16 @@ def write_xdmf(h5_path: str | os.PathLike, xdmf_path: str | os.PathLike | None =
         dim = position.shape[2] if position.ndim == 3 else 1
         if dim not in (2, 3):
             raise ParameterError(f"XDMF geometry needs 2D or 3D positions; got per-frame shape {position.shape[1:]}")
+        if _number_type(position.dtype) is None:
+            raise ParameterError(f"XDMF cannot describe positions of dtype {position.dtype} (its floats are 4 or 8 bytes); "
+                                 "save positions as float32 or float64")
         times = elements["position"]["time"][:]
         fields = []  # (name, attribute type, center, dataset path, shape, dtype, component or None)
         for key, element in sorted(elements.items()):
             if key in ("position", _BOX_EDGES):
                 continue
             value = element["value"]
-            if value.shape[0] != n_frames:
+            if value.shape[0] != n_frames or _number_type(value.dtype) is None:
                 continue
             ds_path = value.name
             per = value.shape[1:]
