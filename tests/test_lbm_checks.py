@@ -226,3 +226,48 @@ def test_tau_remedy_points_the_right_way():
     with pytest.raises(ParameterError, match=r"finer lattice") as info:
         lbm.make_params(0.5)
     assert "coarser" not in str(info.value)
+
+
+def test_lid_velocity_normal_to_the_lid_refused():
+    """The lattice does not move, so a lid's normal velocity pumped mass through it (-0.32 per step on 16 nodes)."""
+    state = lbm.init(lbm.make_geometry((8, 8), walls=("left", "right", "bottom"), lid="top"))
+    with pytest.raises(ParameterError, match=r"params.wall_velocity = \[0.05, 0.02\] has a component uy = 0.02 normal "
+                                             r"to the moving 'top' side.*only the tangential component"):
+        state.check_params(lbm.make_params(0.8, wall_velocity=(0.05, 0.02)))
+    state.check_params(lbm.make_params(0.8, wall_velocity=(0.05, 0.0)))
+    side_lid = lbm.init(lbm.make_geometry((8, 8), walls=("right", "bottom", "top"), lid="left"))
+    with pytest.raises(ParameterError, match=r"component ux = 0.01 normal to the moving 'left' side"):
+        side_lid.check_params(lbm.make_params(0.8, wall_velocity=(0.01, 0.03)))
+    # a moving obstacle is not a side: its velocity is the user's (Ladd's moving particles exchange mass too)
+    obstacle = np.zeros((8, 8), bool)
+    obstacle[3:5, 3:5] = True
+    lbm.init(lbm.make_geometry((8, 8), solid=obstacle, moving=obstacle)).check_params(
+        lbm.make_params(0.8, wall_velocity=(0.01, 0.02)))
+
+
+def test_shan_chen_force_not_wrapped_across_open_sides():
+    """Zou-He sides have no periodic neighbour: psi is extended with zero gradient there.  Wrapped, the inlet in
+    uniform vapour felt the force of the liquid touching the outlet (-0.101, the interface's own magnitude)."""
+    with precision("float64"):
+        geo = lbm.make_geometry((6, 12), walls=("bottom", "top"), velocity_side="left", pressure_side="right")
+        p = lbm.make_params(1.0, sc_coupling=-5.0, inlet_velocity=(0.005, 0.0), outlet_density=0.2)
+        rho = np.full((6, 12), 0.2)
+        rho[1:-1, -3:] = 1.9
+        (fx, _), _ = M._forces(lbm.init(geo, rho, shan_chen="single"), p, jnp.asarray(rho))
+        fx = np.asarray(fx)
+        np.testing.assert_allclose(fx[1:-1, 0], 0.0, atol=1e-15)  # uniform vapour around the inlet
+        np.testing.assert_allclose(fx[1:-1, -1], 0.0, atol=1e-15)  # uniform liquid around the outlet
+        assert abs(fx[2, -4]) > 0.05  # the interface itself still feels it
+        # two components: the same rule (psi_sigma = rho_sigma)
+        mix = lbm.make_geometry((6, 12), walls=("bottom", "top"), velocity_side="left")
+        r1 = np.full((6, 12), 0.9)
+        r1[:, -2:] = 0.1
+        state = lbm.init(mix, r1, density_2=1.0 - r1, shan_chen="two")
+        (ax, _), (bx, _) = M._forces(state, lbm.make_params(1.0, sc_coupling=0.9), jnp.asarray(r1), jnp.asarray(1.0 - r1))
+        np.testing.assert_allclose(np.asarray(ax)[1:-1, 0], 0.0, atol=1e-15)
+        np.testing.assert_allclose(np.asarray(bx)[1:-1, 0], 0.0, atol=1e-15)
+        # a periodic lattice is unchanged: the wrap is its neighbour
+        per = lbm.make_geometry((6, 12), walls=("bottom", "top"))
+        (fx_per, _), _ = M._forces(lbm.init(per, rho, shan_chen="single"), lbm.make_params(1.0, sc_coupling=-5.0),
+                                   jnp.asarray(rho))
+        assert abs(float(fx_per[2, 0])) > 0.05

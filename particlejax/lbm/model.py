@@ -251,6 +251,30 @@ def _check_boundaries_for_components(geo: "Geometry", shan_chen: str) -> None:
             "pressure_side=None (periodic or walls) with two components, or a velocity side only")
 
 
+def _check_lid_tangential(geo: "Geometry", wall_velocity) -> None:
+    """Refuse a wall velocity with a component normal to a moving side (a lid).
+
+    The geometry does not move, so the Ladd term's normal part is a mass flux of
+    rho u_n through an impermeable wall: a 16-node lid at (0.05, 0.02) drained 0.32
+    mass units a step (39 % of the cavity's mass in 400 steps)."""
+    if isinstance(geo.moving, jax.core.Tracer) or isinstance(wall_velocity, jax.core.Tracer):
+        return  # validated where it was concrete
+    moving = np.asarray(geo.moving)
+    velocity = np.asarray(wall_velocity, float).reshape(-1, 2)
+    for side in SIDES:
+        if not moving[_side_slice(side)].all():
+            continue
+        axis = 0 if side in ("left", "right") else 1
+        normal = velocity[:, axis]
+        if np.any(normal != 0.0):
+            k = int(np.argmax(np.abs(normal)))
+            raise ParameterError(
+                f"params.wall_velocity = {np.round(velocity[k], 6).tolist()} has a component "
+                f"{'ux' if axis == 0 else 'uy'} = {normal[k]:.6g} normal to the moving {side!r} side: the wall does not "
+                "move through the lattice, so that component would pump mass through it; only the tangential "
+                f"component may be non-zero ({'ux' if axis == 0 else 'uy'} = 0)")
+
+
 def _check_param_shapes(params: Params, geo: "Geometry") -> None:
     """tau, magic per node must fit the lattice, outlet_density the pressure side (a raw JAX error otherwise).
 
@@ -465,6 +489,7 @@ class State:
             if not used and np.any(value != default):
                 shown = f"{value.item():.6g}" if value.size == 1 else str(np.round(value, 6).tolist())
                 raise ParameterError(f"params.{field} = {shown} but {where}: it would be ignored")
+        _check_lid_tangential(geo, params.wall_velocity)
         if geo.velocity_side is not None:
             peak = float(np.max(np.abs(np.asarray(geo.inlet_profile, float)), initial=0.0))
             vec = np.asarray(params.inlet_velocity, float).reshape(-1, 2) * peak
@@ -613,12 +638,31 @@ def psi_single(rho):
     return 1.0 - jnp.exp(-rho)
 
 
-def shan_chen_force(coupling, psi_self, psi_other):
-    """F(x) = -G psi_self(x) sum_i w_i psi_other(x + e_i) e_i (periodic neighbours)."""
+def shan_chen_force(coupling, psi_self, psi_other, open_sides: tuple[str, ...] = ()):
+    """F(x) = -G psi_self(x) sum_i w_i psi_other(x + e_i) e_i (periodic neighbours).
+
+    open_sides: Zou-He sides, which have no periodic neighbour: there psi_other is
+    extended with zero gradient (the boundary node's own value).  Wrapped, an inlet in
+    uniform vapour felt the interface force of a liquid touching the outlet."""
+    if open_sides:
+        ny, nx = jnp.shape(psi_other)
+        ghost = jnp.pad(psi_other, 1, mode="wrap")
+        for side in open_sides:  # overwrite the wrapped ghost row/column by the edge
+            if side == "left":
+                ghost = ghost.at[:, 0].set(ghost[:, 1])
+            elif side == "right":
+                ghost = ghost.at[:, -1].set(ghost[:, -2])
+            elif side == "bottom":
+                ghost = ghost.at[0, :].set(ghost[1, :])
+            else:
+                ghost = ghost.at[-1, :].set(ghost[-2, :])
     sx = 0.0
     sy = 0.0
     for i in range(1, L.Q):
-        nb = L.shift_to(psi_other, i)
+        if open_sides:  # the value at x + e_i, from the ghost-padded field
+            nb = ghost[1 + L.EY[i]:1 + L.EY[i] + ny, 1 + L.EX[i]:1 + L.EX[i] + nx]
+        else:
+            nb = L.shift_to(psi_other, i)
         w = L.WEIGHTS[i]
         if L.EX[i]:
             sx = sx + (w * L.EX[i]) * nb
@@ -636,11 +680,12 @@ def _forces(state: State, params: Params, rho, rho2=None):
     """Total force density on each component (Fx, Fy) and the component list."""
     fx = params.body_force[0] + rho * params.gravity[0]
     fy = params.body_force[1] + rho * params.gravity[1]
+    open_sides = tuple(side for side in (state.geometry.velocity_side, state.geometry.pressure_side) if side is not None)
     if state.shan_chen == "single":
         psi = psi_single(rho)
         if state.geometry.has_solid:
             psi = jnp.where(state.geometry.solid, psi_single(params.sc_wall_density), psi)
-        sx, sy = shan_chen_force(params.sc_coupling, psi, psi)
+        sx, sy = shan_chen_force(params.sc_coupling, psi, psi, open_sides)
         fx, fy = fx + sx, fy + sy
     if state.shan_chen == "two":
         # the body force (a pressure-gradient drive per unit volume) is shared by mass fraction rho_s / rho,
@@ -658,8 +703,8 @@ def _forces(state: State, params: Params, rho, rho2=None):
             # rest state (rho = 1) after a step, which made the wall force change after the first step
             solid = state.geometry.solid
             psi1, psi2 = jnp.where(solid, 0.0, rho), jnp.where(solid, 0.0, rho2)
-        ax, ay = shan_chen_force(params.sc_coupling, psi1, psi2)
-        bx, by = shan_chen_force(params.sc_coupling, psi2, psi1)
+        ax, ay = shan_chen_force(params.sc_coupling, psi1, psi2, open_sides)
+        bx, by = shan_chen_force(params.sc_coupling, psi2, psi1, open_sides)
         return (fx + ax, fy + ay), (gx + bx, gy + by)
     return (fx, fy), None
 
