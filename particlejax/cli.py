@@ -51,7 +51,7 @@ def _cmd_run(args) -> int:
     check_out_dir(args.out, "--out")
     path = Path(args.scene)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")  # TOML is UTF-8 (read_text used the locale's encoding)
     except OSError as exc:
         raise ParameterError(f"cannot read scene file {path}: {exc.strerror}") from None
     except UnicodeDecodeError:  # an .h5 given by mistake: a raw traceback before

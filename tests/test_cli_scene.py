@@ -79,7 +79,7 @@ def test_cli_reports_bad_scene_without_traceback(tmp_path, capsys):
         (("normal_stiffness = 1e4", "normal_stiffness = 0"), r"normal_stiffness must be in \(0"),
         (("spacing = 0.2", "spacing = 0.15"), r"particles \d+ and \d+ overlap by"),
         (("upper = [1.0, 1.0]", "upper = [0.5, 1.0]"), r"outside the domain"),
-        (("dt_fraction = 0.2", "dt_fraction = 2.0"), r"scene.dt_fraction must be in \(0, 1\)"),
+        (("dt_fraction = 0.2", "dt_fraction = 2.0"), r"scene.dt_fraction must be in \(0, 0.5\]"),
         (("density = 1000.0", "density = 3.5e38"), r"density \* volume must give finite, positive masses"),
         (("dt_fraction = 0.2", "dt = 1.0"), r"dt = 1 is at or above the critical time step"),
         (('model = "linear"', 'model = "hertz"'), r"missing required key contact.shear_modulus"),
@@ -170,9 +170,11 @@ def test_bench_command_names_the_available_benchmarks(capsys):
     assert "unknown benchmark 'no_such_benchmark'" in err and "available:" in err
 
 
-def test_dt_fraction_gets_the_same_refusals_as_dt():
+def test_dt_fraction_range_is_the_time_step_bound():
+    """(0, 1) was stated, then 0.7 was refused as a dt with advice to set the dt_fraction it came from."""
     text = DEFAULT_SCENE.replace("dt_fraction = 0.1", "dt_fraction = 0.7")
-    with pytest.raises(SceneError, match=r"0\.70 of the critical time step.*allowed: 0 < dt <= 0\.5"):
+    with pytest.raises(SceneError, match=r"scene.dt_fraction must be in \(0, 0.5\] \(a fraction of the critical time "
+                                         r"step\); got 0.7"):
         scene_from_dict(tomllib.loads(text))
 
 
@@ -193,6 +195,24 @@ def test_commands_name_a_directory_or_a_binary_file_given_as_their_input(tmp_pat
         assert cli.main(argv) == 2, argv
         assert message in capsys.readouterr().err, argv
     assert ran == []  # refused before any sweep ran
+
+
+def test_run_reads_the_scene_as_utf8_whatever_the_locale(tmp_path):
+    """`run` read the scene in the locale's encoding: under LC_ALL=C a UTF-8 title ("ρ = 2650 kg/m³") was refused as
+    not UTF-8 (and would be misread under cp1252); TOML is UTF-8."""
+    import os
+    import subprocess
+    import sys
+
+    scene = tmp_path / "utf8.toml"
+    scene.write_bytes(SMALL.replace("[scene]", '[scene]\ntitle = "sand – ρ = 2650 kg/m³"').encode("utf-8"))
+    probe = ("import sys, particlejax.cli as c; c._run_scene_text = lambda text, out, p: "
+             "print(ascii(text.splitlines()[2])) or 0; sys.exit(c.main(['run', sys.argv[1], '--out', sys.argv[2]]))")
+    env = dict(os.environ, LC_ALL="C", LANG="C", PYTHONUTF8="0", PYTHONCOERCECLOCALE="0")
+    out = subprocess.run([sys.executable, "-c", probe, str(scene), str(tmp_path / "o")], env=env, capture_output=True,
+                         text=True, encoding="ascii", errors="replace", timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert ascii('title = "sand – ρ = 2650 kg/m³"') in out.stdout
 
 
 def test_refusals_from_the_library_name_scene_keys():
@@ -257,6 +277,12 @@ def test_output_names_that_would_clash_or_fail_after_the_run_are_refused(output,
          r"particles.radius.median belongs to distribution = 'lognormal', not 'uniform'"),
         (("radius = 0.08", "radius = { distribution = 'lognormal', median = 0.06, sigma = 0.1, r_min = -1.0 }"),
          r"particles.radius.r_min must be in \(0, inf\); got -1"),
+        # strings and booleans were converted: "-9.81" read as -9.81, true as 1.0
+        (("gravity = [0.0, -9.81]", 'gravity = [0.0, "-9.81"]'), r"scene.gravity must be a list of numbers"),
+        (("density = 1000.0", "density = 1000.0\nvelocity = [true, false]"), r"particles.velocity must be a list of numbers"),
+        (('generator = "lattice"\ncounts = [4, 4]\nspacing = 0.2', 'generator = "list"\npositions = [[0.5, "0.5"]]'),
+         r"particles.positions must be a list of \[x, y\(, z\)\] number lists"),
+        (("friction = 0.4", 'friction = 0.4\n[[meshes]]\nfile = "box.stl"'), r"\[\[meshes\]\] needs scene.dimension = 3"),
     ],
 )
 def test_keys_the_scene_would_ignore_or_misread_are_refused(edit, match):
@@ -264,6 +290,18 @@ def test_keys_the_scene_would_ignore_or_misread_are_refused(edit, match):
     open_top without walls) was silently ignored, seed = -1 raised a raw numpy error."""
     with pytest.raises(SceneError, match=match):
         load_scene_text(SMALL.replace(*edit, 1))
+
+
+def test_lattice_jitter_and_radii_are_independent_draws():
+    """One seed drove both: in 2D every disc's x-jitter was a linear function of its radius (correlation 1.0)."""
+    scene = load_scene_text(SMALL.replace("spacing = 0.2", "spacing = 0.2\njitter = 0.015").replace(
+        "radius = 0.08", "radius = { distribution = 'uniform', r_min = 0.05, r_max = 0.08 }"))
+    position, radius = np.asarray(scene.state.position, float), np.asarray(scene.state.radius, float)
+    site = 0.1 + 0.2 * np.arange(4)
+    jitter_x = position[:, 0] - np.repeat(site, 4)
+    assert np.abs(jitter_x).max() > 0.005 and np.ptp(radius) > 0.01
+    assert abs(np.corrcoef(jitter_x, radius)[0, 1]) < 0.5  # 16 independent pairs; was 1.0
+    np.testing.assert_allclose(position[:, 1], np.tile(site, 4), atol=1e-6)  # lateral jitter: x only in 2D
 
 
 def test_demo_settle_refuses_quick_which_it_ignored(tmp_path, capsys, monkeypatch):

@@ -10,7 +10,7 @@ Format (all lengths, times and masses in one consistent unit system)::
 
     [scene]
     dimension = 3            # 2 (discs) or 3 (spheres)
-    dt = 1e-4                # or dt_fraction = 0.2 (of the critical time step)
+    dt = 1e-4                # or dt_fraction = 0.2 (of the critical time step, in (0, 0.5])
     steps = 20000            # at most 2^31 - 1 (the int32 step counter)
     save_every = 1000        # divides steps (default: its largest divisor <= steps/20, about 20 frames)
     gravity = [0, 0, -9.81]
@@ -49,7 +49,7 @@ Format (all lengths, times and masses in one consistent unit system)::
     radius = 0.5             # or a table, see [particles.radius]
     density = 2500.0
     velocity = [0, 0, 0]     # initial velocity of every particle (optional)
-    seed = 0                 # >= 0
+    seed = 0                 # >= 0: the radii; the positions use an independent stream derived from it
 
     [particles.radius]       # a size distribution instead of a fixed radius
     distribution = "uniform" # "uniform" (r_min, r_max), "lognormal" (median, sigma[, r_min, r_max]),
@@ -162,7 +162,17 @@ def _check_table(path: str, table: Any, schema: dict) -> dict:
     return {k: _typed(f"{path}.{k}", v, schema[k]) for k, v in table.items()}
 
 
+def _numbers_only(value: Any) -> bool:
+    """True when ``value`` is a number or (nested) lists of numbers; TOML strings and booleans are not
+    (np.asarray(..., float) read "-9.81" as -9.81 and true as 1.0)."""
+    if isinstance(value, (list, tuple)):
+        return all(_numbers_only(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _vector(path: str, value: Any, dim: int | None = None) -> np.ndarray:
+    if not _numbers_only(value):
+        raise SceneError(f"{path} must be a list of numbers; got {value!r}")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
@@ -203,6 +213,7 @@ def scene_from_dict(data: dict) -> Scene:
     """Check a parsed scene and build the DEM state and parameters."""
     from particlejax import dem
     from particlejax.dem import generate
+    from particlejax.dem.init import HERTZ_DT_FRACTION, LINEAR_DT_FRACTION
 
     if not isinstance(data, dict):
         raise SceneError("a scene must be a table")
@@ -308,6 +319,8 @@ def scene_from_dict(data: dict) -> Scene:
         wall_normals.append(normal)
         wall_velocities.append(_vector(f"walls[{k}].velocity", wall.get("velocity", [0.0] * dim), dim))
     walls = dem.make_walls(np.array(wall_points), np.array(wall_normals), np.array(wall_velocities)) if wall_points else None
+    if "meshes" in data and dim != 3:  # 2D walls are polylines, which a scene file has no key for
+        raise SceneError(f"[[meshes]] needs scene.dimension = 3 (triangle meshes); got {dim}")
     meshes = _meshes(data.get("meshes", []))
 
     # particles
@@ -339,8 +352,11 @@ def scene_from_dict(data: dict) -> Scene:
                          allow_unstable_dt="dt_fraction" in scene)
         if "dt_fraction" in scene:
             fraction = scene["dt_fraction"]
-            if not 0 < fraction < 1:
-                raise SceneError(f"scene.dt_fraction must be in (0, 1); got {fraction}")
+            # the same bound as an explicit dt (dem.check_time_step); (0, 1) was stated, then 0.7 refused as a dt
+            limit = HERTZ_DT_FRACTION if state.config.contact == "hertz" else LINEAR_DT_FRACTION
+            if not 0 < fraction <= limit:
+                raise SceneError(f"scene.dt_fraction must be in (0, {limit}] (a fraction of the critical time step); "
+                                 f"got {fraction}")
             dt = fraction * float(dem.critical_time_step(state, params))
             state = dataclasses.replace(state, dt=jnp.asarray(dt, dtype=state.dt.dtype), allow_unstable_dt=False)
             # the same refusals as an explicit dt (e.g. above 0.5 of critical for linear contacts)
@@ -429,7 +445,7 @@ def _particles(particles, generator, radius_spec, dim, seed, lower, upper, perio
         spacing = _positive("particles.spacing", particles["spacing"])
         origin = _vector("particles.origin", particles["origin"], dim) if "origin" in particles else None
         position = generate.cubic_lattice(counts.astype(int), spacing, origin, particles.get("jitter", 0.0),
-                                          list(range(dim - 1)), seed)
+                                          list(range(dim - 1)), _position_seed(seed))
     elif generator == "random":
         if "n" not in particles:
             raise SceneError("missing required key particles.n (generator = 'random')")
@@ -442,6 +458,8 @@ def _particles(particles, generator, radius_spec, dim, seed, lower, upper, perio
         if "positions" not in particles:
             raise SceneError("missing required key particles.positions (generator = 'list')")
         try:
+            if not _numbers_only(particles["positions"]):
+                raise TypeError
             position = np.asarray(particles["positions"], dtype=float)
         except (TypeError, ValueError):
             raise SceneError("particles.positions must be a list of [x, y(, z)] number lists") from None
@@ -452,8 +470,16 @@ def _particles(particles, generator, radius_spec, dim, seed, lower, upper, perio
     n = particles["n"] if generator == "random" else len(position)
     radius = _radii(radius_spec, n, seed, generate)
     if generator == "random":
-        position = generate.random_packing(radius, lower, upper, seed=seed, periodic=periodic)
+        position = generate.random_packing(radius, lower, upper, seed=_position_seed(seed), periodic=periodic)
     return position, radius
+
+
+def _position_seed(seed: int) -> int:
+    """A stream for the positions independent of the radii's (which use ``seed`` itself).
+
+    With one seed for both, the 2D lattice's x-jitter and the radii were the same uniform numbers:
+    every disc's shift was a linear function of its size (correlation 1.0)."""
+    return int(np.random.SeedSequence([int(seed), 1]).generate_state(1)[0])
 
 
 def _radii(spec, n, seed, generate):
