@@ -94,7 +94,8 @@ def test_a_start_that_rounds_onto_a_logit_bound_is_refused_and_works_in_float64(
     ("compression", dict(load_time=0.0), r"load_time must be in \(0, inf\)"),
     ("compression", dict(save_every=0), r"save_every must be an integer >= 1"),
     ("compression", dict(pressure=-1.0), r"pressure must be in \(0, inf\)"),
-    ("compression", dict(shear_ratio=-1.0), r"shear_ratio must be in \[0, inf\)"),
+    ("compression", dict(shear_ratio=-1.0), r"shear_ratio must be in \(0, inf\)"),
+    ("compression", dict(shear_ratio=0.0), r"shear_ratio must be in \(0, inf\)"),  # friction had no effect
     ("compression", dict(n_points=1), r"n_points must be an integer >= 2"),
     ("compression", dict(truth={"normal_stiffness": 2e3, "friction": 0.4}), r"truth must give exactly.*missing \['normal_damping'\]"),
     ("compression", dict(initial={"normal_stiffness": 2e3, "friction": 2.5, "normal_damping": 0.3}), r"initial: friction must be in \(0, 2\)"),

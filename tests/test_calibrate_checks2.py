@@ -71,6 +71,24 @@ def test_ensemble_run_lengths_scale_and_initial_are_checked(stub_md):
             cmd.gauss_newton_ensemble(SYSTEM, POINTS, MEANS.copy(), {"epsilon": eps, "sigma": SIG}, iterations=0, progress=None)
 
 
+def test_ensemble_step_controls_are_checked(stub_md):
+    """A negative max_step reversed every Gauss-Newton step, 0 returned the start and NaN a NaN fit; final_repeats = 1.5
+    raised a raw TypeError, points = [] a raw numpy one."""
+    for value in (-0.3, 0.0, float("nan")):
+        with pytest.raises(ParameterError, match=r"max_step must be (finite and )?in \(0, inf\)"):
+            _fit(MEANS.copy(), max_step=value)
+    with pytest.raises(ParameterError, match=r"tol must be (finite and )?in \[0, inf\)"):
+        _fit(MEANS.copy(), tol=-1.0)
+    with pytest.raises(ParameterError, match=r"final_repeats must be an integer >= 1; got 1.5"):
+        _fit(MEANS.copy(), final_repeats=1.5)
+    with pytest.raises(ParameterError, match=r"final_steps must be an integer >= 1; got 0"):
+        _fit(MEANS.copy(), final_steps=0)
+    with pytest.raises(ParameterError, match=r"seed must be an integer >= 0; got -1"):
+        _fit(MEANS.copy(), seed=-1)
+    with pytest.raises(ParameterError, match=r"points must hold at least one state point"):
+        cmd.gauss_newton_ensemble(SYSTEM, [], np.zeros((0, 2)), TRUTH, iterations=0, progress=None)
+
+
 def test_block_error_needs_two_to_k_blocks():
     rng = np.random.default_rng(0)
     x = rng.standard_normal((100, 2))
@@ -137,6 +155,10 @@ def test_fluid_save_times_must_be_on_the_step_grid():
             fluids.sph_channel(particles_across=8, times=bad)
     with pytest.raises(ParameterError, match="save times"):
         fluids.lbm_channel(times=(0.1, 0.05))
+    for bad in (0.1, ["a"], [True]):  # raw TypeError / ValueError from float() before
+        for build in (fluids.lbm_channel, lambda times: fluids.sph_channel(particles_across=8, times=times)):
+            with pytest.raises(ParameterError, match=r"save times `times` must be a sequence of numbers"):
+                build(times=bad)
     # SPH: dt puts the first time on the grid (0.05 s = 20 steps of 2.5 ms here); a later one between steps is refused
     m = fluids.sph_channel(particles_across=8, times=(0.05, 0.1))
     dt = m.setup["dt"]

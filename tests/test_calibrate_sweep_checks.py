@@ -97,3 +97,21 @@ def test_params_for_fills_in_the_truth_and_names_a_bad_restitution():
         scenes.params_for(model, {"restitution": 1.2})
     with pytest.raises(ParameterError, match=r"\['friction'\] are not parameters of model 'bouncing_sphere'"):
         scenes.params_for(model, {"friction": 0.5})
+
+
+def test_sweep_output_names_units_and_seed_are_checked_before_anything_is_written(tmp_path):
+    """A unit for a misspelt output was dropped, an output name holding ',' wrote a header of more cells than the
+    rows, and seed=None drew a different design in every process (rows mis-paired under jax.distributed)."""
+    space = spaces.ParameterSpace([spaces.Parameter("a", 0.0, 1.0, "linear", "m")])
+    fn = lambda v: {"height": 2.0 * v["a"]}  # noqa: E731
+    with pytest.raises(ParameterError, match=r"units name no output: \['heigth'\] \(outputs: \['height'\]\)"):
+        sweep.sweep(fn, space, "grid", 3, out_dir=tmp_path, name="u", plot=False, units={"heigth": "m"})
+    with pytest.raises(ParameterError, match=r"units name no output: \['a'\].*a parameter's unit is its Parameter.unit"):
+        sweep.sweep(fn, space, "grid", 3, plot=False, units={"a": "m"})
+    with pytest.raises(ParameterError, match=r"column name 'u,v' cannot hold ','"):
+        sweep.sweep(lambda v: {"u,v": v["a"]}, space, "grid", 3, out_dir=tmp_path, name="l", plot=False)
+    assert not list(tmp_path.iterdir())
+    for seed in (None, -1, 1.5, True):
+        with pytest.raises(ParameterError, match=r"seed must be an integer >= 0"):
+            sweep.design_points(space, "sobol", 4, seed=seed)
+    assert sweep.sweep(fn, space, "grid", 3, plot=False, units={"height": "m"}).units == {"a": "m", "height": "m"}

@@ -66,6 +66,12 @@ def curve_name(t: float) -> str:
 
 def _check_times(times) -> list[float]:
     """``times`` as floats: finite, positive and increasing (ParameterError naming ``times`` otherwise)."""
+    try:
+        kind, ndim = np.asarray(times).dtype.kind, np.ndim(times)
+    except (TypeError, ValueError):
+        kind, ndim = "O", 0
+    if ndim != 1 or kind not in "iuf":  # a scalar raised a raw "float object is not iterable", ['a'] a raw float() error
+        raise ParameterError(f"save times `times` must be a sequence of numbers (positive, increasing); got {times!r}")
     times = [float(t) for t in times]
     if not times:
         raise ParameterError("save times `times` must be a non-empty sequence of positive, increasing times; got []")
@@ -154,7 +160,7 @@ def lbm_channel(
         raise ParameterError(f"reference_tau must be in (0.5, inf); got {reference_tau}")
     dx = width / nodes
     dt = (reference_tau - 0.5) / 3.0 * dx * dx / viscosity
-    times = [float(t) for t in times]
+    times = _check_times(times)
     steps, snapped = _save_steps(times, dt)
     geo = lbm.make_geometry((nodes + 2, 1), walls=("bottom", "top"))
     template = lbm.make_params(reference_tau, body_force=(0.0, 0.0), collision="trt")

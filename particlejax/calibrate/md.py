@@ -382,6 +382,8 @@ def gauss_newton_ensemble(
     amplifies the noise of a short evaluation into a random walk of the iterates (measured: +-3% in eps
     for 256 particles and 100 samples per point); precise final steps remove it.
     """
+    if len(points) == 0:  # np.stack raised a raw "need at least one array"
+        raise ParameterError("points must hold at least one state point")
     shape = (len(points), 2)
     target = _table("target", target, shape)
     check_range("target", target)
@@ -404,8 +406,12 @@ def gauss_newton_ensemble(
     cols = {"both": [0, 1], "energy": [0], "pressure": [1]}
     if use not in cols:
         raise ParameterError(f"use must be one of {sorted(cols)}; got {use!r}")
-    if final_repeats < 1 or final_steps < 1:
-        raise ParameterError(f"final_repeats and final_steps must be >= 1; got {final_repeats}, {final_steps}")
+    check_integer("final_repeats", final_repeats, 1)  # 1.5 raised a raw TypeError in range()
+    check_integer("final_steps", final_steps, 1)
+    # a negative cap reversed every step (loss 8649 -> 9487 where the step gave 414), 0 returned the start, NaN a NaN fit
+    check_range("max_step", max_step, 0.0, low_inclusive=False)
+    check_range("tol", tol, 0.0)
+    check_integer("seed", seed, 0)
     keep = cols[use]
     samplers = [Sampler(system, p, seed=seed + 1000 * i) for i, p in enumerate(points)]
     z = np.log([float(initial["epsilon"]), float(initial["sigma"])])

@@ -387,7 +387,8 @@ def compression(*, n_side: int = 4, n_packings: int = 1, seed: int = 0, strain: 
     check_range("unload (fraction of the strain taken back)", unload, 0.0, 1.0, low_inclusive=False)
     for name, value in (("load_time", load_time), ("dt", dt), ("pressure", pressure)):
         check_positive(name, value)
-    check_range("shear_ratio", shear_ratio, 0.0)
+    # friction is always a parameter here: without a shear spring (k_s = 0) it had no effect and a zero gradient
+    check_range("shear_ratio", shear_ratio, 0.0, low_inclusive=False)
     check_range("capacity_multiplier", capacity_multiplier, 1.0)
     space = ParameterSpace([
         Parameter("normal_stiffness", 0.0, math.inf, "log", "N/m"),

@@ -77,6 +77,8 @@ def design_points(space: ParameterSpace, kind: str = "sobol", n: int | Sequence[
     ``[low, high]`` (the open logit bounds only restrict the optimiser's transform).
     """
     per_axis = _check_design(space, kind, n)
+    # None drew a fresh design in each process (rows then mis-paired under jax.distributed); -1 raised scipy's error
+    check_integer("seed", seed, 0)
     if kind == "grid":
         axes = [np.linspace(0.0, 1.0, int(v)) if v > 1 else np.array([0.5]) for v in per_axis]
         unit = np.array(list(itertools.product(*axes)), dtype=float)
@@ -237,6 +239,8 @@ def sweep(
             if clash:  # before anything is written: a second column of the same name, the parameter's unit lost
                 raise ParameterError(f"sweep {name!r}: outputs {clash} have the names of parameters; the CSV and HDF5 "
                                      f"would hold two columns of one name: rename the outputs")
+            if start == 0:
+                _check_output_names(name, rows, space, units)
             for k, v in rows.items():
                 outputs.setdefault(k, []).append(v)
             if files is not None:
@@ -340,6 +344,25 @@ class _SweepFiles:
             paths["png"] = final["png"]
             _plot(result, paths["png"])
         return paths
+
+
+def _check_output_names(name: str, rows: Mapping[str, np.ndarray], space: ParameterSpace, units) -> None:
+    """Before anything is written: every CSV header cell reads back as itself, and every unit labels an output.
+
+    A name holding ',' wrote a header of more cells than the rows (load_curves refused the file), and a unit
+    for a misspelt or absent output was dropped silently."""
+    from particlejax.calibrate.targets import _check_label
+
+    for column in list(space.names) + list(rows):
+        _check_label(f"sweep {name!r}: column name", column, unit=False)
+    unknown = sorted(set(units or {}) - set(rows))
+    if unknown:
+        where = [k for k in unknown if k in space.names]
+        hint = f"; a parameter's unit is its Parameter.unit ({where})" if where else ""
+        raise ParameterError(f"sweep {name!r}: units name no output: {unknown} (outputs: {sorted(rows)}){hint}")
+    for key, unit in (units or {}).items():
+        if unit:
+            _check_label(f"sweep {name!r}: unit of {key!r}", str(unit), unit=True)
 
 
 def _label(name: str, units: Mapping[str, str]) -> str:
