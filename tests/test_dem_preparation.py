@@ -9,7 +9,7 @@ import pytest
 from particlejax import dem
 from particlejax.core import ParameterError, precision
 from particlejax.dem import analysis
-from particlejax.dem.preparation import install_stress, mean_stress_and_modulus, unbalanced_force_ratio
+from particlejax.dem.preparation import compact, expand_to_porosity, install_stress, mean_stress_and_modulus, unbalanced_force_ratio
 
 EXAMPLE = pathlib.Path(__file__).resolve().parents[1] / "examples" / "biaxial_bonded.py"
 
@@ -62,6 +62,29 @@ def test_install_stress_refuses_bad_settings():
         install_stress(state, contact, -1.0)
     with pytest.raises(ParameterError, match="genesis_porosity must be in"):
         install_stress(state, contact, 1e6, genesis_porosity=1.5)
+    # genesis_friction bypassed LinearContact.create: -0.5 reversed the tangential force (unbalanced ratio 1.3);
+    # the counts and tolerances gave raw errors, a misnamed one, or ran to max_steps first
+    for kwargs, match in ((dict(genesis_friction=-0.5), r"genesis_friction must be in \[0, inf\)"),
+                          (dict(chunk=0), r"chunk must be an integer >= 1"),
+                          (dict(relax_steps=-5), r"relax_steps must be an integer >= 0"),
+                          (dict(max_steps=-5), r"max_steps must be an integer >= 1"),
+                          (dict(balance_tolerance=-1.0), r"balance_tolerance must be in \(0, inf\)"),
+                          (dict(wall_tolerance=0.0), r"wall_tolerance must be in \(0, inf\)")):
+        with pytest.raises(ParameterError, match=match):
+            install_stress(state, contact, 1e6, **kwargs)
+    frictionless = dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0))
+    smooth = dem.init([[1.0, 1.0], [3.0, 1.0]], 0.5, frictionless, dt=1e-3, walls=dem.box_walls([0.0, 0.0], [4.0, 4.0]))
+    with pytest.raises(ParameterError, match=r"genesis_friction = 0.5 but the state was built without friction"):
+        install_stress(smooth, frictionless, 1e6, genesis_friction=0.5)
+    with pytest.raises(ParameterError, match=r"chunk must be an integer >= 1"):
+        compact(state, contact, 10.0, chunk=0)
+    with pytest.raises(ParameterError, match=r"balance_tolerance must be in \(0, inf\)"):
+        compact(state, contact, 10.0, balance_tolerance=-1.0)
+    for kwargs, match in ((dict(stages=0), r"stages must be an integer >= 1"), (dict(stages=1.5), r"stages must be an integer"),
+                          (dict(steps_per_stage=0), r"steps_per_stage must be an integer >= 1")):
+        with pytest.raises(ParameterError, match=match):
+            expand_to_porosity([[1.0, 1.0], [3.0, 1.0]], 0.5, contact, walls=dem.box_walls([0.0, 0.0], [4.0, 4.0]),
+                               volume=16.0, target_porosity=0.8, dt=1e-3, **kwargs)
 
 
 def test_install_stress_refuses_what_the_prepared_state_would_drop():

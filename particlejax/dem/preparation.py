@@ -41,6 +41,8 @@ def expand_to_porosity(position, radius, params, *, walls, volume: float, target
     """
     check_range("target_porosity", target_porosity, 0.0, 1.0, low_inclusive=False, high_inclusive=False)
     check_positive("volume", volume)
+    check_integer("stages", stages, 1)  # 0 returned None, 1.5 raised a raw TypeError
+    check_integer("steps_per_stage", steps_per_stage, 1)  # 5 was refused as "save_every ... got 0"
     position = np.asarray(position, float)
     radius = np.broadcast_to(np.asarray(radius, float), (len(position),)).copy()
     dim = position.shape[1]
@@ -52,7 +54,8 @@ def expand_to_porosity(position, radius, params, *, walls, volume: float, target
     for stage in range(1, stages + 1):
         r = radius * factor ** (stage / stages)
         state = init(position, r, params, dt=dt, walls=walls, max_initial_overlap=1.0, **init_kwargs)
-        state = run(step, state, params, steps_per_stage, save_every=steps_per_stage // 10, keep_frames=False).state
+        every = steps_per_stage // 10 if steps_per_stage % 10 == 0 else steps_per_stage
+        state = run(step, state, params, steps_per_stage, save_every=every, keep_frames=False).state
         position = np.asarray(state.position)
         walls = state.walls
     return state
@@ -87,6 +90,8 @@ def compact(state, params, target_stress, *, relaxation: float = 0.5, tolerance:
     returns (state, steps taken)."""
     check_positive("tolerance", tolerance)
     check_integer("max_steps", max_steps, 1)  # 0 raised an UnboundLocalError
+    check_integer("chunk", chunk, 1)  # 0 and -100 were refused as run()'s save_every / n_steps
+    check_positive("balance_tolerance", balance_tolerance)  # -1 ran to max_steps, then "did not converge"
     if state.servo is None:
         state = add_servo(state, params, target_stress, relaxation=relaxation)
     else:  # re-target the servo, keeping its walls, gain and speed cap (target_stress was silently ignored)
@@ -264,6 +269,19 @@ def install_stress(state: DEMState, params, target_stress: float, *, genesis_por
     check_range("quasi_static (beta, 0 < beta <= 1)", quasi_static, 0.0, 1.0, low_inclusive=False)
     check_positive("max_strain", max_strain)
     check_positive("tolerance", tolerance)
+    check_positive("balance_tolerance", balance_tolerance)
+    if wall_tolerance is not None:
+        check_positive("wall_tolerance", wall_tolerance)
+    check_integer("chunk", chunk, 1)  # 0 raised a raw OverflowError
+    check_integer("relax_steps", relax_steps, 0)
+    check_integer("max_steps", max_steps, 1)  # -5 ran the whole growth phase first
+    if genesis_friction is not None:
+        # set on the params directly, past LinearContact.create's check: -0.5 reversed the tangential force
+        check_range("genesis_friction", genesis_friction, 0.0)
+        if genesis_friction > 0 and not state.config.friction:
+            raise ParameterError(f"genesis_friction = {genesis_friction:g} but the state was built without friction (no "
+                                 "shear history), so it would be ignored; use genesis_friction=0 or None, or build the "
+                                 "state with friction")
     if state.walls is None:
         raise ParameterError("install_stress needs box walls (dem.box_walls) in the state")
     # it rebuilds the state with dem.init from the positions, radii and walls, so anything else would be dropped
