@@ -474,3 +474,23 @@ def test_a_radius_grown_into_a_mesh_floor_rebuilds_the_candidates():
         heights.append(float(rollout(dem.step, grown, contact, 100, save_every=100).state.position[0, 2]))
     assert heights[1] > 1.0  # pushed off the plane: it left the contact within ~25 steps at several m/s
     np.testing.assert_allclose(heights[0], heights[1], rtol=1e-5)
+
+
+def test_mesh_builders_refuse_bad_arguments_by_name(tmp_path):
+    """A 2-vector translate, scale "2" or [1, 2, 3] raised raw numpy errors (a NaN translate was blamed on the
+    vertices); cells (2.5, 3.9) silently became 2 x 3 and True one; grid_mesh with 2D corners raised an IndexError."""
+    path = _box_stl(tmp_path, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0])
+    for kwargs, match in ((dict(translate=(1.0, 2.0)), r"translate must be a finite 3-vector"),
+                          (dict(translate=(np.nan, 0.0, 0.0)), r"translate must be a finite 3-vector"),
+                          (dict(scale="2"), r"scale must be a finite number > 0"),
+                          (dict(scale=[1, 2, 3]), r"scale must be a finite number > 0")):
+        with pytest.raises(ParameterError, match=match):
+            mesh.load_mesh(path, **kwargs)
+    for cells in ((2.5, 3.9), (True, 2), (0, 2), (3,)):
+        with pytest.raises(ParameterError, match=r"cells must be two integers >= 1"):
+            mesh.grid_mesh([0.0, 0.0, 0.0], [1.0, 1.0, 0.0], cells)
+        with pytest.raises(ParameterError, match=r"cells must be two integers >= 1"):
+            mesh.rectangle_polyline([0.0, 0.0], [1.0, 1.0], cells)
+    with pytest.raises(ParameterError, match=r"lower must be a finite 3-vector"):
+        mesh.grid_mesh([0.0, 0.0], [1.0, 1.0])
+    assert mesh.grid_mesh([0.0, 0.0, 0.0], [1.0, 1.0, 0.0], (np.int64(2), 3)).triangles.shape == (12, 3)

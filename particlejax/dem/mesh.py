@@ -83,6 +83,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import ParameterError, check_range, pytree_dataclass, static_field
+from particlejax.core.validation import is_real_number
 
 # Contact points closer than this fraction of the particle radius are one contact.
 MERGE_TOLERANCE = 1e-2
@@ -214,6 +215,14 @@ def _vector3(name: str, value, default, dim: int = 3) -> np.ndarray:
     return arr
 
 
+def _cells(cells) -> tuple[int, int]:
+    """Two whole numbers >= 1 (int() made (2.5, 3.9) 2 x 3 cells and True one)."""
+    if np.ndim(cells) != 1 or len(cells) != 2 or not all(
+            isinstance(c, (int, np.integer)) and not isinstance(c, (bool, np.bool_)) and c >= 1 for c in cells):
+        raise ParameterError(f"cells must be two integers >= 1; got {cells!r}")
+    return int(cells[0]), int(cells[1])
+
+
 def mesh_wall(vertices, triangles, *, velocity=None, angular_velocity=None, centre=None,
               name: str = "mesh", min_area_fraction: float = 1e-10) -> MeshSpec:
     """A mesh wall from (V, 3) vertices and (T, 3) triangle vertex indices, validated.
@@ -278,8 +287,10 @@ def load_mesh(path, *, scale: float = 1.0, translate=(0.0, 0.0, 0.0), velocity=N
     """A mesh wall read from an STL/OBJ/PLY... file with trimesh (``trimesh.load(path, force="mesh")``)."""
     import trimesh
 
-    if not (np.isfinite(scale) and scale > 0):
-        raise ParameterError(f"scale must be finite and > 0; got {scale!r}")
+    # "2" and [1, 2, 3] raised raw numpy errors, a 2-vector translate a raw broadcasting one
+    if not is_real_number(scale) or not (np.isfinite(scale) and scale > 0):
+        raise ParameterError(f"scale must be a finite number > 0; got {scale!r}")
+    offset = _vector3("translate", translate, (0.0, 0.0, 0.0))
     try:
         loaded = trimesh.load(str(path), force="mesh")
     except Exception as exc:  # trimesh raises many types for unreadable files
@@ -287,7 +298,7 @@ def load_mesh(path, *, scale: float = 1.0, translate=(0.0, 0.0, 0.0), velocity=N
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))))
     if faces.size == 0:
         raise ParameterError(f"mesh file {path}: no triangles (an empty mesh has no wall)")
-    vertices = np.asarray(loaded.vertices, float) * scale + np.asarray(translate, float)
+    vertices = np.asarray(loaded.vertices, float) * scale + offset
     return mesh_wall(vertices, faces, velocity=velocity, angular_velocity=angular_velocity, centre=centre, name=str(path))
 
 
@@ -308,9 +319,10 @@ def grid_mesh(lower: Sequence[float], upper: Sequence[float], cells: tuple[int, 
     """A flat rectangle z = lower[2] over [lower, upper] in x, y, split into cells[0] x cells[1] quads of two triangles.
 
     ``alternate`` flips the diagonal in every other quad (vertices with 4 and with 8 triangles around them)."""
-    nx, ny = int(cells[0]), int(cells[1])
-    if nx < 1 or ny < 1:
-        raise ParameterError(f"cells must be two integers >= 1; got {cells}")
+    nx, ny = _cells(cells)
+    lower, upper = _vector3("lower", lower, None), _vector3("upper", upper, None)
+    if np.any(upper[:2] <= lower[:2]):
+        raise ParameterError(f"grid_mesh needs upper > lower in x and y; got {lower} and {upper}")
     x = np.linspace(lower[0], upper[0], nx + 1)
     y = np.linspace(lower[1], upper[1], ny + 1)
     xx, yy = np.meshgrid(x, y, indexing="ij")
@@ -396,9 +408,7 @@ def rectangle_polyline(lower: Sequence[float], upper: Sequence[float], cells: tu
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
     if lower.shape != (2,) or upper.shape != (2,) or np.any(upper <= lower):
         raise ParameterError(f"rectangle_polyline needs 2-vectors with upper > lower; got {lower} and {upper}")
-    nx, ny = int(cells[0]), int(cells[1])
-    if nx < 1 or ny < 1:
-        raise ParameterError(f"cells must be two integers >= 1; got {cells}")
+    nx, ny = _cells(cells)
     xs = np.linspace(lower[0], upper[0], nx + 1)
     ys = np.linspace(lower[1], upper[1], ny + 1)
     pts = ([[x, lower[1]] for x in xs[:-1]] + [[upper[0], y] for y in ys[:-1]]
