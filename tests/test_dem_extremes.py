@@ -382,6 +382,22 @@ def test_damping_mode_given_to_create_is_the_one_init_and_step_use():
         dem.step(ratio_state, params)
 
 
+def test_friction_without_a_shear_spring_is_refused_at_run_time():
+    """shear_stiffness defaults to 0, and then (ratio damping: c_s = 2 beta_s sqrt(m k_s) = 0) the tangential force is 0
+    whatever mu: a sphere sliding at 1 m/s with mu = 0.5 kept 1 m/s, where Coulomb friction brings it to 5/7 of it."""
+    floor = dem.make_walls([[0, 0, 0]], [[0, 0, 1]])
+    sliding = dem.LinearContact.create(normal_stiffness=1e4, friction=0.5, gravity=(0.0, 0.0, -9.81))
+    state = dem.init([[0.0, 0.0, 0.5]], 0.5, sliding, dt=1e-3, velocity=[[1.0, 0.0, 0.0]], walls=floor)
+    assert state.config.friction
+    with pytest.raises(ParameterError, match=r"friction = 0.5 needs shear_stiffness > 0 \(it is 0, the default\)"):
+        state.check_params(sliding)  # what run calls first
+    state.check_params(dataclasses.replace(sliding, shear_stiffness=jnp.asarray(3e3)))
+    # the per-unit-mass form has a shear dashpot of its own (c_s = gamma_s m): a viscous tangential force
+    viscous = dem.LinearContact.create(normal_stiffness=1e4, friction=0.5, shear_damping=5.0, damping="per_unit_mass",
+                                       gravity=(0.0, 0.0, -9.81))
+    dem.init([[0.0, 0.0, 0.5]], 0.5, viscous, dt=1e-3, walls=floor, damping="per_unit_mass").check_params(viscous)
+
+
 def test_run_refuses_physics_the_state_was_built_without():
     """friction, local damping or rolling resistance set in the run's parameters but not traced by the state would be
     ignored (a sliding sphere kept its speed): the runner refuses them, naming the parameter and the remedy."""

@@ -3,7 +3,7 @@
 Typical use::
 
     from particlejax import dem
-    params = dem.LinearContact.create(normal_stiffness=1e5, friction=0.5, gravity=(0, 0, -9.81))
+    params = dem.LinearContact.create(normal_stiffness=1e5, shear_stiffness=2e4, friction=0.5, gravity=(0, 0, -9.81))
     state = dem.init(position, radius, params, dt=1e-5, walls=dem.box_walls(lo, hi))
     result = particlejax.core.runner.run(dem.step, state, params, 10_000, save_every=100)
 """

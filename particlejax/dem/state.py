@@ -284,6 +284,14 @@ class DEMState:
                                  "rolling stiffness is rolling_stiffness_factor * shear_stiffness * R~^2, so with "
                                  "shear_stiffness = 0 the rolling moment stays 0 (the resistance would be ignored); give "
                                  "LinearContact.create(shear_stiffness=...), e.g. 2/7 of normal_stiffness")
+        if (isinstance(contact, LinearContact) and config.friction and np.any(np.asarray(contact.friction) > 0)
+                and np.any(np.asarray(contact.shear_stiffness) == 0)
+                and (config.damping == "ratio" or np.any(np.asarray(contact.shear_damping) == 0))):
+            # no shear spring and no shear dashpot (c_s = 2 beta_s sqrt(m k_s) = 0 in the ratio form): the tangential
+            # force is 0 whatever mu, a sphere slid on at 1 m/s where Coulomb friction brings it to 5/7 of that
+            raise ParameterError(f"friction = {shown(contact.friction)} needs shear_stiffness > 0 (it is 0, the default): "
+                                 "without a shear spring there is no tangential force for friction to cap, so it would "
+                                 "be ignored; give LinearContact.create(shear_stiffness=...), e.g. 2/7 of normal_stiffness")
         if bond is not None and self.bonds is None:
             raise ParameterError("the parameters carry a ParallelBond, but the state has no bonds, so it would be "
                                  "ignored (the particles move apart freely); bond the contacts first "
