@@ -845,11 +845,16 @@ def active_contact_count(state) -> jax.Array:
     return jnp.sum(active, axis=1)
 
 
+def mesh_overlap(state) -> jax.Array:
+    """Overlap of each mesh candidate slot (N, C), 0 where the slot is no contact (aligned with the shear history)."""
+    q, dist2, active, _, _ = _geometry(state.meshes, state.position, state.radius)
+    r = state.radius[:, None]
+    return jnp.where(active, r - jnp.sqrt(jnp.where(active, dist2, 1.0)), 0.0)
+
+
 def mesh_elastic_energy(state, params) -> jax.Array:
     """Normal spring energy stored in the mesh contacts."""
     from particlejax.dem.step import _normal_energy
 
-    q, dist2, active, _, _ = _geometry(state.meshes, state.position, state.radius)
-    r = state.radius[:, None]
-    overlap = jnp.where(active, r - jnp.sqrt(jnp.where(active, dist2, 1.0)), 0.0)
-    return jnp.sum(_normal_energy(params, overlap, jnp.broadcast_to(r, overlap.shape)))
+    overlap = mesh_overlap(state)
+    return jnp.sum(_normal_energy(params, overlap, jnp.broadcast_to(state.radius[:, None], overlap.shape)))

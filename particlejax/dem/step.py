@@ -434,6 +434,10 @@ step.advance = advance
 def energy(state: DEMState, params) -> dict[str, jax.Array]:
     """Kinetic, rotational, elastic (normal + shear spring) and gravitational energy.
 
+    The shear spring energy is |F_t|^2 / (2 k_s) per contact (for Hertz-Mindlin with the k_s of its current
+    overlap; the incremental Mindlin law is not exactly conservative).  In a periodic box gravity has no
+    potential (``gravitational`` is 0): the positions wrap, and -m g.x jumped by m g L at every wrap.
+
     Kinetic energies use the velocity at full steps, v(t) ~ v(t - dt/2) + a dt/2,
     when the state carries accelerations (``predict_velocity``); otherwise the
     leapfrog half-step velocity (an O(dt) offset in the energy).
@@ -448,7 +452,9 @@ def energy(state: DEMState, params) -> dict[str, jax.Array]:
         spin = _current_spin(state)
         w2 = jnp.sum(spin**2, axis=1) if config.dim == 3 else spin**2
         rotational = 0.5 * jnp.sum(state.inertia * w2)
-    gravitational = -jnp.sum(state.mass * (state.position @ params.gravity))
+    # gravity in a periodic box has no potential: -m g.x of the wrapped position jumped by m g L at every wrap (a
+    # periodic chute); its work then shows in the kinetic energy, which this total does not balance
+    gravitational = jnp.zeros(()) if config.periodic else -jnp.sum(state.mass * (state.position @ params.gravity))
     n = state.n_particles
     idx = state.neighbors.idx
     j = jnp.minimum(idx, n - 1)
@@ -467,14 +473,20 @@ def energy(state: DEMState, params) -> dict[str, jax.Array]:
         from particlejax.dem.mesh import mesh_elastic_energy
 
         elastic = elastic + mesh_elastic_energy(state, params)
-    if state.shear is not None and isinstance(params, LinearContact):
-        k_s = jnp.where(params.shear_stiffness > 0, params.shear_stiffness, 1.0)
-        spring = 0.5 * jnp.sum(dot(state.shear, state.shear)) / (2.0 * k_s)
+    if state.shear is not None:
+        # |F_t|^2 / (2 k_s) per contact, with the Mindlin k_s = 4 G a / (2 - nu) of its overlap for Hertz (it was
+        # left out: an undamped sticking oblique Hertz impact lost 8 % of its total mid-contact, 1 % with it)
+        spring = 0.5 * _shear_spring_energy(params, state.shear, overlap, reduced)  # every pair is listed twice
         if state.wall_shear is not None:
-            spring = spring + jnp.sum(dot(state.wall_shear, state.wall_shear)) / (2.0 * k_s)
+            spring = spring + _shear_spring_energy(params, state.wall_shear, w_overlap,
+                                                   jnp.broadcast_to(state.radius[:, None], w_overlap.shape))
         if state.meshes is not None and state.meshes.history is not None:
-            spring = spring + jnp.sum(dot(state.meshes.history, state.meshes.history)) / (2.0 * k_s)
-        elastic = elastic + jnp.where(params.shear_stiffness > 0, spring, 0.0)
+            from particlejax.dem.mesh import mesh_overlap
+
+            m_overlap = mesh_overlap(state)
+            spring = spring + _shear_spring_energy(params, state.meshes.history, m_overlap,
+                                                   jnp.broadcast_to(state.radius[:, None], m_overlap.shape))
+        elastic = elastic + spring
     bond = split(full_params)[2]
     if state.bonds is not None and bond is not None:
         from particlejax.dem.bonds import bond_energy
@@ -487,6 +499,17 @@ def energy(state: DEMState, params) -> dict[str, jax.Array]:
         "gravitational": gravitational,
         "total": kinetic + rotational + elastic + gravitational,
     }
+
+
+def _shear_spring_energy(params: ContactParams, history: jax.Array, overlap: jax.Array, reduced_radius: jax.Array) -> jax.Array:
+    """Sum of |F_t|^2 / (2 k_s) over the slots of a (dim, N, M) shear history; k_s = 0 (no spring) stores nothing."""
+    if isinstance(params, LinearContact):
+        k_s = jnp.broadcast_to(params.shear_stiffness, overlap.shape)
+    else:  # Mindlin's k_s grows with the contact radius; a slot out of contact holds no force
+        touching = overlap > 0
+        k_s = jnp.where(touching, stiffness(params, jnp.where(touching, overlap, 1.0), reduced_radius)[2], 0.0)
+    stored = dot(history, history) / (2.0 * jnp.where(k_s > 0, k_s, 1.0))
+    return jnp.sum(jnp.where(k_s > 0, stored, 0.0))
 
 
 def _normal_energy(params: ContactParams, overlap: jax.Array, reduced_radius: jax.Array) -> jax.Array:
