@@ -585,6 +585,13 @@ def test_contact_parameters_must_be_scalars():
         dem.LinearContact.create(normal_stiffness=[1e4, 2e4, 3e4])
     with pytest.raises(ParameterError, match=r"normal_stiffness must be a number; got 'abc'"):
         dem.LinearContact.create(normal_stiffness="abc")
+    # booleans were read as numbers: create(True) made k_n = 1, friction=True mu = 1, gravity (True, False, False)
+    with pytest.raises(ParameterError, match=r"normal_stiffness must be a number; got True"):
+        dem.LinearContact.create(normal_stiffness=True)
+    with pytest.raises(ParameterError, match=r"friction must be a number; got True"):
+        dem.LinearContact.create(normal_stiffness=1e4, friction=True)
+    with pytest.raises(ParameterError, match=r"gravity must be a vector of 2 or 3 numbers"):
+        dem.LinearContact.create(normal_stiffness=1e4, gravity=(True, False, False))
     with pytest.raises(ParameterError, match=r"poisson_ratio must be a scalar"):
         dem.HertzMindlin.create(shear_modulus=1e6, poisson_ratio=[0.3, 0.3])
     with pytest.raises(ParameterError, match=r"gravity must be a vector of 2 or 3 components; got shape \(\)"):

@@ -87,6 +87,9 @@ class LinearContact:
 class HertzMindlin:
     """Hertz (normal) - Mindlin (shear) contact with viscous damping and a Coulomb slider.
 
+    The laws are the spheres'; in 2D they act on discs whose masses are per unit thickness, so a
+    disc is a slab one length unit thick and the results depend on the length unit (docs/dem.md).
+
     Attributes:
       shear_modulus: G [Pa] (> 0).
       poisson_ratio: nu in (-1, 0.5).
@@ -138,7 +141,8 @@ def check_scalar(name: str, value, why: str = "") -> None:
     TypeError); ``why`` is added to the shape message.  Tracers pass."""
     if isinstance(value, jax.core.Tracer):
         return
-    if isinstance(value, (str, bytes)):
+    # a bool is not a number here: LinearContact.create(True) made k_n = 1, friction=True mu = 1
+    if isinstance(value, (str, bytes, bool, np.bool_)) or np.asarray(value).dtype == np.bool_:
         raise ParameterError(f"{name} must be a number; got {value!r}")
     try:
         shape = np.shape(np.asarray(value, dtype=float))
@@ -160,6 +164,8 @@ def _check_gravity(gravity) -> None:
     if isinstance(gravity, jax.core.Tracer):
         return
     try:
+        if np.asarray(gravity).dtype.kind not in "iuf":  # (True, False, False) was read as (1, 0, 0)
+            raise TypeError
         shape = np.shape(np.asarray(gravity, dtype=float))
     except (TypeError, ValueError):
         raise ParameterError(f"gravity must be a vector of 2 or 3 numbers; got {gravity!r}") from None
