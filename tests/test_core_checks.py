@@ -143,6 +143,26 @@ def test_is_real_number_is_the_one_number_check():
     assert jax.jit(lambda x: jnp.asarray(is_real_number(x)))(1.0)  # a tracer cannot be inspected: passes
 
 
+def test_check_range_refuses_what_is_no_real_number():
+    """check_range skipped anything numpy could not make a float array of, as if it were traced: "abc" later raised a
+    raw error, True was read as 1.0, a complex was cut to its real part (sph.make_params, md.LennardJones.create)."""
+    from particlejax import md, sph
+    from particlejax.core import check_range
+
+    for bad in ("abc", True, np.array([True]), 0.5 + 3j, [[0.1, 0.2], [5.0]], object()):
+        with pytest.raises(ParameterError, match=r"x must be a real number \(or an array of them\) in \[0, 1\]"):
+            check_range("x", bad, 0.0, 1.0)
+    with pytest.raises(ParameterError, match=r"x must be finite"):
+        check_range("x", None, 0.0, 1.0)
+    check_range("x", [0, 0.5, np.float32(1.0)], 0.0, 1.0)
+    jax.jit(lambda v: check_range("x", (v, 0.5), 0.0, 1.0) or v)(0.3)  # a tuple holding a tracer is skipped
+    for kwargs in (dict(viscosity="abc"), dict(sound_speed=True), dict(viscosity=np.array(0.1 + 5j))):
+        with pytest.raises(ParameterError, match=r"must be a real number"):
+            sph.make_params(2, **kwargs)
+    with pytest.raises(ParameterError, match=r"epsilon must be a real number"):
+        md.LennardJones.create(epsilon=True)
+
+
 def test_a_check_that_fails_and_clears_within_a_chunk_stops_the_run():
     """Health was read at the chunk's end only: a sphere thrown onto a damped floor moved more than half its radius
     per step from step 21 to 40 and then came to rest, and run() completed.  DEM's step_checks are evaluated

@@ -36,12 +36,26 @@ def is_real_number(value: Any, *, scalar: bool = True) -> bool:
     return arr.dtype.kind in "iuf" and (not scalar or arr.ndim == 0)
 
 
-def _as_array(value: Any) -> np.ndarray | None:
-    """Concrete numpy view of ``value``, or None when it is a tracer (inside jit/grad)."""
-    try:
-        return np.asarray(value, dtype=float)
-    except Exception:  # jax tracers cannot be made concrete: skip the check
+def real_array(name: str, value: Any, interval: str = "") -> np.ndarray | None:
+    """Concrete float view of ``value``, or None when it holds a tracer (inside jit/grad: not checkable).
+
+    Only real numbers (and arrays of them) pass; anything else is a ParameterError naming ``name``: a
+    string ("abc" raised a raw float() error later), a boolean (True was read as 1.0), a complex number
+    (cut to its real part), a ragged list.  ``None`` becomes NaN (refused by the finite checks)."""
+    if isinstance(value, jax.core.Tracer):
         return None
+    if value is None:
+        return np.asarray(np.nan)
+    try:
+        arr = np.asarray(value)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None  # a sequence holding tracers
+    except Exception:
+        arr = None
+    if arr is None or arr.dtype.kind not in "iuf":
+        where = f" in {interval}" if interval else ""
+        raise ParameterError(f"{name} must be a real number (or an array of them){where}; got {value!r}")
+    return arr.astype(float)
 
 
 def check_range(
@@ -58,12 +72,12 @@ def check_range(
     Traced values (inside ``jit``/``grad``/``vmap``) cannot be inspected and are
     passed through: validation happens where concrete values enter.
     """
-    arr = _as_array(value)
-    if arr is None:
-        return
     lo = "-inf" if low is None else f"{low:g}"
     hi = "inf" if high is None else f"{high:g}"
     interval = f"{'[' if low_inclusive and low is not None else '('}{lo}, {hi}{']' if high_inclusive and high is not None else ')'}"
+    arr = real_array(name, value, interval)
+    if arr is None:
+        return
     if not np.all(np.isfinite(arr)):
         raise ParameterError(f"{name} must be finite and in {interval}; got {_show(arr)}")
     bad = np.zeros(arr.shape, dtype=bool)

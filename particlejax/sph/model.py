@@ -158,12 +158,15 @@ def make_params(dim: int, dtype=None, **kw) -> Params:
         confinement=0.0,
         damping=0.0,
     )
+    from particlejax.core import ParameterError
+    from particlejax.core.validation import real_array
+
     unknown = set(kw) - set(defaults)
     if unknown:
-        from particlejax.core import ParameterError
-
         raise ParameterError(f"unknown SPH parameter(s) {sorted(unknown)}; allowed: {sorted(defaults)}")
     defaults.update(kw)
+    for name, value in kw.items():  # before the cast: "abc" raised a raw error, True became 1.0, a complex its real part
+        real_array(name, value)
     dtype = dtype or jnp.zeros(()).dtype
     params = Params(**{k: jnp.asarray(v, dtype) for k, v in defaults.items()})
     check_param_values(params, dim)  # after the cast: a dt that rounds to 0 in float32 is refused too
