@@ -8,3 +8,15 @@ validation) lives in ``particlejax.core``; calibration and sweeps in
 """
 
 __version__ = "0.1.0"
+
+_SUBPACKAGES = ("bench", "calibrate", "cli", "core", "dem", "lbm", "md", "sph")
+
+
+def __getattr__(name: str):
+    """``particlejax.core`` etc. after a plain ``import particlejax`` (the docs write
+    ``particlejax.core.precision("float64")``, which raised AttributeError until some subpackage was imported)."""
+    if name in _SUBPACKAGES:
+        import importlib
+
+        return importlib.import_module(f"particlejax.{name}")
+    raise AttributeError(f"module 'particlejax' has no attribute {name!r}")

@@ -205,3 +205,22 @@ def test_a_float64_state_outside_its_scope_is_refused_before_anything_is_written
     with pytest.raises(ParameterError, match=r"precision must be 'float64' while a float64 state is used"):
         run(dem.step, state, params, 10, save_every=5, output=out, progress=False)
     assert out.method_calls == []
+
+
+def test_subpackages_resolve_after_a_plain_import():
+    """The docs write particlejax.core.precision("float64"); after only `import particlejax` that raised
+    AttributeError (no subpackage was loaded)."""
+    import subprocess
+    import sys
+
+    probe = "import particlejax; print(particlejax.core.precision.__name__, particlejax.dem.__name__)"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["precision", "particlejax.dem"]
+
+
+def test_particles_png_has_no_walls_argument_it_would_ignore(tmp_path):
+    from particlejax.core.plotting import particles_png
+
+    with pytest.raises(TypeError, match="walls"):  # it was accepted and never drawn
+        particles_png(tmp_path / "p.png", np.zeros((1, 2)), 0.5, walls=object())

@@ -16,7 +16,7 @@ def _pyplot():
     return plt
 
 
-def particles_png(path, position, radius, velocity=None, title: str = "", walls=None) -> Path:
+def particles_png(path, position, radius, velocity=None, title: str = "") -> Path:
     """Particles coloured by speed: discs drawn to scale in 2D, a scatter in 3D."""
     plt = _pyplot()
     position = np.asarray(position, float)
