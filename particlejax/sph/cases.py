@@ -7,7 +7,7 @@ from importlib import resources
 
 import numpy as np
 
-from particlejax.core import ParameterError, check_integer, check_positive
+from particlejax.core import ParameterError, check_integer, check_positive, check_range
 from particlejax.sph.scene import Scene, is_whole_cells, lattice
 
 
@@ -183,6 +183,7 @@ def taylor_green(
     (ρ = ρ0 + p / c0²).  Morris viscosity; optional transport-velocity correction (Adami et al. 2013, p_b = ρ0 c0²).
     """
     _check([("n", n)], reynolds=reynolds, u0=u0)
+    check_range("perturb (fraction of dx)", perturb, 0.0, 0.5, high_inclusive=False)  # NaN was blamed on "points"
     dx = 1.0 / n
     h = h_factor * dx
     nu = u0 / reynolds
@@ -289,6 +290,8 @@ def sloshing(particles_per_depth: int = 10, length: float = 1.0, depth: float = 
     lattice gradient at h = 1.3 dx (see ``hydrostatic_tank``).  Returns ``(state, params)``.
     """
     _check([("particles_per_depth", particles_per_depth)], length=length, depth=depth, g=g)
+    # the columns stretch by 1 + a cos(kx)/h, which must stay > 0 (NaN was blamed on "points", 1.5 on the walls)
+    check_range("amplitude (a/h)", amplitude, -1.0, 1.0, low_inclusive=False, high_inclusive=False)
     dx = depth / particles_per_depth
     _whole_cells("length", length, dx)
     k = math.pi / length

@@ -391,6 +391,12 @@ class Scene:
         self_gravity = on(self_gravity, pv["gravitational_constant"])
         confinement = on(use_confinement, pv["confinement"])
         damping = on(use_damping, pv["damping"])
+        if any(self.periodic) and (self_gravity or confinement):
+            # both act on the wrapped position with no minimum image: a uniform periodic lattice under self-gravity
+            # pulled its corner particle at 3.0, the confinement force jumped by nu L across the seam
+            which = "self_gravity" if self_gravity else "confinement"
+            raise ParameterError(f"{which} cannot be used with periodic axes (periodic={tuple(self.periodic)}): it acts on "
+                                 "the wrapped position without a minimum image (no Ewald sum); use a non-periodic domain")
 
         self._check_resolution()
         fluid = np.concatenate(self._fluid)
@@ -643,23 +649,44 @@ def _hydrostatic_gravity(gravity, periodic) -> np.ndarray:
 
 def _depth_below_surface(fluid, g_hat, dx) -> np.ndarray:
     """Depth of each fluid particle along ``g_hat`` below the free surface of its own column and run (the highest
-    particle of its run + dx/2).  Columns: particles grouped by their coordinates across ``g_hat`` in cells of dx, so a
-    shallow bed beside a taller column gets its own surface (one surface for the whole scene started the bed at the
-    column's pressure).  Runs: a column is split where consecutive particles are more than 1.5 dx apart, so a pool
-    under a drop takes its own surface (it started with the head of the air gap and the drop: 8584 Pa for 3679)."""
+    particle of its run + dx/2).  Columns: particles grouped by their coordinates across ``g_hat`` (in an orthonormal
+    basis of the plane normal to it) in cells of dx, so a shallow bed beside a taller column gets its own surface
+    (one surface for the whole scene started the bed at the column's pressure).  Runs: a column is split where
+    consecutive particles are more than 1.5 dx apart and belong to different bodies of fluid (connected through
+    neighbours within 1.5 dx), so a pool under a drop takes its own surface (it started with the head of the air gap
+    and the drop: 8584 Pa for 3679), while the fluid under a submerged obstacle keeps the surface above it (split at
+    the obstacle, it started at 1471 Pa for 8338)."""
     s = -fluid @ g_hat  # height against gravity
-    across = fluid - np.outer(fluid @ g_hat, g_hat)
+    dim = fluid.shape[1]
+    axis = np.flatnonzero(np.abs(g_hat) > 1e-12)
+    if len(axis) == 1:  # along an axis: the other coordinates
+        across = np.delete(fluid, axis[0], axis=1)
+    else:  # tilted: coordinates in the plane normal to g (the projection's dim components made sliver cells)
+        across = fluid @ np.linalg.svd(np.eye(dim) - np.outer(g_hat, g_hat))[0][:, : dim - 1]
     # floor, not round: lattice points sit at (i + 1/2) dx, halfway between multiples of dx (the 1e-6: points on them)
     _, column = np.unique(np.floor(across / dx + 1e-6).astype(np.int64), axis=0, return_inverse=True)
     column = column.reshape(-1)
+    body = _fluid_bodies(fluid, 1.5 * dx)
     order = np.lexsort((-s, column))  # by column, then from the top down
-    cs, ss = column[order], s[order]
+    cs, ss, bs = column[order], s[order], body[order]
     new_run = np.ones(len(s), bool)
-    new_run[1:] = (cs[1:] != cs[:-1]) | (ss[:-1] - ss[1:] > 1.5 * dx)
+    new_run[1:] = (cs[1:] != cs[:-1]) | ((ss[:-1] - ss[1:] > 1.5 * dx) & (bs[1:] != bs[:-1]))
     run_top = ss[new_run][np.cumsum(new_run) - 1]
     depth = np.empty(len(s))
     depth[order] = run_top + 0.5 * dx - ss
     return depth
+
+
+def _fluid_bodies(points, reach) -> np.ndarray:
+    """Label of the connected body of fluid of each point (neighbours closer than ``reach`` are connected)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(points).query_pairs(reach, output_type="ndarray")
+    n = len(points)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
 
 
 def _check_finite_rows(name, arr):
