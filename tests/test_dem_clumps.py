@@ -564,3 +564,17 @@ def test_clump_time_step_bounds_the_rolling_spring_like_the_sphere():
     assert float(dem.critical_time_step(sphere, params)) == pytest.approx(rolling_limit, rel=1e-6)  # float32 state
     assert clump_critical_time_step(state, params) == pytest.approx(rolling_limit, rel=1e-6)
     assert clump_critical_time_step(state, contact) > 2 * rolling_limit  # the contact modes alone
+
+
+def test_clumps_refuse_the_native_backend():
+    """init_clumps passed backend="native" on to the pebbles while clump_step never calls the kernel: the request was
+    dropped silently (0 kernel calls in 200 steps).  A state switched by hand is refused by clump_step too."""
+    import dataclasses
+
+    contact = dem.LinearContact.create(normal_stiffness=1e4, gravity=(0.0, 0.0, 0.0))
+    with pytest.raises(ParameterError, match=r"backend='native' \(the fused C\+\+ DEM step\) does not support: clumps"):
+        clumps.init_clumps([[0.0, 0.0, 0.0]], [[-0.5, 0, 0], [0.5, 0, 0]], 0.5, contact, dt=1e-3, backend="native")
+    state = clumps.init_clumps([[0.0, 0.0, 0.0]], [[-0.5, 0, 0], [0.5, 0, 0]], 0.5, contact, dt=1e-3)
+    peb = dataclasses.replace(state.pebbles, config=dataclasses.replace(state.pebbles.config, backend="native"))
+    with pytest.raises(ParameterError, match=r"does not support: clumps"):
+        clumps.clump_step(dataclasses.replace(state, pebbles=peb), contact)

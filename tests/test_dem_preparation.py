@@ -103,3 +103,19 @@ def test_install_stress_refuses_what_the_prepared_state_would_drop():
     pairs = dem.init([[1.0, 1.0], [2.0, 1.0]], 0.5, bonded, dt=1e-3, rotation=True, walls=dem.box_walls([0.0, 0.0], [4.0, 4.0]))
     with pytest.raises(ParameterError, match="this state has bonds"):
         install_stress(dem.bond_contacts(pairs, bonded, gap=0.01), bonded, 1e6)
+
+
+def test_the_prepared_state_keeps_the_callers_backend_and_skin():
+    """install_stress rebuilt the state with dem.init's defaults: a native state with skin 0.07 came back as "xla"
+    with skin 0.04.  The preparation itself runs on XLA (the servos are not in the kernel); _on_backend puts the
+    caller's backend back (checked), _from_state keeps the skin."""
+    from particlejax.dem.preparation import _from_state, _on_backend
+
+    contact = dem.LinearContact.create(normal_stiffness=1e6, shear_stiffness=3e5, friction=0.5, gravity=(0.0, 0.0))
+    state = dem.init([[1.0, 1.0], [2.0, 1.0]], 0.4, contact, dt=1e-4, walls=dem.box_walls([0.5, 0.5], [2.5, 1.5]),
+                     backend="native", skin=0.07)
+    fresh = _from_state(state, contact)
+    assert fresh.config.backend == "xla" and fresh.config.skin == pytest.approx(0.07)
+    assert _on_backend(fresh, "native").config.backend == "native"
+    with pytest.raises(ParameterError, match=r"backend='native' .* does not support: local damping"):
+        _on_backend(_from_state(state, contact, local_damping=True), "native")

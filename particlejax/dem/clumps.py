@@ -406,6 +406,10 @@ def init_clumps(position, template_offsets, template_radii, params, *, dt: float
     if "fixed" in init_kwargs:
         raise ParameterError("init_clumps does not take 'fixed': clump_step moves every body (kinematic clumps are not "
                              "implemented); prescribe wall or mesh motion instead")
+    if init_kwargs.get("backend", "xla") == "native":  # clump_step is XLA only: the request was dropped silently
+        from particlejax.dem.native import refuse_unsupported
+
+        refuse_unsupported(["clumps"])
     init_kwargs.setdefault("rotation", True)
     overlap_limit = init_kwargs.pop("max_initial_overlap", 0.1)
     allow_unstable_dt = bool(init_kwargs.pop("allow_unstable_dt", False))
@@ -564,6 +568,10 @@ def clump_step(state: ClumpState, params) -> ClumpState:
     peb = state.pebbles
     config = peb.config
     check_static_params(config, params)  # the other law's parameters would run the other physics
+    if config.backend == "native":  # a state switched by hand (static: refused at trace time)
+        from particlejax.dem.native import refuse_unsupported
+
+        refuse_unsupported(["clumps"])
     dim = config.dim
     dt = peb.dt
     c = state.n_clumps

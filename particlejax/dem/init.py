@@ -409,15 +409,12 @@ def fixed_masks(fixed, n: int, dim: int):
 
 def _check_native(params, *, periodic: bool, local_damping: bool, meshes: bool, fixed_axes: bool) -> None:
     """Refuse at ``init`` what the native kernel does not implement (ParameterError naming backend)."""
-    from particlejax.dem.native import unsupported_config
+    from particlejax.dem.native import refuse_unsupported, unsupported_config
 
     _, rolling, bond = split(params)
     config = DEMConfig(dim=3, periodic=periodic, local_damping=local_damping)
-    missing = unsupported_config(config, meshes=meshes, rolling=rolling is not None, bonds=bond is not None,
-                                 fixed_axes=fixed_axes)
-    if missing:
-        raise ParameterError("backend='native' (the fused C++ DEM step) does not support: " + ", ".join(missing)
-                             + "; allowed: backend='xla' (every feature) or 'native' without them")
+    refuse_unsupported(unsupported_config(config, meshes=meshes, rolling=rolling is not None, bonds=bond is not None,
+                                          fixed_axes=fixed_axes))
 
 
 def _mesh_specs(meshes, dim: int, rolling: bool) -> list:

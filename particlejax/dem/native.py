@@ -195,9 +195,13 @@ def unsupported(state, params=None) -> list[str]:
 
 
 def check_supported(state, params=None) -> None:
+    refuse_unsupported(unsupported(state, params))
+
+
+def refuse_unsupported(missing: list[str]) -> None:
+    """The ParameterError naming ``backend='native'`` and the features it lacks (none: nothing raised)."""
     from particlejax.core import ParameterError
 
-    missing = unsupported(state, params)
     if missing:
         raise ParameterError("backend='native' (the fused C++ DEM step) does not support: " + ", ".join(missing)
                              + "; allowed: backend='xla' (every feature) or 'native' without them")

@@ -209,13 +209,25 @@ def _from_state(state: DEMState, params, cutoff_radius=None, **overrides) -> DEM
     kwargs = dict(dt=float(state.dt), density=density * (r / big) ** dim, walls=state.walls, rotation=config.rotation,
                   friction=config.friction, damping=config.damping, local_damping=config.local_damping,
                   predict_velocity=config.predict_velocity, wall_friction=state.wall_shear is not None or state.walls is None,
-                  max_initial_overlap=1e9, allow_unstable_dt=True)
+                  skin=config.skin, max_initial_overlap=1e9, allow_unstable_dt=True)
     kwargs.update(overrides)
     fresh = init(np.asarray(state.position), big, params, **kwargs)
     fresh = dataclasses.replace(fresh, radius=jnp.asarray(r, fresh.radius.dtype), mass=state.mass,
                                 inertia=state.inertia, velocity=state.velocity, angular_velocity=state.angular_velocity,
                                 fixed=state.fixed, fixed_axes=state.fixed_axes)
     return fresh
+
+
+def _on_backend(state: DEMState, backend: str) -> DEMState:
+    """``state`` on ``backend`` (checked: a native state must hold only what the kernel implements)."""
+    if backend == state.config.backend:
+        return state
+    from particlejax.dem.native import check_supported
+
+    state = dataclasses.replace(state, config=dataclasses.replace(state.config, backend=backend))
+    if backend == "native":
+        check_supported(state)
+    return state
 
 
 def grow_step(state: DEMState, servo: RadiusServo) -> DEMState:
@@ -291,6 +303,9 @@ def install_stress(state: DEMState, params, target_stress: float, *, genesis_por
             raise ParameterError(f"install_stress prepares a sample in a box of plane walls: this state has {name}, which "
                                  f"the prepared state would not keep; prepare the sample first, then add the {name}")
     dim = state.config.dim
+    # the preparation runs on XLA (the radius and wall servos are not in the native kernel); the prepared state goes
+    # back to the caller's backend (it came back as "xla", and with the default skin)
+    backend = state.config.backend
     if genesis_porosity is None:
         genesis_porosity = 0.15 if dim == 2 else 0.35
     check_range("genesis_porosity", genesis_porosity, 0.0, 1.0, low_inclusive=False, high_inclusive=False)
@@ -335,7 +350,7 @@ def install_stress(state: DEMState, params, target_stress: float, *, genesis_por
             print(f"install_stress: step {done}, mean stress {p:.5g} (target {target_stress:.5g}), unbalanced force ratio {ufr:.3g}")
         if abs(p - target_stress) <= tolerance * target_stress and ufr <= balance_tolerance:
             if wall_tolerance is None:
-                return state, done, history
+                return _on_backend(state, backend), done, history
             # phase 3: the box walls under servo control remove the small anisotropy the fixed box leaves
             if done >= max_steps:  # phase 2 used the whole budget (compact(max_steps=0) raised UnboundLocalError)
                 raise ParameterError(f"install_stress: max_steps = {max_steps} was used up by the radius expansion "
@@ -344,7 +359,7 @@ def install_stress(state: DEMState, params, target_stress: float, *, genesis_por
                                   chunk=chunk, max_steps=max_steps - done, balance_tolerance=balance_tolerance)
             walls = dataclasses.replace(held.walls, velocity=jnp.zeros_like(held.walls.velocity))
             history.append(float(measure(held, params)[0]))
-            return dataclasses.replace(held, servo=None, walls=walls), done + steps, history
+            return _on_backend(dataclasses.replace(held, servo=None, walls=walls), backend), done + steps, history
         if float(np.max(np.asarray(state.radius))) >= float(servo.radius_limit) * (1 - 1e-6):
             raise ParameterError(f"install_stress: the mean stress {p:.4g} is still below target_stress {target_stress:.4g} at the "
                                  f"genesis radii + 2 %; lower genesis_porosity ({genesis_porosity})")
