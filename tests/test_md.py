@@ -114,7 +114,10 @@ def test_runner_reallocates_on_overflow_and_redoes_chunk(tmp_path):
     assert not bool(res_tight.state.overflow)
     e1 = res_tight.frames["observables/potential_energy"]
     e2 = res_good.frames["observables/potential_energy"]
-    np.testing.assert_allclose(e1, e2, rtol=2e-4)
+    # frame 0 is the start's energy from its own (hand-cut, unflagged) table, which run recomputes for its params
+    # (MDState.with_params); the frames after the redone chunk agree
+    np.testing.assert_allclose(e1[1:], e2[1:], rtol=2e-4)
+    assert e1[0] > e2[0] + 100.0  # the missing pairs
     # resume: a checkpoint's table width (here one that replaying reallocated() from `tight` does not reach)
     # is restored exactly, with the list's max_occupancy
     import dataclasses
@@ -190,7 +193,7 @@ def test_tail_correction_matches_numerical_integral():
 @pytest.mark.parametrize("method", ["shifted_force", "reaction_field"])
 def test_coulomb_cutoff_methods_vanish_at_rc(method):
     with precision("float64"):
-        c = md.Coulomb.create(jnp.array([1.0, -2.0]), method=method, dielectric_rf=1e9)
+        c = md.Coulomb.create(jnp.array([1.0, -2.0]), method=method, **(dict(dielectric_rf=1e9) if method == "reaction_field" else {}))
         pairs = pot.Pairs(0, 1, 0, 0, 1)
         rc = 2.0
         e = lambda r: c.pair_energy(r * r, pairs, rc)  # noqa: E731
@@ -249,9 +252,20 @@ def test_grad_wrt_epsilon_sigma_through_nve_rollout():
             out = rollout(md.step, state, p, 20, save_every=10)
             return md.kinetic_energy(out.state)
 
-        g_eps, g_sig = jax.jit(jax.grad(loss, argnums=(0, 1)))(1.0, 1.0)
-        assert float(g_eps) == pytest.approx(_fd(lambda e: float(loss(e, 1.0)), 1.0, 1e-5), rel=1e-5)
-        assert float(g_sig) == pytest.approx(_fd(lambda s: float(loss(1.0, s)), 1.0, 1e-5), rel=1e-5)
+        def consistent(eps, sig):  # each trajectory from a state built with its own parameters
+            p = md.MDParams.create(md.LennardJones.create(epsilon=eps, sigma=sig), dt=0.004, cutoff=md.Cutoff(2.5, "shift"))
+            return float(md.kinetic_energy(rollout(md.step, md.init(pos, box, p, kT=1.0, skin=None), p, 20, save_every=10).state))
+
+        # rollout recomputes the forces of the params it is given (MDState.with_params): the state built at eps = 1
+        # gave d/d(eps, sigma) of a trajectory whose first half-kick used eps = 1's forces (0.8 % off at eps = 1.2;
+        # the old finite differences, from the same stale start, agreed with it and could not see it)
+        g_eps, g_sig = jax.jit(jax.grad(loss, argnums=(0, 1)))(1.2, 1.0)
+        assert float(g_eps) == pytest.approx(_fd(lambda e: consistent(e, 1.0), 1.2, 1e-5), rel=1e-5)
+        assert float(g_sig) == pytest.approx(_fd(lambda s: consistent(1.2, s), 1.0, 1e-5), rel=1e-5)
+        # run() too: frame 0 and the NVE reference are those of the run's params, not init's
+        p2 = md.MDParams.create(md.LennardJones.create(epsilon=2.0), dt=0.004, cutoff=md.Cutoff(2.5, "shift"))
+        frames = run(md.step, state, p2, 10, save_every=5, progress=False).frames
+        np.testing.assert_allclose(frames["observables/potential_energy"][0], 2.0 * float(state.potential_energy), rtol=1e-12)
 
 
 def test_grad_wrt_mie_exponents_and_charges():
@@ -283,7 +297,8 @@ def test_grad_wrt_mie_exponents_and_charges():
 @pytest.mark.parametrize("integrator", ["langevin", "nose_hoover"])
 def test_thermostats_reach_target_temperature(integrator):
     pos, box = md.fcc_lattice(4, 0.8442)
-    params = md.MDParams.create(md.LennardJones.create(), dt=0.005, cutoff=md.Cutoff(2.5, "shift"), integrator=integrator, kT=1.5, gamma=2.0, tau=0.25)
+    coupling = dict(gamma=2.0) if integrator == "langevin" else dict(tau=0.25)
+    params = md.MDParams.create(md.LennardJones.create(), dt=0.005, cutoff=md.Cutoff(2.5, "shift"), integrator=integrator, kT=1.5, **coupling)
     state = md.init(pos, box, params, kT=0.5, skin=0.3, capacity_multiplier=1.5)
     res = run(md.step, state, params, 2000, save_every=50, frames_per_chunk=20)
     T = res.frames["observables/temperature"][20:]
@@ -303,8 +318,9 @@ def test_thermostat_parameter_gradients_match_finite_differences(integrator, nam
 
     with precision("float64"):
         pos, box = _liquid(3, 0.8442, 0.05)
+        coupling = dict(gamma=2.0) if integrator == "langevin" else dict(tau=0.1, chain_length=2)
         base = md.MDParams.create(md.LennardJones.create(), dt=0.004, cutoff=md.Cutoff(2.5, "shift"),
-                                  integrator=integrator, kT=1.0, gamma=2.0, tau=0.1, chain_length=2)
+                                  integrator=integrator, kT=1.0, **coupling)
         state = md.init(pos, box, base, kT=2.0, skin=None)
 
         @jax.jit  # one program for the value and one for the gradient (eager, the pieces compiled one by one)

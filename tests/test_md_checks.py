@@ -30,6 +30,32 @@ def test_a_one_link_nose_hoover_chain_is_refused():
         md.init(R3, 10.0, one, kT=1.0, skin=None)
 
 
+def test_thermostat_settings_of_another_integrator_are_refused():
+    """gamma is Langevin's, tau and chain_length the Nose-Hoover chain's: gamma = 50 with nose_hoover (or NVE) ran as
+    the default, identically to gamma = 1."""
+    lj = md.LennardJones.create()
+    for integrator, kwargs, reader in (("nve", dict(gamma=5.0), "langevin"), ("nose_hoover", dict(gamma=50.0), "langevin"),
+                                       ("langevin", dict(tau=5.0), "nose_hoover"),
+                                       ("langevin", dict(chain_length=8), "nose_hoover"), ("nve", dict(tau=0.1), "nose_hoover")):
+        name = next(iter(kwargs))
+        with pytest.raises(ParameterError, match=rf"{name} is read by integrator='{reader}' only, not '{integrator}'"):
+            md.MDParams.create(lj, integrator=integrator, **kwargs)
+    assert float(md.MDParams.create(lj, integrator="langevin", gamma=2.0).gamma) == 2.0
+    nh = md.MDParams.create(lj, integrator="nose_hoover", tau=0.2, chain_length=4)
+    assert float(nh.tau) == pytest.approx(0.2) and nh.chain_length == 4 and float(nh.gamma) == 1.0
+
+
+def test_cutoff_and_coulomb_settings_their_mode_never_reads_are_refused():
+    """r_onset with a cut-off mode other than "switch" and dielectric_rf with a Coulomb method other than the reaction
+    field were accepted and ignored (dielectric_rf = 1e6 with shifted_force gave the same energy as 1)."""
+    with pytest.raises(ParameterError, match=r"r_onset is read by cut-off mode 'switch' only, not 'truncate'"):
+        md.Cutoff(2.5, "truncate", r_onset=1.0)
+    assert md.Cutoff(2.5, "switch").r_onset == 2.0 and md.Cutoff(2.5, "switch", r_onset=1.5).r_onset == 1.5
+    with pytest.raises(ParameterError, match=r"dielectric_rf is read by method='reaction_field' only, not 'shifted_force'"):
+        md.Coulomb.create([1.0, -1.0], dielectric_rf=1e6)
+    assert float(md.Coulomb.create([1.0, -1.0], method="reaction_field").dielectric_rf) == 78.5
+
+
 def test_every_accepted_chain_leaves_velocities_alone_at_the_target_temperature():
     """One half step at exactly 2 KE = DOF kT with the chain at rest: the first thermostat's force is 0, so its momentum
     stays 0 and the velocities are not rescaled.  The one-link chain (accepted before) pushed itself by -kT dt/4 and

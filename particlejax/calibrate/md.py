@@ -37,8 +37,9 @@ the reweighted estimate ``sum_k A_k w_k / sum_k w_k``,
 ``w_k = exp(-(U_k(theta) - U_k(theta_0)) / T)``, at ``theta_0`` (tested against
 central differences of that estimate in float64).
 
-Sampling: BAOAB Langevin (``particlejax.md``) at ``kT = T``, particle mass chosen so
-that the LJ time ``sigma sqrt(m/epsilon)`` is ~1 code unit; all pairs (no neighbour
+Sampling: BAOAB Langevin (``particlejax.md``) at ``kT = T``, with the time step and friction
+scaled by the LJ time ``sigma sqrt(m/epsilon)`` of the current parameters (0.31 code units for
+argon's 3.405 A and 119.8 K at m = 1); all pairs (no neighbour
 list: no capacity overflow whatever the parameters, and one compiled sampler for
 every density because the box is a state leaf).  Calibration: Gauss-Newton on the
 residuals ``(<A>(theta) - A_target) / s_A`` with the fluctuation Jacobian, in

@@ -69,6 +69,9 @@ class RunnableState(Protocol):
     # Optional: ``check_params(self, params)`` raises ParameterError for parameters this state cannot run
     # with (a physics term set in ``params`` that the state was built without, a dt above the critical
     # step of these params); :func:`run` calls it before the first step when ``params`` are concrete.
+    # Optional: ``with_params(self, params)`` returns this state with what it stores from the parameters it was built
+    # or last stepped with (MD: forces, potential energy) recomputed for ``params``; :func:`run` (not on resume) and
+    # :func:`rollout` call it first, so a run with other parameters does not start from the old forces.
     # Optional: ``fit_checkpoint(self, shapes)`` returns this state with its grown buffers at the shapes of a
     # checkpoint's leaves (``run(resume=...)``: :func:`particlejax.core.io.read_checkpoint_into`); without it
     # ``reallocated()`` is replayed until the shapes match.
@@ -251,6 +254,8 @@ def run(
         from particlejax.core.io import read_checkpoint_into
 
         state = read_checkpoint_into(resume, state)
+    else:
+        state = _with_params(state, params)
     done = int(state.step_count)
     if done > n_steps:
         raise ParameterError(f"the state is already at step {done}, beyond n_steps={n_steps}")
@@ -322,7 +327,9 @@ def run(
                     f"neighbour/cell list overflowed {reallocations} times around step {done}; "
                     "particles are probably clustering far beyond the initial density (check for a blow-up or a too-large dt)"
                 )
-            state = _reallocate(start, grow_from)
+            # what the state stored from the overflowed list (MD: the forces of the chunk's first half-kick) is
+            # recomputed from the new one (an MD table cut short started the redo with forces missing pairs)
+            state = _with_params(_reallocate(start, grow_from), params)
             continue
         frame_steps, frame_times, frame_data, frame_failed = chunk_frames
         host = {k: np.asarray(v) for k, v in frame_data.items()}
@@ -456,6 +463,14 @@ class Rollout:
     overflowed: jax.Array
 
 
+def _with_params(state, params):
+    """The state's optional ``with_params`` hook: what it stores from its own parameters (MD: the forces its first
+    half-kick uses) recomputed for the run's ``params`` (in-graph under grad, so the gradient is that of a
+    consistent trajectory)."""
+    hook = getattr(state, "with_params", None)
+    return state if hook is None else hook(params)
+
+
 def rollout(step: Step, state, params, n_steps: int, save_every: int = 1, *, checkpoint: bool = True) -> Rollout:
     """Differentiable run of ``n_steps`` steps, usable under ``jax.grad``, ``jax.vmap`` and ``jax.jit``.
 
@@ -474,6 +489,7 @@ def rollout(step: Step, state, params, n_steps: int, save_every: int = 1, *, che
     segment = lambda s, p: _segment(step, s, p, save_every)  # noqa: E731
     if checkpoint:
         segment = jax.checkpoint(segment)
+    state = _with_params(state, params)
 
     def body(s, _):
         return segment(s, params)

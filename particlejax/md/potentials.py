@@ -212,10 +212,15 @@ class Coulomb:
     method: str = static_field("shifted_force")
 
     @staticmethod
-    def create(charge, coulomb_constant=1.0, method="shifted_force", dielectric_rf=78.5) -> "Coulomb":
+    def create(charge, coulomb_constant=1.0, method="shifted_force", dielectric_rf=None) -> "Coulomb":
         if method not in COULOMB_METHODS:
             raise ParameterError(f"Coulomb method must be one of {COULOMB_METHODS}; got {method!r}")
         check_positive("coulomb_constant", coulomb_constant)
+        if dielectric_rf is None:
+            dielectric_rf = 78.5
+        elif method != "reaction_field":  # read by the reaction field only (1e6 with shifted_force changed nothing)
+            raise ParameterError(f"dielectric_rf is read by method='reaction_field' only, not {method!r}, so it would be "
+                                 f"ignored; leave it out (got dielectric_rf={dielectric_rf!r})")
         check_range("dielectric_rf", dielectric_rf, 1.0, None)
         check_range("charge", charge)
         return Coulomb(jnp.asarray(charge, dtype=jnp.zeros(()).dtype), jnp.asarray(coulomb_constant, dtype=jnp.zeros(()).dtype), jnp.asarray(dielectric_rf, dtype=jnp.zeros(()).dtype), method)
@@ -268,11 +273,16 @@ class Cutoff:
 
     r_cut: float = static_field(2.5)
     mode: str = static_field("truncate")
-    r_onset: float = static_field(2.0)
+    r_onset: float | None = static_field(None)  # mode "switch" only (default 2.0 there)
     tail_correction: bool = static_field(False)
 
     def __post_init__(self):
-        for name in ("r_cut", "r_onset"):  # Cutoff("2.5") raised a raw TypeError from the comparison below
+        if self.r_onset is not None and self.mode != "switch":  # Cutoff(2.5, "truncate", r_onset=1.0) ignored it
+            raise ParameterError(f"r_onset is read by cut-off mode 'switch' only, not {self.mode!r}, so it would be "
+                                 f"ignored; leave it out (got r_onset={self.r_onset!r})")
+        if self.mode == "switch" and self.r_onset is None:
+            object.__setattr__(self, "r_onset", 2.0)
+        for name in ("r_cut",) + (("r_onset",) if self.mode == "switch" else ()):  # Cutoff("2.5"): a raw TypeError below
             value = getattr(self, name)
             if not is_real_number(value):
                 raise ParameterError(f"{name} must be a number in (0, inf); got {value!r} of type {type(value).__name__}")

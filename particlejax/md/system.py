@@ -52,9 +52,19 @@ class MDParams:
     chain_length: int = static_field(3)
 
     @staticmethod
-    def create(terms, dt=0.005, *, cutoff=None, integrator="nve", kT=1.0, gamma=1.0, tau=0.5, chain_length=3) -> "MDParams":
+    def create(terms, dt=0.005, *, cutoff=None, integrator="nve", kT=1.0, gamma=None, tau=None, chain_length=None) -> "MDParams":
+        """``gamma`` (default 1) is Langevin's, ``tau`` (0.5) and ``chain_length`` (3) the Nose-Hoover chain's: given
+        with another integrator they would be ignored (gamma=50 with nose_hoover ran as the default), so refused."""
         if integrator not in INTEGRATORS:
             raise ParameterError(f"integrator must be one of {INTEGRATORS}; got {integrator!r}")
+        for name, value, reader in (("gamma", gamma, "langevin"), ("tau", tau, "nose_hoover"),
+                                    ("chain_length", chain_length, "nose_hoover")):
+            if value is not None and integrator != reader:
+                raise ParameterError(f"{name} is read by integrator={reader!r} only, not {integrator!r}, so it would be "
+                                     f"ignored; leave it out (got {name}={value!r})")
+        gamma = 1.0 if gamma is None else gamma
+        tau = 0.5 if tau is None else tau
+        chain_length = 3 if chain_length is None else chain_length
         for name, value in (("dt", dt), ("kT", kT), ("gamma", gamma), ("tau", tau)):
             _check_positive_scalar(name, value)
         check_integer("chain_length", chain_length, 1)  # the shared rule: True is not a chain of 1
@@ -310,6 +320,14 @@ class MDState:
             _check_positive_scalar(name, getattr(params, name))
         _check_cutoff(params.terms, params.cutoff)
         _check_term_shapes(params.terms, self.position.shape[0], self.n_species)
+
+    def with_params(self, params):
+        """This state with the forces, potential energy, virial and tails of ``params`` at its positions (the runner's
+        hook, called by ``run`` and ``rollout`` first).  The first half-kick of a step uses the stored force: from
+        ``init``'s parameters, a run with a changed epsilon started with the old forces and energy (d KE/d epsilon
+        0.8 % off, and an NVE drift blamed on dt).  The NVE reference moves with the potential energy, so the
+        drift measured so far is kept."""
+        return _with_params_jit(self, params)
 
     def overflowed(self):
         return self.overflow
@@ -714,6 +732,17 @@ def _concrete(x):
         return np.asarray(x)
     except Exception:  # a tracer (init under jit/vmap): checks are skipped, as check_range does
         return None
+
+
+@jax.jit  # one program (run eagerly, the force computation is ~90 tiny ones)
+def _with_params_jit(state: "MDState", params: "MDParams") -> "MDState":
+    old_pe = state.potential_energy
+    out = _update_forces(state, params)  # the list updated as a step does (and an overflow flagged for the runner)
+    out = replace(out, reference_energy=state.reference_energy + (out.potential_energy - old_pe))
+    if state.tail_correction:
+        tail_e, tail_p = tail_corrections(params.terms, params.cutoff, _species_counts(state), _volume(state))
+        out = replace(out, tail_energy=tail_e, tail_pressure=tail_p)
+    return out
 
 
 # One compiled program each (cached by shape) for the numeric parts of init: run eagerly they were ~90 tiny
