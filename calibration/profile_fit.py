@@ -52,7 +52,7 @@ def fit_profiles(model, target_path: str, out_dir: str, *, method: str = "lbfgs"
     else:
         loss = lambda v: jnp.sum(residual(v) ** 2)  # noqa: E731
         result = calibrate(loss, model.space, dict(model.initial), method=method, max_iterations=max_iterations,
-                           loss_tol=1e-14, rtol=1e-7, patience=4, learning_rate=0.05, check=model.check_values)
+                           loss_tol=1e-14, rtol=1e-7, patience=4, check=model.check_values)
     t_cal = time.perf_counter() - t0
     unc = laplace(residual, model.space, result.values)
     stated = header_values(next(iter(curves.values())).comments, "noise").get("sigma")

@@ -157,7 +157,7 @@ def test_optimisers_find_the_minimum_from_several_vmapped_starts(method):
 
     starts = {"k": np.array([30.0, 3000.0, 450.0]), "mu": np.array([0.1, 0.9, 0.15])}
     res = optimize.calibrate(loss, space, starts, method=method, max_iterations=400 if method == "adam" else 60,
-                             learning_rate=0.05, loss_tol=1e-12, patience=20 if method == "lbfgs" else 100, progress=False)
+                             loss_tol=1e-12, patience=20 if method == "lbfgs" else 100, progress=False)
     assert res.history["loss"].shape[1] == 3
     rel = 1e-3 if method == "lbfgs" else 2e-2  # Adam with a fixed step only gets close
     for k in range(3):

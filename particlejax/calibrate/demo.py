@@ -26,6 +26,7 @@ jumps.  So:
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import time
@@ -36,7 +37,7 @@ import numpy as np
 
 from particlejax.calibrate import scenes
 from particlejax.calibrate.losses import relative_mse
-from particlejax.calibrate.optimize import calibrate, parameter_table, plot_fit, plot_history, save_history
+from particlejax.calibrate.optimize import calibrate, merge_stages, parameter_table, plot_fit, plot_history, save_history
 from particlejax.calibrate.targets import load_csv
 from particlejax.calibrate.uncertainty import gauss_newton
 from particlejax.core import ParameterError
@@ -123,12 +124,6 @@ def batched_evaluator(model, chunk: int):
         return np.concatenate(out)
 
     return evaluate
-
-
-def _merge_histories(results):
-    first = results[0]
-    first.history = {k: np.concatenate([r.history[k] for r in results]) for k in first.history}
-    return first
 
 
 def plot_scan(e, k, loss, picked, best, truth, path) -> None:
@@ -276,12 +271,14 @@ def run_demo(out_dir: str = "demo_output", quick: bool = False, progress: bool |
     plot_fit(model.x, {"height": curve.y[mask]}, {"height": fitted}, paths["fit_png"], initial={"height": initial},
              x_label=curve.x_label, y_labels={"height": curve.y_label}, target_x=curve.x[mask])
     # Stage 2's starts are the scan's picks, not stage 1's ends: the parameter lines jump at the stage boundary.
-    history = _merge_histories([stage1, stage2])
-    history.method = f"lbfgs, {n_starts} starts, stages {first_fraction:g} | scan | {last_fraction:g}"
-    plot_history(history, paths["loss_png"], truth=truth or None)
+    # Both stages in one result (history/stage per row, cumulative evaluations, totals): saved under stage 2's
+    # result the file's evaluations restarted at the boundary and result/evaluations, result/iterations were
+    # stage 2's alone (quick demo: 850 of the 1084 simulations printed, 10 of 22 iterations).
+    history = dataclasses.replace(merge_stages([stage1, stage2]), loss=float(lowest[order[0]]))  # the loss returned
+    plot_history(dataclasses.replace(history, method=f"lbfgs, {n_starts} starts, stages {first_fraction:g} | scan | "
+                                                     f"{last_fraction:g}"), paths["loss_png"], truth=truth or None)
     plot_scan(grid_e, grid_k, grid_loss.reshape(grid_e.shape), picked, values, truth, paths["scan_png"])
-    stage2.history = {k: v for k, v in history.history.items()}
-    save_history(paths["history_h5"], stage2, extra={"scan/restitution": grid_e, "scan/normal_stiffness": grid_k,
+    save_history(paths["history_h5"], history, extra={"scan/restitution": grid_e, "scan/normal_stiffness": grid_k,
                                                      "scan/loss": grid_loss.reshape(grid_e.shape),
                                                      "scan/picked": picked})
     with open(paths["table_txt"], "w") as fh:

@@ -176,16 +176,47 @@ def check_setting(name: str, value, low: float | None = None, *, inclusive: bool
     check_range(name, float(value), low, None, low_inclusive=inclusive)
 
 
-def check_initial_keys(space: ParameterSpace, initial) -> None:
-    """Refuse a dict of starting values that lacks a parameter of ``space`` (naming the missing and unknown keys)."""
+def check_initial_keys(space: ParameterSpace, initial, where: str = "initial") -> None:
+    """Refuse a dict of starting values that lacks a parameter of ``space`` or holds a key that is none of them
+    (naming the missing and unknown keys).  An unknown key was ignored: ``{"a": 4, "b": 4, "c": 123}`` over a space
+    of a and b fitted a and b and dropped c without a word (a misspelt name the same)."""
     missing = [k for k in space.names if k not in initial]
+    unknown = sorted(set(initial) - set(space.names), key=str)
     if missing:
-        unknown = sorted(set(initial) - set(space.names))
-        raise ParameterError(f"initial is missing parameters {missing} (space: {space.names}; unknown keys: {unknown})")
+        raise ParameterError(f"{where} is missing parameters {missing} (space: {space.names}; unknown keys: {unknown})")
+    if unknown:
+        raise ParameterError(f"{where} has keys {unknown} that are not parameters of the space (allowed: {space.names})")
+
+
+def _start_list(space: ParameterSpace, initial) -> dict[str, np.ndarray]:
+    """A list of dicts, one start each, as a dict of (S,) arrays, every dict checked: the list form skipped the key
+    check (an unknown key was dropped, a missing one a message without the start) and a dict of arrays in the list
+    was a raw numpy ValueError ("Cannot stack arrays")."""
+    for s, values in enumerate(initial):
+        where = f"initial[{s}]"
+        if not isinstance(values, Mapping):
+            raise ParameterError(f"{where} must be a dict of parameter values (a list gives one start per dict); "
+                                 f"got {type(values).__name__}")
+        check_initial_keys(space, values, where)
+        for k in space.names:
+            try:
+                v = np.asarray(values[k], dtype=float)
+            except (TypeError, ValueError):
+                v = None
+            if v is None or v.ndim != 0:
+                raise ParameterError(f"{where}[{k!r}] must be one number (a list of dicts gives one start per dict; "
+                                     f"for several starts in one dict give (S,) arrays); got {values[k]!r}")
+    return {k: np.array([float(values[k]) for values in initial]) for k in space.names}
+
+
+def _is_start_list(initial) -> bool:
+    return isinstance(initial, Sequence) and not isinstance(initial, (str, bytes))
 
 
 def _initial_matrix(space: ParameterSpace, initial) -> jax.Array:
     """Starting points as an unconstrained (S, P) matrix from a dict (scalars or (S,) arrays) or a list of dicts."""
+    if _is_start_list(initial) and len(initial) > 0:
+        initial = _start_list(space, initial)
     if isinstance(initial, Mapping):
         check_initial_keys(space, initial)
         try:
@@ -202,12 +233,11 @@ def _initial_matrix(space: ParameterSpace, initial) -> jax.Array:
             given = {k: np.broadcast_to(v, (n_starts,)) for k, v in given.items()}
         z = space.inverse(given)
         return jnp.atleast_2d(z)
-    if isinstance(initial, Sequence) and initial and isinstance(initial[0], Mapping):
-        return jnp.stack([space.inverse(v) for v in initial])
-    raise ParameterError("initial must be a dict of parameter values (scalars or arrays over starts) or a list of dicts")
+    raise ParameterError(f"initial must be a dict of parameter values (scalars or arrays over starts) or a non-empty "
+                         f"list of dicts; got {type(initial).__name__}{' (empty)' if _is_start_list(initial) else ''}")
 
 
-def _make_optimizer(method: str, learning_rate: float, max_linesearch_steps: int):
+def _make_optimizer(method: str, learning_rate: float | None, max_linesearch_steps: int | None):
     if method == "adam":
         return optax.adam(learning_rate)
     return optax.lbfgs(memory_size=10, linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=max_linesearch_steps,
@@ -229,7 +259,9 @@ def _programs(loss, batch_loss, space, method, learning_rate, max_linesearch_ste
     the zoom line search's ``lax.cond`` (search the interval / zoom into it) becomes a ``select`` that evaluates
     the loss in both branches, and its ``while_loop`` runs until every start is done: a vmapped start pays
     2 x the most trials of any start per iteration, a single start un-vmapped pays its own trials."""
-    key = (id(loss), id(batch_loss), id(space), method, float(learning_rate), int(max_linesearch_steps), bool(one_start))
+    # only the setting the method reads is part of the key (Adam: the step; L-BFGS: the line search's cap)
+    key = (id(loss), id(batch_loss), id(space), method, float(learning_rate) if method == "adam" else None,
+           int(max_linesearch_steps) if method == "lbfgs" else None, bool(one_start))
     hit = _PROGRAMS.get(key)
     if hit is not None and hit[0][0] is loss and hit[0][1] is batch_loss and hit[0][2] is space:
         return hit[1]
@@ -303,12 +335,12 @@ def calibrate(
     *,
     method: str = "lbfgs",
     max_iterations: int = 100,
-    learning_rate: float = 0.05,
+    learning_rate: float | None = None,
     loss_tol: float | None = None,
     grad_tol: float = 1e-7,
     rtol: float = 1e-6,
     patience: int | None = None,
-    max_linesearch_steps: int = 15,
+    max_linesearch_steps: int | None = None,
     progress: bool | None = None,
     history_path: str | os.PathLike | None = None,
     callback: Callable[[int, dict], None] | None = None,
@@ -324,14 +356,17 @@ def calibrate(
       initial: dict of starting values (scalars: one start; (S,) arrays: S starts,
         optimised together under ``jax.vmap``) or a list of dicts.
       method: "lbfgs" (optax L-BFGS with zoom line search; converges in few
-        simulations on smooth losses) or "adam" (robust on noisy losses; ``learning_rate``
-        is the step in the unconstrained z, i.e. ~relative for log parameters).
+        simulations on smooth losses) or "adam" (robust on noisy losses).
+      learning_rate: Adam's step in the unconstrained z (~relative for log parameters), finite and > 0; default
+        0.05.  Refused with ``method="lbfgs"``, whose line search picks the step.
+      max_linesearch_steps: L-BFGS's cap on the zoom line search's trials per iteration, an integer >= 1;
+        default 15.  Refused with ``method="adam"``, which has no line search.
       max_iterations: iteration cap.
       loss_tol, grad_tol, rtol, patience: early-stopping criteria (see module docstring); ``loss_tol=None``
         (default) never stops on the loss value.  ``patience`` defaults to 5 iterations for L-BFGS and 50 for
         Adam, whose momentum overshoots and raises the loss for ~20 iterations on a plain quadratic (with 5 it
         stopped "converged" 10 % from the optimum).
-      progress: tqdm bar with loss and parameters (default: when stderr is a TTY).
+      progress: tqdm bar with loss and parameters: True, False or None (default: when stderr is a TTY).
       history_path: write the history to this HDF5 file at the end (its directory is checked up front).
       callback: called as ``callback(iteration, info)`` after each iteration on the host.
       loss_args: optional pytree of arrays passed as ``loss(values, loss_args)`` (traced, so
@@ -349,7 +384,24 @@ def calibrate(
     if method not in METHODS:
         raise ParameterError(f"method must be one of {METHODS}; got {method!r}")
     check_integer("max_iterations", max_iterations, 1)
-    check_setting("learning_rate", learning_rate, 0.0, inclusive=False)
+    # Each method's own setting; the other method never read it (L-BFGS ran the same with learning_rate 1e-9 or
+    # 1e9, Adam with max_linesearch_steps=-7), so a value given for it is refused rather than ignored.
+    if method == "adam":
+        if max_linesearch_steps is not None:
+            raise ParameterError(f"max_linesearch_steps is a setting of method='lbfgs' (its zoom line search); "
+                                 f"method='adam' has no line search: leave it out (None); got {max_linesearch_steps!r}")
+        learning_rate = 0.05 if learning_rate is None else learning_rate
+        check_setting("learning_rate", learning_rate, 0.0, inclusive=False)
+    else:
+        if learning_rate is not None:
+            raise ParameterError(f"learning_rate is a setting of method='adam'; method='lbfgs' never reads it (its "
+                                 f"line search picks the step): leave it out (None); got {learning_rate!r}")
+        max_linesearch_steps = 15 if max_linesearch_steps is None else max_linesearch_steps
+        # unchecked, 0 and -3 ran as 1 trial and 2.7 as 3
+        check_integer("max_linesearch_steps", max_linesearch_steps, 1)
+    if progress is not None and not isinstance(progress, (bool, np.bool_)):  # "no" was truthy: it drew a bar
+        raise ParameterError(f"progress must be a bool or None (True, False, or None: a bar when stderr is a TTY); "
+                             f"got {progress!r}")
     # 0 is allowed: that criterion is then (practically) off; NaN never compares true, so it was off silently
     check_setting("grad_tol", grad_tol, 0.0)
     check_setting("rtol", rtol, 0.0)
@@ -493,8 +545,12 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
     loss is close to convex, then the whole curve from that result).  Long
     bouncing / contact-rich histories have many local minima in which a later
     event is matched with the wrong one (see docs/calibration.md); the early
-    window removes them.  Returns ``(result, stage_results)``; ``result.evaluations``
-    is the total over the stages.
+    window removes them.  Returns ``(result, stage_results)``: ``result`` is the last stage's result with
+    ``evaluations`` the total over the stages (a new object: ``stage_results[-1]`` keeps its own count).
+    ``initial``: as in :func:`calibrate` (a dict of scalars or (S,) arrays, or a list of dicts), default
+    ``model.initial``.  ``history_path`` (in ``kwargs``) receives the history of all stages joined
+    (:func:`merge_stages`: ``history/stage`` per row, cumulative ``evaluations``, totals in ``result``), written
+    once at the end.
 
     ``targets`` maps curve names of the model to finite arrays of exactly the shape of ``model.x`` (for a
     :class:`~particlejax.calibrate.targets.TargetCurve` pass ``curve.resample(model.x)``); ``weights``
@@ -533,7 +589,20 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
     if getattr(model, "check", None) is not None:
         kwargs.setdefault("check", model.check_values)
 
-    start = dict(model.initial if initial is None else initial)
+    # Written once, from all stages: passed on, every stage wrote the same file and only the last one survived
+    # (its history and count: stages of 16 + 17 evaluations left a file of 2 rows saying 17).
+    history_path = kwargs.pop("history_path", None)
+    if history_path is not None:
+        check_output_file("history_path", history_path)
+    start = model.initial if initial is None else initial
+    if _is_start_list(start) and len(start) > 0:
+        # one start per dict, as calibrate takes it (dict(list) made keys of the first two dicts' items)
+        start = _start_list(model.space, start)
+    elif isinstance(start, Mapping):
+        start = dict(start)
+    else:
+        raise ParameterError(f"initial must be a dict of parameter values (scalars or arrays over starts) or a "
+                             f"non-empty list of dicts; got {type(start).__name__}")
     results = []
     for fraction in stages:
         window = jnp.asarray((x <= x[0] + fraction * (x[-1] - x[0]) + 1e-12).astype(float))
@@ -547,9 +616,37 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
                      for k in model.space.names}
         elif res.valid[0]:
             start = res.values
-    final = results[-1]
-    final.evaluations = np.sum([r.evaluations for r in results], axis=0)
+    # a new object: the total was written into the last stage's result, so stage_results[-1].evaluations was the
+    # total too (17 read 33)
+    final = dataclasses.replace(results[-1], evaluations=np.sum([r.evaluations for r in results], axis=0))
+    if history_path is not None:
+        save_history(history_path, merge_stages(results))
     return final, results
+
+
+def merge_stages(results: Sequence[CalibrationResult]) -> CalibrationResult:
+    """One result for stages run one after the other (each a :func:`calibrate` of the same S starts).
+
+    The last stage's result (values, loss, start values, converged, reason, valid) with the histories joined:
+    ``history["stage"]`` (I,) the stage of each row, ``history["evaluations"]`` cumulative over the stages (a
+    stage's rows add the evaluations of the stages before it), ``evaluations`` (S,) and ``iterations`` the totals.
+    What :func:`calibrate_curves` and the demo write to their history file; the results are not changed."""
+    results = list(results)
+    if not results:
+        raise ParameterError("merge_stages needs at least one stage result; got none")
+    shapes = [r.history["loss"].shape[1] for r in results]
+    if len(set(shapes)) != 1:
+        raise ParameterError(f"merge_stages: the stages must have the same number of starts; got {shapes}")
+    offsets = np.cumsum([np.zeros_like(results[0].evaluations)] + [r.evaluations for r in results[:-1]], axis=0)
+    history = {}
+    for key in results[0].history:
+        parts = [r.history[key] for r in results]
+        if key == "evaluations":
+            parts = [p + off for p, off in zip(parts, offsets)]
+        history[key] = np.concatenate(parts)
+    history["stage"] = np.concatenate([np.full(r.history["loss"].shape[0], i) for i, r in enumerate(results)])
+    return dataclasses.replace(results[-1], history=history, evaluations=np.sum([r.evaluations for r in results], axis=0),
+                               iterations=int(sum(r.iterations for r in results)))
 
 
 def _checked_target(name: str, values, model) -> jax.Array:
@@ -591,7 +688,8 @@ def _bar(progress: bool | None, total: int):
 def save_history(path: str | os.PathLike, result: CalibrationResult, extra: Mapping[str, np.ndarray] | None = None) -> None:
     """Write the optimisation history (and the result) to an HDF5 file.
 
-    Layout: ``history/<loss, z, params, grad_norm, evaluations>`` (attribute ``parameter_names``);
+    Layout: ``history/<loss, z, params, grad_norm, evaluations>`` (attribute ``parameter_names``; a
+    :func:`merge_stages` result adds ``history/stage``, each row's stage);
     ``result`` with attributes ``loss``, ``method``, ``iterations``, datasets ``evaluations``, ``start_loss``,
     ``converged``, ``valid``, and the parameters in their own groups: ``result/values`` (one attribute per
     parameter: a parameter named ``loss`` no longer overwrites the loss) and ``result/start_values`` (one (S,)
@@ -648,7 +746,8 @@ def load_history(path: str | os.PathLike) -> dict:
 
 
 def plot_history(result: CalibrationResult, path: str | os.PathLike, truth: Mapping[str, float] | None = None) -> None:
-    """Loss vs iteration (log scale) and each parameter's trajectory (every start) as a PNG."""
+    """Loss vs iteration (log scale; linear when a loss is <= 0) and each parameter's trajectory (every start) as a
+    PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -658,7 +757,13 @@ def plot_history(result: CalibrationResult, path: str | os.PathLike, truth: Mapp
     n_par = len(result.names)
     fig, axes = plt.subplots(1, 1 + n_par, figsize=(4 * (1 + n_par), 3.2))
     it = np.arange(h["loss"].shape[0])
-    axes[0].semilogy(it, np.maximum(h["loss"], 1e-300))
+    loss = np.asarray(h["loss"], dtype=np.float64)
+    if np.any(loss <= 0):
+        # a loss may be <= 0 (loss_tol may be negative): on the log axis such a loss plotted nothing, and the old
+        # clamp np.maximum(float32 loss, 1e-300) was itself 0 in float32
+        axes[0].plot(it, loss)
+    else:
+        axes[0].semilogy(it, np.maximum(loss, 1e-300))  # float64: a float64 denormal below 1e-300 stays drawable
     axes[0].set_xlabel("iteration")
     axes[0].set_ylabel("loss")
     axes[0].set_title(f"{result.method}: loss")

@@ -16,7 +16,8 @@ magnitude; a parameter exactly 0 uses its bound width (or 1 for unbounded) as ``
 ``J^T J`` is then Jacobi-equilibrated (unit diagonal) before it is inverted, so that a parameter
 fitted near zero (a tiny column) is not cut off as round-off.  An ill-conditioned equilibrated
 ``J^T J`` (condition number > 1e12: a parameter without effect, or two that only act together) gives
-a ``RuntimeWarning``; a parameter with no effect at all gets an infinite standard error.
+a ``RuntimeWarning``; a parameter with no effect at all gets an infinite standard error (and NaN correlations).
+The correlation matrix is symmetric with a diagonal of exactly 1 (NaN for a parameter without a finite error).
 ``method="hessian"`` uses the full Hessian of ``0.5 |r|^2`` (``jax.hessian``) instead; where it has a negative
 eigenvalue the point is not a minimum: a ``RuntimeWarning``, and a parameter whose variance comes out negative
 gets a NaN standard error (and NaN correlations), not the 0 a clipped variance gave.
@@ -196,6 +197,7 @@ def laplace_from_jacobian(names, theta, residual, jacobian_rel, *, sigma: float 
     cov_rel = sigma2 * np.linalg.pinv(h) / np.outer(d, d)
     s = theta if scale is None else np.asarray(scale, dtype=float)
     cov = cov_rel * np.outer(s, s)
+    cov = 0.5 * (cov + cov.T)  # pinv of the (round-off) non-symmetric matrix: corr - corr.T was up to 9e-11
     var = np.diag(cov)
     # a negative variance (negative curvature) has no standard error: NaN, not the 0 of a clipped variance;
     # round-off below 0 of a variance ~0 is not that
@@ -204,6 +206,13 @@ def laplace_from_jacobian(names, theta, residual, jacobian_rel, *, sigma: float 
     std = np.where(np.diag(h) == 0, np.inf, std)  # no effect at all: unbounded, not "exact"
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(std, std)
+    # exactly 1 on the diagonal (cov / std^2 was 1 +- 2e-16); a parameter without an error (no effect at all, std
+    # inf: its diagonal was 0 and its row 0, "uncorrelated"; or a negative variance, std NaN) has NaN correlations
+    undefined = ~np.isfinite(std)
+    diagonal = np.diag_indices(p)
+    corr[diagonal] = np.where(std > 0, 1.0, corr[diagonal])
+    corr[undefined, :] = np.nan
+    corr[:, undefined] = np.nan
     return Uncertainty(
         names=names,
         values={n: float(theta[i]) for i, n in enumerate(names)},
