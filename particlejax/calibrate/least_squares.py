@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from particlejax.calibrate.optimize import (NAN_CAUSE, CalibrationResult, _warn_invalid, check_initial_keys, check_results,
-                                           check_setting, check_starts)
+from particlejax.calibrate.optimize import (NAN_CAUSE, CalibrationResult, _warn_invalid, check_results, check_setting,
+                                           check_starts, one_start)
 from particlejax.calibrate.spaces import ParameterSpace
 from particlejax.core import ParameterError, check_integer
 
@@ -190,16 +190,4 @@ def _jacobian_for_laplace(space: ParameterSpace, z, theta, jac_z):
 
 def _one_start(space: ParameterSpace, initial) -> dict[str, float]:
     """``initial`` as one start, a dict of floats over the space's parameters (a missing one was a raw KeyError)."""
-    if not isinstance(initial, Mapping):
-        raise ParameterError(f"initial must be a dict of parameter values (one start); got {type(initial).__name__}")
-    check_initial_keys(space, initial)
-    start = {}
-    for k in space.names:
-        try:
-            v = np.asarray(initial[k], dtype=float)
-        except (TypeError, ValueError):
-            v = None
-        if v is None or v.ndim != 0:
-            raise ParameterError(f"initial[{k!r}] must be one number (levenberg_marquardt runs one start); got {initial[k]!r}")
-        start[k] = float(v)
-    return start
+    return one_start(space, initial, "initial", "levenberg_marquardt runs one start")

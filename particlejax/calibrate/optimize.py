@@ -192,21 +192,27 @@ def _start_list(space: ParameterSpace, initial) -> dict[str, np.ndarray]:
     """A list of dicts, one start each, as a dict of (S,) arrays, every dict checked: the list form skipped the key
     check (an unknown key was dropped, a missing one a message without the start) and a dict of arrays in the list
     was a raw numpy ValueError ("Cannot stack arrays")."""
-    for s, values in enumerate(initial):
-        where = f"initial[{s}]"
-        if not isinstance(values, Mapping):
-            raise ParameterError(f"{where} must be a dict of parameter values (a list gives one start per dict); "
-                                 f"got {type(values).__name__}")
-        check_initial_keys(space, values, where)
-        for k in space.names:
-            try:
-                v = np.asarray(values[k], dtype=float)
-            except (TypeError, ValueError):
-                v = None
-            if v is None or v.ndim != 0:
-                raise ParameterError(f"{where}[{k!r}] must be one number (a list of dicts gives one start per dict; "
-                                     f"for several starts in one dict give (S,) arrays); got {values[k]!r}")
-    return {k: np.array([float(values[k]) for values in initial]) for k in space.names}
+    starts = [one_start(space, values, f"initial[{s}]", "a list of dicts gives one start per dict; for several "
+                        "starts in one dict give (S,) arrays") for s, values in enumerate(initial)]
+    return {k: np.array([start[k] for start in starts]) for k in space.names}
+
+
+def one_start(space: ParameterSpace, values, where: str = "initial", why: str = "one start") -> dict[str, float]:
+    """``values`` as one start: a dict of exactly the space's parameters, one number each (``why`` is added to the
+    messages; a missing key was a raw KeyError, an array a raw numpy error)."""
+    if not isinstance(values, Mapping):
+        raise ParameterError(f"{where} must be a dict of parameter values ({why}); got {type(values).__name__}")
+    check_initial_keys(space, values, where)
+    start = {}
+    for k in space.names:
+        try:
+            v = np.asarray(values[k], dtype=float)
+        except (TypeError, ValueError):
+            v = None
+        if v is None or v.ndim != 0:
+            raise ParameterError(f"{where}[{k!r}] must be one number ({why}); got {values[k]!r}")
+        start[k] = float(v)
+    return start
 
 
 def _is_start_list(initial) -> bool:
