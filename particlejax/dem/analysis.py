@@ -8,9 +8,12 @@ Conventions:
 * the average (Love-Weber) stress is ``sigma = -(1/V) sum_p sum_c sym(r_c (x) f_c)``,
   summed over every particle p and each of its contacts c (arm r_c from the
   centre to the contact point, f_c the force on p).  With the wall contacts
-  included (default) this equals the boundary traction average exactly in
-  static equilibrium without body forces (divergence theorem); without them it
-  is the pair form ``(1/V) sum_pairs f (x) l`` with branch vector l;
+  included (default) this equals the boundary traction average in static
+  equilibrium without body forces (divergence theorem) up to O(u/H): a wall's
+  contact point sits at R - u/2, u/2 inside the wall plane, so the sum spans
+  H + u of a box of height H (two spheres between floor and lid: 1.0103 F/A,
+  = (H + u)/H); without them it is the pair form ``(1/V) sum_pairs f (x) l``
+  with branch vector l;
 * normal contact forces are compression-positive, bond normal forces tension-positive;
 * the fabric tensor is ``F = <n (x) n>`` over particle-particle contacts, its
   deviator ``a = c_d (F - I/d)`` with c_2 = 4, c_3 = 15/2 (so that the normal
