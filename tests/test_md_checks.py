@@ -247,3 +247,10 @@ def test_neighbour_builder_settings_and_rdf_shapes_are_checked():
         md.init(positions, box, params, kT=1.0, builder="jax_md", min_capacity=200)
     with pytest.raises(ParameterError, match=r"positions must have shape \(F, N, 3\) or \(N, 3\); got \(108, 2\)"):
         md.radial_distribution(np.asarray(positions)[:, :2], box, 2.0)
+    # all pairs (skin=None) has no table to size, and a thermostat no energy check: both were stored and never read
+    for kwargs in (dict(capacity_multiplier=7.0), dict(min_capacity=500), dict(min_cell_capacity=9)):
+        with pytest.raises(ParameterError, match=r"size a neighbour list, but this state uses all pairs \(skin=None\)"):
+            md.init(positions, box, params, kT=1.0, skin=None, **kwargs)
+    langevin = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(2.5), integrator="langevin")
+    with pytest.raises(ParameterError, match=r"max_energy_drift is the NVE energy check; integrator='langevin'"):
+        md.init(positions, box, langevin, kT=1.0, skin=None, max_energy_drift=1e-9)

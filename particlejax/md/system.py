@@ -638,6 +638,15 @@ def init(
     if builder == "jax_md" and (min_capacity or min_cell_capacity):  # jax-md's builder has no such settings
         raise ParameterError("min_capacity and min_cell_capacity apply to builder='particlejax' only (jax-md's "
                              "Dense builder sizes its table by capacity_multiplier); they would be ignored")
+    if (skin is None or params.cutoff.mode == "none") and (min_capacity or min_cell_capacity or capacity_multiplier != 1.25):
+        # all pairs: there is no table to size (capacity_multiplier=7, min_capacity=500 were stored and unused)
+        raise ParameterError("capacity_multiplier, min_capacity and min_cell_capacity size a neighbour list, but this "
+                             f"state uses all pairs ({'skin=None' if skin is None else 'cut-off mode none'}): they would "
+                             "be ignored; leave them out, or give a skin for a neighbour list")
+    if params.integrator != "nve" and max_energy_drift is not None and max_energy_drift != 0.05:
+        # the energy check is NVE's (a thermostat does not conserve it): the value was stored and never read
+        raise ParameterError(f"max_energy_drift is the NVE energy check; integrator={params.integrator!r} does not "
+                             f"conserve energy, so it would be ignored; leave it out (got {max_energy_drift!r})")
     check_integer("seed", seed, 0)  # 1.5 raised a raw TypeError from PRNGKey
     key = jax.random.PRNGKey(seed)
     key, sub = jax.random.split(key)
