@@ -202,6 +202,11 @@ def test_coulomb_cutoff_methods_vanish_at_rc(method):
             assert abs(float(jax.grad(e)(rc))) < 1e-12
         else:  # conducting boundary (eps_rf -> inf): k_rf = 1/(2 rc^3)
             assert float(jax.grad(e)(rc)) == pytest.approx(-2.0 * (-1 / rc**2 + 2 * rc / (2 * rc**3)), abs=1e-6)
+            # and at a finite eps_rf (Tironi et al. 1995), where the conducting limit alone let eps_rf go unread
+            water = md.Coulomb.create(jnp.array([1.0, -2.0]), method=method, dielectric_rf=78.5)
+            k_rf = (78.5 - 1.0) / ((2 * 78.5 + 1.0) * rc**3)
+            hand = -2.0 * (1.0 + k_rf * 1.0 - (1 / rc + k_rf * rc**2))
+            assert float(water.pair_energy(jnp.asarray(1.0), pairs, rc)) == pytest.approx(hand, rel=1e-12)
         # Far inside rc the plain Coulomb force dominates: F = k q1 q2 / r^2 to leading order.
         assert float(-jax.grad(e)(0.01)) == pytest.approx(-2.0 / 0.01**2, rel=1e-3)
 
@@ -211,6 +216,8 @@ def test_morse_and_gravity_shapes():
         m = md.Morse.create(2.0, 1.5, 1.2)
         pairs = pot.Pairs(0, 1, 0, 0, 1)
         assert float(m.pair_energy(jnp.asarray(1.44), pairs)) == pytest.approx(-2.0)
+        # away from r0, where the width acts: D ((1 - exp(-a (r - r0)))^2 - 1) at r = 1.5 (at r0 any width gives -D)
+        assert float(m.pair_energy(jnp.asarray(1.5**2), pairs)) == pytest.approx(2.0 * ((1 - math.exp(-1.5 * 0.3))**2 - 1), rel=1e-12)
         g = md.SoftenedGravity.create(jnp.array([2.0, 3.0]), 1.0, 0.1)
         assert float(g.pair_energy(jnp.asarray(4.0), pairs)) == pytest.approx(-6.0 / math.sqrt(4.01))
 
@@ -341,6 +348,12 @@ def test_thermostat_parameter_gradients_match_finite_differences(integrator, nam
             a = rollout(md.step, state, changed, 20, save_every=10).state
             b = rollout(md.step, fresh, changed, 20, save_every=10).state
             np.testing.assert_array_equal(np.asarray(a.velocity), np.asarray(b.velocity))
+            # the chain masses are those of the run's kT and tau, Q_0 = dof kT tau^2, Q_i = kT tau^2 (Martyna et al.
+            # 1996): stale and fresh states alike would pass the checks above with kT frozen in the masses
+            warm = dataclasses.replace(base, kT=jnp.asarray(1.7))
+            chain = rollout(md.step, state, warm, 10, save_every=10).state.chain
+            dof = 3 * pos.shape[0] - 3
+            np.testing.assert_allclose(np.asarray(chain.mass), 1.7 * 0.1**2 * np.array([dof, 1.0]), rtol=1e-12)
 
 
 def test_states_from_separate_inits_share_one_compilation():
