@@ -72,6 +72,16 @@ def test_free_asymmetric_clump_conserves_angular_momentum_and_energy():
         np.testing.assert_allclose(energies, e0, rtol=1e-4)
         # the body really tumbles (otherwise the test above is trivial)
         assert not np.allclose(np.asarray(s.orientation), np.asarray(state.orientation), atol=0.1)
+        # ... at the right rate: the body-frame angular momentum L_b = R^T L follows Euler's equations
+        # dL_b/dt = L_b x I^-1 L_b (scipy, tight tolerances).  L and the energy above are conserved whatever rate
+        # the rotor turns at: a rotor at twice or half the rate passed them.
+        from scipy.integrate import solve_ivp
+
+        inertia = np.asarray(state.inertia[0], float)
+        body = lambda q: np.asarray(clumps._rotation(q, 3))[0].T @ np.reshape(l0, (-1, 3))[0]  # noqa: E731
+        euler = solve_ivp(lambda t, lb: np.cross(lb, lb / inertia), (0.0, float(s.time)), body(state.orientation),
+                          rtol=1e-11, atol=1e-12)
+        np.testing.assert_allclose(body(s.orientation), euler.y[:, -1], rtol=0, atol=1e-4 * np.linalg.norm(l0))  # measured 6e-6
 
 
 def test_symmetric_top_precesses_at_the_euler_rate():
