@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from particlejax.core import ParameterError, check_positive, check_range, pytree_dataclass, static_field
+from particlejax.core.validation import is_real_number
 
 
 def _as_float(x: Any) -> jax.Array:
@@ -142,12 +143,9 @@ def check_scalar(name: str, value, why: str = "") -> None:
     if isinstance(value, jax.core.Tracer):
         return
     # a bool is not a number here: LinearContact.create(True) made k_n = 1, friction=True mu = 1
-    if isinstance(value, (str, bytes, bool, np.bool_)) or np.asarray(value).dtype == np.bool_:
+    if not is_real_number(value, scalar=False):
         raise ParameterError(f"{name} must be a number; got {value!r}")
-    try:
-        shape = np.shape(np.asarray(value, dtype=float))
-    except (TypeError, ValueError):
-        raise ParameterError(f"{name} must be a number; got {value!r}") from None
+    shape = np.shape(value)
     if shape != ():
         raise ParameterError(f"{name} must be a scalar{why}; got shape {shape}")
 
@@ -163,12 +161,9 @@ def _check_scalars(**values) -> None:
 def _check_gravity(gravity) -> None:
     if isinstance(gravity, jax.core.Tracer):
         return
-    try:
-        if np.asarray(gravity).dtype.kind not in "iuf":  # (True, False, False) was read as (1, 0, 0)
-            raise TypeError
-        shape = np.shape(np.asarray(gravity, dtype=float))
-    except (TypeError, ValueError):
-        raise ParameterError(f"gravity must be a vector of 2 or 3 numbers; got {gravity!r}") from None
+    if not is_real_number(gravity, scalar=False):  # (True, False, False) was read as (1, 0, 0)
+        raise ParameterError(f"gravity must be a vector of 2 or 3 numbers; got {gravity!r}")
+    shape = np.shape(gravity)
     if shape not in ((2,), (3,)):
         raise ParameterError(f"gravity must be a vector of 2 or 3 components; got shape {shape}")
     check_range("gravity", gravity)  # finite

@@ -222,9 +222,9 @@ def _on_backend(state: DEMState, backend: str) -> DEMState:
     """``state`` on ``backend`` (checked: a native state must hold only what the kernel implements)."""
     if backend == state.config.backend:
         return state
-    from particlejax.dem.native import check_supported
+    from particlejax.dem.native import _with_backend, check_supported
 
-    state = dataclasses.replace(state, config=dataclasses.replace(state.config, backend=backend))
+    state = _with_backend(state, backend)
     if backend == "native":
         check_supported(state)
     return state
