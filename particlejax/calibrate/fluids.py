@@ -42,6 +42,7 @@ import numpy as np
 from particlejax.calibrate.scenes import CurveModel, _given
 from particlejax.calibrate.spaces import Parameter, ParameterSpace
 from particlejax.core import ParameterError, check_integer, check_positive, check_range, replace
+from particlejax.core.validation import real_array
 
 
 def startup_poiseuille(y, t, width: float, pressure_gradient: float, viscosity: float, density: float = 1.0, terms: int = 200):
@@ -67,10 +68,10 @@ def curve_name(t: float) -> str:
 def _check_times(times) -> list[float]:
     """``times`` as floats: finite, positive and increasing (ParameterError naming ``times`` otherwise)."""
     try:
-        kind, ndim = np.asarray(times).dtype.kind, np.ndim(times)
-    except (TypeError, ValueError):
-        kind, ndim = "O", 0
-    if ndim != 1 or kind not in "iuf":  # a scalar raised a raw "float object is not iterable", ['a'] a raw float() error
+        arr = real_array("times", times)
+    except ParameterError:
+        arr = None
+    if arr is None or arr.ndim != 1:  # a scalar raised a raw "float object is not iterable", ['a'] a raw float() error
         raise ParameterError(f"save times `times` must be a sequence of numbers (positive, increasing); got {times!r}")
     times = [float(t) for t in times]
     if not times:
