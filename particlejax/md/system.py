@@ -38,6 +38,11 @@ from particlejax.md.potentials import Cutoff, Pairs, cutoff_energy, tail_correct
 INTEGRATORS = ("nve", "langevin", "nose_hoover")
 
 
+# init's defaults, named: its refusals compare an argument with them (a value given for nothing to read)
+DEFAULT_CAPACITY_MULTIPLIER = 1.25
+DEFAULT_MAX_ENERGY_DRIFT = 0.05
+
+
 @pytree_dataclass
 class MDParams:
     """Everything a step needs besides the state.  ``terms`` are potentials (pytrees with leaves)."""
@@ -572,11 +577,11 @@ def init(
     species=None,
     n_species: int | None = None,
     skin: float | None = 0.3,
-    capacity_multiplier: float = 1.25,
+    capacity_multiplier: float = DEFAULT_CAPACITY_MULTIPLIER,
     builder: str = "particlejax",
     seed: int = 0,
     min_separation: float | None = 0.5,
-    max_energy_drift: float | None = 0.05,
+    max_energy_drift: float | None = DEFAULT_MAX_ENERGY_DRIFT,
     min_capacity: int = 0,
     min_cell_capacity: int = 0,
 ) -> MDState:
@@ -638,12 +643,13 @@ def init(
     if builder == "jax_md" and (min_capacity or min_cell_capacity):  # jax-md's builder has no such settings
         raise ParameterError("min_capacity and min_cell_capacity apply to builder='particlejax' only (jax-md's "
                              "Dense builder sizes its table by capacity_multiplier); they would be ignored")
-    if (skin is None or params.cutoff.mode == "none") and (min_capacity or min_cell_capacity or capacity_multiplier != 1.25):
+    sized = min_capacity or min_cell_capacity or capacity_multiplier != DEFAULT_CAPACITY_MULTIPLIER
+    if (skin is None or params.cutoff.mode == "none") and sized:
         # all pairs: there is no table to size (capacity_multiplier=7, min_capacity=500 were stored and unused)
         raise ParameterError("capacity_multiplier, min_capacity and min_cell_capacity size a neighbour list, but this "
                              f"state uses all pairs ({'skin=None' if skin is None else 'cut-off mode none'}): they would "
                              "be ignored; leave them out, or give a skin for a neighbour list")
-    if params.integrator != "nve" and max_energy_drift is not None and max_energy_drift != 0.05:
+    if params.integrator != "nve" and max_energy_drift is not None and max_energy_drift != DEFAULT_MAX_ENERGY_DRIFT:
         # the energy check is NVE's (a thermostat does not conserve it): the value was stored and never read
         raise ParameterError(f"max_energy_drift is the NVE energy check; integrator={params.integrator!r} does not "
                              f"conserve energy, so it would be ignored; leave it out (got {max_energy_drift!r})")
@@ -747,11 +753,15 @@ def _concrete(x):
 def _with_params_jit(state: "MDState", params: "MDParams") -> "MDState":
     old_pe = state.potential_energy
     out = _update_forces(state, params)  # the list updated as a step does (and an overflow flagged for the runner)
-    out = replace(out, reference_energy=state.reference_energy + (out.potential_energy - old_pe))
-    if state.tail_correction:
-        tail_e, tail_p = tail_corrections(params.terms, params.cutoff, _species_counts(state), _volume(state))
-        out = replace(out, tail_energy=tail_e, tail_pressure=tail_p)
-    return out
+    return _with_tails(replace(out, reference_energy=state.reference_energy + (out.potential_energy - old_pe)), params)
+
+
+def _with_tails(state: "MDState", params: "MDParams") -> "MDState":
+    """``state`` with the tail energy and pressure of ``params`` (a state without tail corrections as it is)."""
+    if not state.tail_correction:
+        return state
+    tail_e, tail_p = tail_corrections(params.terms, params.cutoff, _species_counts(state), _volume(state))
+    return replace(state, tail_energy=tail_e, tail_pressure=tail_p)
 
 
 # One compiled program each (cached by shape) for the numeric parts of init: run eagerly they were ~90 tiny
@@ -911,9 +921,7 @@ def step(state: MDState, params: MDParams) -> MDState:
         state = replace(state, velocity=p / state.mass[:, None], chain=chain)
     if params.integrator != "nve":  # the total energy is not conserved: no NVE health check
         state = replace(state, reference_energy=jnp.full_like(state.reference_energy, jnp.nan))
-    if state.tail_correction:  # the tail of these params, for frame()
-        tail_e, tail_p = tail_corrections(params.terms, params.cutoff, _species_counts(state), _volume(state))
-        state = replace(state, tail_energy=tail_e, tail_pressure=tail_p)
+    state = _with_tails(state, params)  # the tail of these params, for frame()
     time, time_error = clock.advance(state.time, state.time_error, dt)
     return replace(state, step_count=state.step_count + 1, time=time, time_error=time_error)
 
