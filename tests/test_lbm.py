@@ -159,6 +159,10 @@ def test_resume_from_grid_writer_checkpoint(tmp_path):
     resumed = lbm.run(state, params, 150, save_every=50, resume=str(path), frames_per_chunk=1)
     direct = lbm.run(state, params, 150, save_every=50, frames_per_chunk=1)
     np.testing.assert_array_equal(np.asarray(lbm.populations(resumed.state)), np.asarray(lbm.populations(direct.state)))
+    # it started from the checkpoint (step 100): only the remaining frame was made (150 steps from step 0, i.e.
+    # resume= ignored, reach the same final state but save frames 50, 100, 150)
+    assert list(resumed.steps) == [150] and list(direct.steps) == [0, 50, 100, 150]
+    np.testing.assert_array_equal(resumed.frames["density"], direct.frames["density"][-1:])
 
 
 # --- precision ---------------------------------------------------------------------------

@@ -15,6 +15,7 @@ import pytest
 from particlejax import lbm
 from particlejax.core import ParameterError, SimulationError
 from particlejax.lbm import flows
+from particlejax.lbm import lattice as L
 from particlejax.lbm import model as M
 
 # ``flows.advance`` with the step count traced: one compiled program per lattice for any number of
@@ -441,6 +442,67 @@ def test_per_node_parameters_that_fit_are_accepted():
     np.testing.assert_allclose(np.asarray(b.f), np.asarray(a.f), atol=1e-7)
 
 
+def _non_equilibrium_periodic_state(shape=(6, 16)):
+    """Random density and velocity, streamed once: init is at equilibrium (BGK and TRT would do nothing to it)."""
+    rng = np.random.default_rng(4)
+    state = lbm.init(lbm.make_geometry(shape), 1.0 + 0.02 * rng.standard_normal(shape), 0.03 * rng.standard_normal(shape + (2,)))
+    return lbm.step(state, lbm.make_params(0.8))
+
+
+def test_per_node_tau_relaxes_each_node_with_its_own_tau():
+    """Collision is local and periodic streaming a pure shift: one step with tau = 0.6 on the left half and 1.3
+    on the right gives, in each population i at node x, the scalar-tau run whose tau is that of the source node
+    x - e_i.  (The uniform fields of the test above cannot tell a per-node tau from its first value.)"""
+    state = _non_equilibrium_periodic_state()
+    nx = 16
+    left = np.arange(nx) < nx // 2
+    kw = dict(body_force=(1e-4, -5e-5))  # the Guo term's (1 - omega/2) is per node too
+    field = lbm.step(state, lbm.make_params(np.broadcast_to(np.where(left, 0.6, 1.3), (6, nx)), **kw))
+    a = lbm.step(state, lbm.make_params(0.6, **kw))
+    b = lbm.step(state, lbm.make_params(1.3, **kw))
+    fa, fb = np.asarray(a.f), np.asarray(b.f)
+    expected = np.stack([np.where(left[(np.arange(nx) - L.EX[i]) % nx], fa[i], fb[i]) for i in range(9)])
+    assert np.abs(fa - fb).max() > 1e-4  # the two taus are told apart (measured 3e-2, 1e3 x the tolerance below)
+    # float32: the same arithmetic per node; a field instead of a scalar may change only XLA's operation
+    # order (|f - w| < 0.05, eps 6e-8 -> < 1e-8; measured 0)
+    np.testing.assert_allclose(np.asarray(field.f), expected, rtol=0, atol=1e-7)
+
+
+def test_trt_magic_is_used_per_node_and_lambda_of_bgk_gives_bgk():
+    """TRT with Lambda = (tau - 1/2)^2 has tau- = tau+, i.e. it is BGK (Ginzburg 2008); per node with a tau
+    field, and at tau = 1 with Lambda = 1/4.  Lambda = 3/16 (the default) is not BGK there."""
+    state = _non_equilibrium_periodic_state()
+    kw = dict(body_force=(1e-4, -5e-5))
+    tau = np.broadcast_to(np.where(np.arange(16) < 8, 0.6, 1.3), (6, 16))
+    bgk = np.asarray(lbm.step(state, lbm.make_params(tau, **kw)).f)
+    trt = np.asarray(lbm.step(state, lbm.make_params(tau, magic=(tau - 0.5) ** 2, collision="trt", **kw)).f)
+    # float32: tau- = 1/2 + Lambda/(tau - 1/2) equals tau to a few roundings, on |f - w| < 0.05 -> < 1e-8
+    # (measured 2e-9); the differences asserted below are 1e4 x larger
+    np.testing.assert_allclose(trt, bgk, rtol=0, atol=1e-7)
+    bgk1 = np.asarray(lbm.step(state, lbm.make_params(1.0, **kw)).f)
+    trt1 = np.asarray(lbm.step(state, lbm.make_params(1.0, magic=0.25, collision="trt", **kw)).f)
+    halfway = np.asarray(lbm.step(state, lbm.make_params(1.0, collision="trt", **kw)).f)
+    np.testing.assert_allclose(trt1, bgk1, rtol=0, atol=1e-7)
+    assert np.abs(halfway - bgk1).max() > 1e-4  # Lambda = 3/16 relaxes the odd moments differently (measured 2e-3)
+
+
+def test_per_node_outlet_density_sets_each_outlet_node():
+    """Zou-He pressure acts after streaming on each outlet node alone: a field 1.01 / 1.03 along the outlet gives,
+    row by row, the scalar-density runs (the uniform field of the test above cannot tell it from its first value)."""
+    geo = lbm.make_geometry((6, 8), walls=("bottom", "top"), velocity_side="left", pressure_side="right")
+    state = lbm.init(geo)
+    kw = dict(inlet_velocity=(0.01, 0.0))
+    rows = np.arange(6) >= 3
+    field = lbm.step(state, lbm.make_params(0.8, outlet_density=np.where(rows, 1.03, 1.01), **kw))
+    a = np.asarray(lbm.step(state, lbm.make_params(0.8, outlet_density=1.01, **kw)).f)
+    b = np.asarray(lbm.step(state, lbm.make_params(0.8, outlet_density=1.03, **kw)).f)
+    expected = a.copy()
+    expected[:, rows, -1] = b[:, rows, -1]
+    assert np.abs(a - b)[:, 1:-1, -1].max() > 1e-3  # the outlet density shows in the outlet column
+    # float32, the same arithmetic per node (|f - w| < 0.05, eps 6e-8 -> < 1e-8; measured 0)
+    np.testing.assert_allclose(np.asarray(field.f), expected, rtol=0, atol=1e-7)
+
+
 def test_native_backend_with_a_per_node_tau_falls_back_or_is_refused():
     """backend='auto' crashed (cannot reshape (6, 8) into (1,)) instead of running the XLA step."""
     state = lbm.init(lbm.make_geometry((6, 8), walls=("bottom", "top")))
@@ -484,6 +546,24 @@ def test_default_valued_parameters_and_the_single_component_wall_density_still_r
         lbm.make_params(1.0, sc_coupling=-3.0, sc_wall_density=-2.0)  # was a "supersonic initial velocity" error
     with pytest.raises(ParameterError, match=r"^sc_wall_density must be a scalar; got shape \(2,\)"):
         lbm.make_params(1.0, sc_wall_density=np.ones(2))
+
+
+def test_single_component_wall_density_wets_or_dewets_the_wall():
+    """Walls carry psi(sc_wall_density) (Martys & Chen 1996): on a uniform rho = 1 liquid with attractive G < 0, a
+    wall denser than the fluid pulls fluid into the first fluid row (wetting), a lighter one pulls it away; a wall
+    at the fluid's density exerts no net force.  (The run above only shows the parameter is accepted.)"""
+    geo = lbm.make_geometry((8, 8), walls=("bottom", "top"))
+    state = lbm.init(geo, 1.0, shan_chen="single")
+    first_rows = {}
+    for wall in (0.16, 1.0, 1.95):
+        params = lbm.make_params(1.0, sc_coupling=-3.0, **({} if wall == 1.0 else dict(sc_wall_density=wall)))
+        rho = np.asarray(lbm.macroscopic(_advance(state, params, 5), params)[0])
+        first_rows[wall] = (rho[1].mean(), rho[-2].mean())
+    # measured after 5 steps: 0.743 (dry wall), 1.000, 1.124 (wet wall) in both first fluid rows; the bounds
+    # are a quarter of the smaller shift and far above float32 roundoff
+    assert all(abs(r - 1.0) < 1e-5 for r in first_rows[1.0]), first_rows
+    assert all(r < 0.97 for r in first_rows[0.16]), first_rows
+    assert all(r > 1.03 for r in first_rows[1.95]), first_rows
 
 
 def test_geometry_refuses_an_unused_profile_and_a_non_binary_mask():

@@ -19,6 +19,7 @@ import pytest
 
 from particlejax import lbm
 from particlejax.core import ParameterError, precision, replace
+from particlejax.core import runner as core_runner
 from particlejax.lbm import lattice as L
 from particlejax.lbm import native
 
@@ -40,6 +41,13 @@ def _planes(state):
     return np.asarray(L.stack(state.f))
 
 
+def _runs_kernel(fn, *args):
+    """True when ``fn`` at ``args`` lowers to the kernel's FFI call: a backend that silently ran the XLA step
+    would pass every native-vs-XLA comparison.  Lowering traces without compiling (cheap), and reads the
+    program itself, so a jit cache hit cannot hide it as a trace-time counter could."""
+    return "particlejax_lbm_d2q9_" in jax.jit(fn).lower(*args).as_text()  # native.TARGETS: _f32 / _f64
+
+
 @pytest.fixture(scope="module", autouse=True)
 def _built():
     if not native.available():  # the CI image and this machine have g++: a missing one is a defect here
@@ -55,6 +63,7 @@ def test_native_equals_xla_cavity_with_obstacle_and_forcing(collision, dtype):
         kw = dict(wall_velocity=(0.1, 0.02), body_force=(1e-4, -2e-5), gravity=(0.0, -1e-4), collision=collision)
         ref = _run(lbm.make_params(0.7, **kw), state, 40)
         out = _run(lbm.make_params(0.7, backend="native", **kw), state, 40)
+        assert _runs_kernel(lambda s: lbm.step(s, lbm.make_params(0.7, backend="native", **kw)), state), "lbm.step ran the XLA step"
         multi = jax.jit(lambda s: native.advance(s, lbm.make_params(0.7, backend="native", **kw), 40))(state)
         assert out.f[0].dtype == jnp.dtype(dtype)
         assert np.abs(_planes(ref)).max() > 1e-2  # a flow, not a resting lattice
@@ -76,6 +85,25 @@ def test_native_equals_xla_periodic_forced_channel(dtype):
             ref = _run(lbm.make_params(0.9, body_force=(2e-5, 0.0)), state, 30)
             out = _run(lbm.make_params(0.9, body_force=(2e-5, 0.0), backend="auto"), state, 30)
             np.testing.assert_allclose(_planes(out), _planes(ref), rtol=0, atol=ATOL[dtype])
+            auto = lbm.make_params(0.9, body_force=(2e-5, 0.0), backend="auto")
+            assert _runs_kernel(lambda s: lbm.step(s, auto), state), "backend='auto' ran the XLA step"
+            assert not _runs_kernel(lambda s: lbm.step(s, lbm.make_params(0.9, body_force=(2e-5, 0.0))), state)
+
+
+@pytest.mark.parametrize("walled", [False, True])
+def test_native_equals_xla_with_gravity_alone(walled):
+    """Gravity without a body force still forces the flow (F = rho g): the kernel must not take its unforced path."""
+    with precision("float32"):
+        geo = _cavity() if walled else lbm.make_geometry((8, 16))
+        rng = np.random.default_rng(5)
+        shape = geo.solid.shape
+        state = lbm.init(geo, 1.0 + 0.01 * rng.standard_normal(shape), 0.01 * rng.standard_normal(shape + (2,)))
+        ref = _run(lbm.make_params(0.9, gravity=(1e-4, -2e-4)), state, 30)
+        out = _run(lbm.make_params(0.9, gravity=(1e-4, -2e-4), backend="native"), state, 30)
+        still = _run(lbm.make_params(0.9), state, 30)
+        # gravity moves the populations by ~30 steps x |g| (measured 2e-3 and 4e-3), 4e3 x the tolerance below
+        assert np.abs(_planes(ref) - _planes(still)).max() > 100 * ATOL["float32"]
+        np.testing.assert_allclose(_planes(out), _planes(ref), rtol=0, atol=ATOL["float32"])
 
 
 def test_native_equals_xla_on_a_lattice_big_enough_for_threads():
@@ -101,6 +129,8 @@ def test_runner_and_vmap_through_native():
         a = lbm.run(state, p_x, 20, save_every=10).state
         b = lbm.run(state, p_n, 20, save_every=10).state
         np.testing.assert_allclose(_planes(b), _planes(a), rtol=0, atol=ATOL["float32"])
+        # the runner's chunk program (what lbm.run compiles) holds the kernel
+        assert _runs_kernel(lambda s: core_runner._chunk(lbm.step, s, p_n, 2, 10), state), "lbm.run ran the XLA step"
 
         taus = jnp.array([0.6, 0.9, 1.3])
 
@@ -112,6 +142,7 @@ def test_runner_and_vmap_through_native():
 
         ke_n = jax.jit(jax.vmap(lambda t: final_ke(t, "native")))(taus)
         ke_x = jax.vmap(lambda t: final_ke(t, "xla"))(taus)
+        assert _runs_kernel(jax.vmap(lambda t: final_ke(t, "native")), taus), "vmap ran the XLA step"
         np.testing.assert_allclose(np.asarray(ke_n), np.asarray(ke_x), rtol=1e-5)
         assert len(set(np.round(np.asarray(ke_n), 9))) == 3  # the batch members differ
 
@@ -132,6 +163,7 @@ def test_grad_through_native_equals_xla_and_finite_differences():
         theta = jnp.array([0.8, 0.06, 2e-4])
         g_nat = np.asarray(jax.jit(jax.grad(lambda t: loss(t, "native")))(theta))
         g_xla = np.asarray(jax.jit(jax.grad(lambda t: loss(t, "xla")))(theta))
+        assert _runs_kernel(jax.grad(lambda t: loss(t, "native")), theta), "grad ran the XLA step"  # forward: the kernel
         f_nat = jax.jit(lambda t: loss(t, "native"))
         fd = []
         for k, h in enumerate((1e-5, 1e-6, 1e-7)):
