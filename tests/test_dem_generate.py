@@ -21,6 +21,30 @@ def test_random_packing_has_no_overlaps_and_stays_inside():
     assert np.all(pos - radii[:, None] >= 0) and np.all(pos + radii[:, None] <= 3)
 
 
+def test_periodic_random_packing_has_no_overlaps_across_the_boundary():
+    """Periodic: distances by the minimum image (without it 7 pairs of these overlap across the boundary)."""
+    radii = generate.radii_uniform(60, 0.1, 0.2, seed=2)
+    pos = generate.random_packing(radii, [0, 0], [3, 3], seed=3, periodic=True)
+    assert np.all(pos >= 0) and np.all(pos <= 3)
+    d = pos[:, None] - pos[None]
+    d -= 3.0 * np.round(d / 3.0)
+    d = np.linalg.norm(d, axis=-1) + np.eye(len(pos)) * 10
+    overlaps = np.sum(np.triu(d < radii[:, None] + radii[None] - 1e-12))
+    assert overlaps == 0, f"{overlaps} overlapping pairs"
+
+
+def test_hexagonal_lattice_has_six_neighbours_at_the_spacing():
+    spacing = 1.3
+    pos = generate.hexagonal_lattice([6, 5], spacing, origin=[0.0, 0.0])
+    assert pos.shape == (30, 2)
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(len(pos)) * 10 * spacing
+    assert d.min() == pytest.approx(spacing, rel=1e-12)
+    neighbours = np.sum(np.abs(d - spacing) < 1e-9, axis=1).reshape(6, 5)  # site (i, j) is row i * 5 + j
+    # interior sites (not in the first or last column or row) are fully surrounded
+    assert np.all(neighbours[1:-1, 1:-1] == 6), neighbours
+    assert neighbours.max() == 6
+
+
 def test_random_packing_refuses_an_impossible_box():
     with pytest.raises(ParameterError, match="could not place particle"):
         generate.random_packing(np.full(100, 0.5), [0, 0], [4, 4])
@@ -30,6 +54,18 @@ def test_lognormal_median_and_truncation():
     r = generate.radii_lognormal(20000, median=0.01, sigma=0.3, r_max=0.02, seed=0)
     assert r.max() <= 0.02
     assert abs(np.median(r) / 0.01 - 1) < 0.03
+    # both ends of the window are cut: the lower bound too (23 % of this lognormal lies below 0.008)
+    r = generate.radii_lognormal(5000, median=0.01, sigma=0.3, r_min=0.008, r_max=0.02, seed=1)
+    assert r.min() >= 0.008 and r.max() <= 0.02, (r.min(), r.max())
+
+
+def test_lognormal_spread_is_sigma():
+    """Untruncated, log r is normal(log median, sigma): exp(sigma^2 N) instead of exp(sigma N) kept the median."""
+    n, sigma = 20000, 0.3
+    log_r = np.log(generate.radii_lognormal(n, median=0.01, sigma=sigma, seed=2))
+    # standard errors: sigma / sqrt(2 n) = 0.0015 for the std, sigma / sqrt(n) = 0.0021 for the mean; 5 of them
+    assert abs(np.std(log_r, ddof=1) - sigma) < 5 * sigma / np.sqrt(2 * n), np.std(log_r, ddof=1)
+    assert abs(np.mean(log_r) - np.log(0.01)) < 5 * sigma / np.sqrt(n), np.mean(log_r)
 
 
 @pytest.mark.parametrize("sizes, passing", [

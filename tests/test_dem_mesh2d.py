@@ -191,6 +191,57 @@ def test_moving_polylines_conveyor_and_rotating_wall():
     assert np.allclose(vertices[:nb], belt.vertices + [u * n * 1e-3, 0.0], atol=2e-5)
 
 
+def test_floor_turning_about_a_far_centre_drags_a_disc_like_a_conveyor_plane():
+    """A straight floor turning at omega about a centre D below it: its surface moves at omega x (q - centre) =
+    (-omega D, omega x), a conveyor at u = -omega D where the disc rolls (x ~ 0.1).  The disc is dragged along +x to
+    v = u / 3, w = 2 u / (3 R) as on the plane wall moving at u (the sign of omega x arm decides the direction)."""
+    u, depth = 0.6, 100.0
+    floor = _floor(angular_velocity=-u / depth, centre=(0.0, -depth))
+    params = dem.LinearContact.create(normal_stiffness=1e4, shear_stiffness=2.5e3, normal_damping=0.5, friction=0.3,
+                                      shear_damping=0.5, gravity=(0.0, -G))
+    rest = R - MASS * G / 1e4
+    kw = dict(dt=1e-3, box=[8.0, 6.0], origin=[-4.0, -3.0])
+    n = 300
+    _, (_, v, w, count, _) = _trajectory(dem.init([[0.1, rest]], R, params, meshes=floor, **kw), params, n)
+    plane = dem.init([[0.1, rest]], R, params, walls=dem.make_walls([[0.0, 0.0]], [[0.0, 1.0]], [[u, 0.0]]), **kw)
+    _, (_, v_plane, w_plane) = _trajectory(plane, params, n)
+    assert np.all(np.asarray(count) == 1)
+    # The floor tilts by omega t (1.8e-3 rad at the end): gravity along it changes v by at most g |omega| t^2 / 2 =
+    # 2.6e-3 (w by that / R); measured 1.8e-3 and 3.5e-3.  The wrong sign of omega x arm gives v = -u / 3.
+    dv = np.abs(np.asarray(v)[:, 0, 0] - np.asarray(v_plane)[:, 0, 0]).max()
+    assert dv < 3e-3, dv
+    assert np.abs(np.asarray(w) - np.asarray(w_plane)).max() < 3e-3 / R
+    assert float(v[-1, 0, 0]) == pytest.approx(u / 3.0, rel=0.02)
+    assert float(w[-1, 0]) == pytest.approx(2.0 * u / (3.0 * R), rel=0.02)
+
+
+def test_disc_rolling_down_a_tilted_polyline_keeps_its_shear_spring_across_vertices():
+    """Rolling down a 20 degree slope the contact carries friction m g sin(theta) / 3 in the shear spring (disc:
+    a = 2/3 g sin(theta)); crossing the vertex at s = -0.5 the spring passes to the next segment, so the trajectory is
+    the tilted plane's.  Restarting the spring at zero there slips the disc: x off by 1.4e-4, v by 7e-3."""
+    theta = np.deg2rad(20.0)
+    wall, normal = _tilted(theta, segments=8)  # vertices every 0.5 along the slope
+    tangent = np.array([np.cos(theta), np.sin(theta)])
+    params = dem.LinearContact.create(normal_stiffness=1e4, shear_stiffness=2.5e3, normal_damping=0.5,
+                                      shear_damping=0.2, friction=0.4, gravity=(0.0, -G))
+    start = -0.3 * tangent + (R - MASS * G * np.cos(theta) / 1e4) * normal  # at rest on the slope
+    kw = dict(dt=1e-3, box=[8.0, 8.0], origin=[-4.0, -4.0])
+    n = 600
+    _, (x_mesh, v_mesh, w_mesh, count, _) = _trajectory(dem.init(start[None], R, params, meshes=wall, **kw), params, n)
+    _, (x_plane, v_plane, w_plane) = _trajectory(
+        dem.init(start[None], R, params, walls=dem.make_walls([[0.0, 0.0]], [normal]), **kw), params, n)
+    assert np.all(np.asarray(count) == 1)
+    assert float(np.asarray(x_mesh)[-1, 0] @ tangent) < -0.6  # rolled over the vertex at s = -0.5
+    # tolerances of the flat floor test above (float32 rounding; measured 1e-7, 4e-6 and 1.4e-6)
+    dx, dv, dw = (float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+                  for a, b in ((x_mesh, x_plane), (v_mesh, v_plane), (w_mesh, w_plane)))
+    assert dx < 2e-5 and dv < 2e-4 and dw < 5e-4, (dx, dv, dw)
+    # rolling without slip from rest (friction 0.4 > tan(theta) / 3): v = -2/3 g sin(theta) t, w = -v / R
+    a_t = 2.0 / 3.0 * G * np.sin(theta) * n * 1e-3
+    assert float(np.asarray(v_mesh)[-1, 0] @ tangent) == pytest.approx(-a_t, rel=2e-3)
+    assert float(w_mesh[-1, 0]) == pytest.approx(a_t / R, rel=2e-3)
+
+
 def test_spin_down_on_a_polyline_floor_matches_the_plane_and_the_moment_cap():
     """rrlinear on a polyline: a disc spinning on a frictionless floor (on a shared vertex) decelerates at the cap
     mu_r R m g / I = 2 mu_r g / R, as on the plane wall."""
