@@ -14,7 +14,7 @@ from particlejax import dem
 from particlejax.core import ParameterError
 from particlejax.core.precision import precision
 from particlejax.core.runner import rollout, run
-from particlejax.dem.bonds import section
+from particlejax.dem.bonds import bond_forces, section
 from particlejax.dem.step import compute_forces
 
 R = 0.5
@@ -137,6 +137,24 @@ def test_shear_of_a_bonded_pair(dim):
         np.testing.assert_allclose(t1, K_S * area * delta * R, rtol=1e-4)  # arm R (1e-4: the arm tilts by delta / L)
 
 
+@pytest.mark.parametrize("dim, axis, mode", [(2, None, 1), (3, 2, 1), (3, 0, 2)], ids=["bend-2d", "bend-3d", "twist-3d"])
+def test_a_bond_breaks_under_a_moment_at_the_analytic_rotation(dim, axis, mode):
+    """Opposite spins omega, no force: at theta = 2 omega k dt the bending stress k_n I theta R_b / I (spin about z)
+    reaches sigma_c, or in 3D the twisting stress k_s J theta R_b / J (spin about the bond axis x) reaches tau_c.
+    Every other breakage test pulls or shears: the moment terms of both criteria were never exercised."""
+    with precision("float64"):
+        params = _params(dim)
+        r_b = float(section(params.bond, jnp.asarray(R), jnp.asarray(R), dim)[0])
+        strength, stiffness, omega = (SIGMA_C, K_N, 0.09) if mode == 1 else (TAU_C, K_S, 0.33)  # 1111 or 1136 steps < STEPS
+        spin = omega * np.eye(3)[axis] if dim == 3 else omega
+        out = _advance(_pair(dim, params, [0.0] * dim, -spin, spin), params)
+        b = out.bonds
+        assert int(b.broken_mode[0]) == mode, f"expected broken_mode {mode}, got {int(b.broken_mode[0])}"
+        # the stress grows by stiffness * 2 omega dt * R_b per step: the first step at or past the strength
+        steps = strength / (stiffness * 2 * omega * DT * r_b)
+        assert abs(int(b.broken_step[0]) - steps) <= 1, (int(b.broken_step[0]), steps)
+
+
 def test_shear_failure_at_the_shear_strength():
     with precision("float64"):
         params = _params(2, tensile=np.inf, shear=TAU_C)
@@ -252,13 +270,18 @@ def test_bond_stiffness_gradients_match_finite_differences():
 
 def test_a_3d_bond_turned_rigidly_about_its_axis_carries_its_shear_load_round():
     """The stored shear force was only projected onto the tangent plane: a pair sheared along +y and then turned
-    rigidly by 90 degrees about the bond axis kept its force along +y (PFC's twirl turns it to +z)."""
+    rigidly by 90 degrees about the bond axis kept its force along +y (PFC's twirl turns it to +z).  The stored
+    bending moment (here bent about +z) turns with it, to -y."""
     with precision("float64"):
         params = _params(3, tensile=np.inf, shear=np.inf)
-        state = _pair(3, params, [0.0, 0.1, 0.0])  # both fixed: particle 2 slides along +y
+        # both fixed: particle 2 slides along +y, and opposite spins about z (no relative surface motion) bend the bond
+        bend_spin = np.array([0.0, 0.0, 1e-2])
+        state = _pair(3, params, [0.0, 0.1, 0.0], spin_1=-bend_spin, spin_2=bend_spin)
         state = jax.jit(lambda s: dem.step.advance(s, params, 100))(state)
         shear = np.asarray(state.bonds.shear_force[:, 0])
         assert shear[1] > 0 and abs(shear[2]) < 1e-12 * shear[1]
+        bend = np.asarray(state.bonds.bend_moment[:, 0])
+        assert bend[2] > 0 and np.all(np.abs(bend[:2]) < 1e-12 * bend[2])
         axis = np.array(state.position[1] - state.position[0])
         axis /= np.linalg.norm(axis)
         spin = 10.0  # rad/s about the axis
@@ -270,6 +293,54 @@ def test_a_3d_bond_turned_rigidly_about_its_axis_carries_its_shear_load_round():
         angle = n_turn * DT * spin  # the turn the pair made
         expected = np.linalg.norm(shear) * np.array([0.0, np.cos(angle), np.sin(angle)])
         np.testing.assert_allclose(turned, expected, atol=1e-4 * np.linalg.norm(shear))
+        # +z turned by +angle about x is (0, -sin, cos); no relative spin in the turn, so no new bending increment
+        expected = np.linalg.norm(bend) * np.array([0.0, -np.sin(angle), np.cos(angle)])
+        np.testing.assert_allclose(np.asarray(state.bonds.bend_moment[:, 0]), expected, atol=1e-4 * np.linalg.norm(bend))
+
+
+def _turn_bond(state, bond, n, positions=None):
+    """n force passes of bond_forces alone (no motion integrated), the bonds carried from each to the next; the
+    position of particle 2 at pass i is positions(i) when given.  Cheaper to compile than dem.step."""
+    def one(i, bonds):
+        s = dataclasses.replace(state, bonds=bonds)
+        if positions is not None:
+            s = dataclasses.replace(s, position=s.position.at[1].set(positions(i)))
+        return bond_forces(s, bond)[2]
+
+    return jax.jit(lambda b: jax.lax.fori_loop(1, n + 1, one, b))(state.bonds)
+
+
+def test_a_3d_bond_shear_turns_by_the_mean_spin_of_the_pair_about_its_axis():
+    """Only particle 2 spins about the bond axis: the stored shear turns by the pair's mean spin (module doc,
+    PFC's twirl), i.e. half of particle 2's turn -- not by particle 1's spin alone (0) nor by particle 2's (all)."""
+    with precision("float64"):
+        params = _params(3, tensile=np.inf, shear=np.inf)
+        state = _at_rest(_pair(3, params, [0.0, 0.0, 0.0]))
+        load = 1.0
+        loaded = dataclasses.replace(state.bonds, shear_force=state.bonds.shear_force.at[1, 0].set(load))  # along +y
+        state = dataclasses.replace(state, bonds=loaded,
+                                    angular_velocity=jnp.asarray([[0.0, 0.0, 0.0], [100.0, 0.0, 0.0]]))  # axis x
+        n_turn = 1571  # particle 2 turns by 100 rad/s * n_turn * DT = pi / 2
+        turned = np.asarray(_turn_bond(state, params.bond, n_turn).shear_force[:, 0])
+        half = 0.5 * 100.0 * n_turn * DT
+        # spin about the axis moves no contact point (arms along it): the shear is only turned, exactly per step
+        np.testing.assert_allclose(turned, load * np.array([0.0, np.cos(half), np.sin(half)]), atol=1e-9 * load)
+
+
+def test_a_2d_bond_turned_rigidly_by_a_large_angle_keeps_its_shear_magnitude():
+    """The stored shear is rotated into each new tangent direction with its magnitude kept: a projection alone
+    shrinks it by cos(dphi) per pass (4 % over 30 passes of 3 degrees).  Particle 2 is carried round particle 1
+    by 90 degrees at rest: no relative surface motion, as in a rigid turn, so no increment either."""
+    with precision("float64"):
+        params = _params(2, tensile=np.inf, shear=np.inf)
+        state = _at_rest(_pair(2, params, [0.0, 0.0]))
+        load = 1.0
+        loaded = dataclasses.replace(state.bonds, shear_force=state.bonds.shear_force.at[1, 0].set(load))  # along +y
+        state = dataclasses.replace(state, bonds=loaded)
+        n, step = 30, 0.5 * np.pi / 30
+        turned = _turn_bond(state, params.bond, n, lambda i: 2 * R * jnp.stack([jnp.cos(i * step), jnp.sin(i * step)]))
+        # +y (the tangent at normal +x) turned by 90 degrees is -x, of the same magnitude (to rounding)
+        np.testing.assert_allclose(np.asarray(turned.shear_force[:, 0]), [-load, 0.0], atol=1e-9 * load)
 
 
 def test_bond_pairs_must_be_distinct_whole_indices():

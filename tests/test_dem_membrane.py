@@ -208,6 +208,22 @@ def test_membrane_bonds_do_not_break_and_are_soft(confined):
     assert stretched.any()
     np.testing.assert_allclose(np.asarray(loads["normal_force"])[stretched],
                                float(m.stiffness_scale) * np.asarray(plain["normal_force"])[stretched], rtol=1e-5)
+    # the shear and bending stiffnesses too: the right chain's nodes slide across the chain (x) and spin, in
+    # alternate senses; from zero stored loads the shear and bending moment are this pass's increments alone
+    b = pulled.bonds
+    quiet = dataclasses.replace(pulled, bonds=dataclasses.replace(b, shear_force=jnp.zeros_like(b.shear_force),
+                                                                  bend_moment=jnp.zeros_like(b.bend_moment)))
+    sense = (-1.0) ** np.arange(right.size)
+    velocity = jnp.zeros_like(state.position).at[right, 0].set(1e-2 * sense)
+    spin = jnp.zeros(state.n_particles).at[right].set(1e-1 * sense)
+    loads = bond_loads(quiet, params.bond, velocity=velocity, spin=spin)
+    plain = bond_loads(dataclasses.replace(quiet, membrane=None), params.bond, velocity=velocity, spin=spin)
+    for name in ("shear_force", "bend_moment"):
+        moved = mask & np.any(np.abs(np.asarray(plain[name])) > 0, axis=0)
+        assert moved.any(), name
+        # the same products in another order: float32 rounding, ~1e-7
+        scaled = float(m.stiffness_scale) * np.asarray(plain[name])[:, moved]
+        np.testing.assert_allclose(np.asarray(loads[name])[:, moved], scaled, rtol=1e-5, err_msg=name)
 
 
 def test_grad_of_membrane_deflection_wrt_pressure_matches_fd():
