@@ -59,6 +59,25 @@ def test_gravity_along_a_periodic_axis_has_no_potential():
             np.testing.assert_allclose(float(total_energy(s, params)), kinetic + internal, rtol=1e-12, atol=1e-12)
 
 
+def test_gravity_across_a_periodic_axis_keeps_its_potential():
+    # a channel periodic in x with walls in y: the driving x component has no potential, the y component does (-m g_y y);
+    # dropping the whole potential as soon as any axis was periodic passed the fully periodic test above
+    with precision("float64"):
+        n, side, g = 10, 1.0, np.array([2.0, -9.81])
+        scene = Scene(side / n, 2, h_factor=1.3, kernel="wendland", periodic=(True, False), domain=([0, 0], [side, side]))
+        scene.add_fluid_block([0, 0], [side, 0.5 * side]).add_tank([0, 0], [side, side])
+        state, params = scene.build(sound_speed=20.0, reference_density=1.0, alpha=0.1, gravity=g.tolist(), dt=0.0015,
+                                    expected_max_velocity=1.0)
+        nf = state.config.n_fluid
+        m = np.asarray(state.mass[:nf])
+        x = np.asarray(state.position[:nf])  # the coordinates total_energy's potential uses (world minus a constant)
+        state = replace(state, velocity=state.velocity.at[:nf].set(np.stack([0.5 + 0.2 * x[:, 1], 0.1 * x[:, 0]], -1)))
+        kinetic = 0.5 * np.sum(m * np.sum(np.asarray(state.velocity[:nf]) ** 2, -1))
+        internal = float(np.sum(m * np.asarray(internal_energy(state.density[:nf], params, state.config))))
+        potential = -np.sum(m * g[1] * x[:, 1])  # the y axis only; nearly all of the total here (5.0 of 5.13)
+        np.testing.assert_allclose(float(total_energy(state, params)), kinetic + internal + potential, rtol=1e-12)
+
+
 def test_artificial_viscosity_acts_on_approaching_pairs_only():
     # Monaghan's Pi_ab is zero where v_ab . r_ab >= 0: a block expanding uniformly (every pair separating) must step
     # exactly as without it, a contracting one must not (a mutation applying it to receding pairs passed every

@@ -106,6 +106,25 @@ def test_impact_beyond_the_sound_speed_is_caught_naming_the_particle(block_at_wa
         run(step, state, params, 400, save_every=100)
 
 
+def test_closest_wall_keeps_the_closest_approach_after_the_fluid_leaves():
+    """closest_wall is the running minimum over the steps (a particle that touched a wall within a chunk and left
+    again is still caught); kept as the current distance, it forgot the approach once the fluid moved away."""
+    sc = Scene(0.05, 2, h_factor=1.3)  # block_at_wall's box and block size, the block one dx from the left wall
+    sc.add_fluid_block([0.0, 0.1], [0.3, 0.4], velocity=[1.0, 0.0]).add_tank([0, 0], [1, 1], open_top=False)
+    state, params = sc.build(sound_speed=10.0, reference_density=1000.0, alpha=0.1, dt=0.25 * 0.065 / 10.0,
+                             expected_max_velocity=1.0)
+    dx = state.config.dx
+    start = np.asarray(state.closest_wall)
+    touching = np.isfinite(start)
+    assert touching.sum() >= 6 and np.allclose(start.min(), dx)  # the first column, dx from the first wall layer
+    res = run(step, state, params, 400, save_every=100)  # moving right at 1 m/s: 0.65 m in the 400 steps
+    assert np.all(np.asarray(res.state.closest_wall) <= start)
+    # ... while the same particles are now far from every wall particle (their current distance is not that minimum)
+    nf, x = state.config.n_fluid, np.asarray(res.state.position)
+    now = np.min(np.linalg.norm(x[:nf][touching, None] - x[None, nf:], axis=-1), 1)
+    assert np.all(now > 2 * dx), now / dx
+
+
 def test_a_density_at_or_below_zero_fails_the_health_check_naming_the_particle(block_at_wall):
     """A negative density is finite (its Tait pressure a finite tension), so the NaN check missed it: delta = 2 drove
     densities negative and the run went on. It is a pass/fail health entry now."""
@@ -113,6 +132,8 @@ def test_a_density_at_or_below_zero_fails_the_health_check_naming_the_particle(b
     assert np.all(np.isfinite(np.asarray(state.health()["positive_density"])))
     bad = replace(state, density=state.density.at[5].set(-3.0))
     assert not np.isfinite(np.asarray(bad.health()["positive_density"])[5])
+    zero = replace(state, density=state.density.at[5].set(0.0))  # "at or below": exactly 0 too (1/rho in the forces)
+    assert not np.isfinite(np.asarray(zero.health()["positive_density"])[5])
     assert bad.locate_nonfinite("positive_density").startswith("(fluid particle 5 at ")
     assert "has density -3" in bad.locate_nonfinite("positive_density")
     with pytest.raises(SimulationError, match=r"initial state fails the positive_density check \(fluid particle 5 at"):

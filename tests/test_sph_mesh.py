@@ -31,6 +31,11 @@ def test_box_mesh_gives_the_lattice_shell_and_carves_the_fluid():
     assert len(sc._fluid[0]) == n_fluid - 8**3  # the fluid inside the box was removed, nothing else
     walls = sc._walls[-1]
     assert np.all(np.abs(walls[:, :2] - 0.5) < 0.2) and np.all((walls[:, 2] > 0) & (walls[:, 2] < 0.4))
+    # scale multiplies the vertices before the shift: half the extents scaled by 2 is the same box
+    half = Scene(dx, 3, h_factor=1.3).add_obstacle_mesh(trimesh.creation.box(extents=[0.2, 0.2, 0.2]), scale=2.0,
+                                                        translate=[0.5, 0.5, 0.2])
+    assert half.last_obstacle_count == sc.last_obstacle_count
+    np.testing.assert_allclose(np.sort(half._walls[-1], 0), np.sort(walls, 0), atol=1e-9)
 
 
 def test_sphere_mesh_shell_volume_and_file_round_trip(tmp_path):
@@ -67,6 +72,13 @@ def test_open_mesh_needs_a_thickness_and_gets_a_slab():
     assert np.all(np.hypot(edge, walls[:, 2] - 0.5) < 0.2) and (~over).sum() > 0
     with pytest.raises(ParameterError, match="dim == 3"):
         Scene(0.1, 2).add_obstacle_mesh(plate, thickness=0.4)
+    # carving: an open mesh has no inside, so only the dx/2 rule removes fluid -- here the 4 plate layers' lattice
+    # points, which the fluid block's lattice shares (the rows at dx from the slab stay)
+    sc = Scene(0.1, 3).add_fluid_block([0, 0, 0], [1, 1, 1])
+    sc.add_obstacle_mesh(plate, thickness=0.4)
+    fluid = sc._fluid[0]
+    assert len(fluid) == 10 * 10 * (10 - 4)
+    assert np.all(np.abs(fluid[:, 2] - 0.5) > 0.2)
 
 
 def test_submerged_mesh_obstacle_feels_the_buoyancy_and_holds_the_fluid_out():
@@ -76,7 +88,9 @@ def test_submerged_mesh_obstacle_feels_the_buoyancy_and_holds_the_fluid_out():
     # at this resolution (verification hydrostatic_3d) and the cube is 4 particles on a side; measured +0.8%
     # after 200 steps and -3.1% in the hydrostatic start (before the first step relaxes the lattice).
     import jax
+    import jax.numpy as jnp
 
+    from particlejax.core import replace
     from particlejax.core.runner import advance as advance_steps
     from particlejax.sph import step
     from particlejax.sph.model import wall_force
@@ -93,8 +107,14 @@ def test_submerged_mesh_obstacle_feels_the_buoyancy_and_holds_the_fluid_out():
     cube[: state.config.n_fluid] = False
     assert cube.sum() == 4**3
     buoyancy = 1000.0 * g * 0.4**3
+    # closest_wall is a running minimum, from the build's (XLA) pass: restart it so the check below sees the steps'
+    state = replace(state, closest_wall=jnp.full_like(state.closest_wall, jnp.inf))
     state = jax.jit(lambda s, p: advance_steps(step, s, p, 200))(state, params)
     f = np.asarray(wall_force(state, params, cube))
     assert abs(f[2] / buoyancy - 1.0) < 0.03, f
     assert np.all(np.abs(f[:2]) < 1e-3 * buoyancy), f  # symmetric: no net sideways force
-    assert float(np.min(np.asarray(state.closest_wall))) > 0.9 * dx  # nothing crossed into the shell (or the tank)
+    closest = np.asarray(state.closest_wall)
+    assert float(np.min(closest)) > 0.9 * dx  # nothing crossed into the shell (or the tank)
+    # ... and the distance was measured (inf, a pass that never saw a wall particle, passed the check above): the rows
+    # next to the walls start one dx from them and settle onto the floor
+    assert float(np.min(closest)) < 1.5 * dx, float(np.min(closest)) / dx
