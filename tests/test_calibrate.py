@@ -22,15 +22,17 @@ def test_transforms_round_trip_and_stay_inside_bounds():
         spaces.Parameter("mu", 0.0, 2.0, "logit"),
         spaces.Parameter("g", 1e3, 1e6, "log_logit"),
         spaces.Parameter("x", -1.0, 1.0, "linear"),
+        spaces.Parameter("e", 0.5, 2.0, "logit"),  # low != 0: the logit maps (x - low) / (high - low)
     ])
-    values = {"k": 2e4, "mu": 0.4, "g": 5e4, "x": 0.25}
+    values = {"k": 2e4, "mu": 0.4, "g": 5e4, "x": 0.25, "e": 0.8}
     with precision("float64"):
         z = space.inverse(values)
         back = space.forward(z)
         for k, v in values.items():
             assert float(back[k]) == pytest.approx(v, rel=1e-12)
-        extreme = space.forward(jnp.array([[60.0, 60.0, 60.0, 0.0], [-60.0, -60.0, -60.0, 0.0]]))
+        extreme = space.forward(jnp.array([[60.0, 60.0, 60.0, 0.0, 60.0], [-60.0, -60.0, -60.0, 0.0, -60.0]]))
     assert np.all(np.asarray(extreme["mu"]) <= 2.0) and np.all(np.asarray(extreme["mu"]) >= 0.0)
+    assert np.all(np.asarray(extreme["e"]) <= 2.0) and np.all(np.asarray(extreme["e"]) >= 0.5)
     assert np.all(np.asarray(extreme["g"]) <= 1e6 * (1 + 1e-12)) and np.all(np.asarray(extreme["g"]) >= 1e3 * (1 - 1e-12))
     assert np.all(np.asarray(extreme["k"]) > 0)
 
@@ -127,8 +129,16 @@ def test_csv_target_round_trip_with_units_and_resampling(tmp_path):
     # linear interpolation of a parabola at a midpoint: exact chord value
     assert h.resample([0.05])[0] == pytest.approx(0.5 * (0.0 + 0.01))
     assert float(targets.interpolate(jnp.asarray(x), jnp.asarray(x**2), 0.05)) == pytest.approx(0.005, rel=1e-6)
-    with pytest.raises(ParameterError, match="range"):
-        h.resample([1.5])
+    for outside in (1.5, -0.5):  # above and below the target's x range [0, 1]
+        with pytest.raises(ParameterError, match="range"):
+            h.resample([outside])
+    # y= picks a column by name (not the first one); the default is the second column of the file
+    speed = targets.load_csv(path, y="speed")
+    assert (speed.y_name, speed.y_unit) == ("speed", "m/s")
+    np.testing.assert_allclose(speed.y, 2 * x, rtol=1e-12)
+    assert targets.load_csv(path).y_name == "height"
+    with pytest.raises(ParameterError, match=r"column y must be one of \['height', 'speed'\]; got 'velocity'"):
+        targets.load_csv(path, y="velocity")
     with pytest.raises(ParameterError, match="does not exist"):
         targets.load_csv(tmp_path / "missing.csv")
     with pytest.raises(ParameterError, match="increasing"):
@@ -146,6 +156,10 @@ def test_losses_match_hand_computed_values():
     total = losses.multi_curve_loss({"a": p, "b": p}, {"a": targets.TargetCurve([0, 1, 2], [1, 1, 2]), "b": targets.TargetCurve([0, 1, 2], [1, 1, 2])},
                                     {"a": 1.0, "b": 0.5}, kind="mse")
     assert float(total) == pytest.approx(1.5 * 5 / 3)
+    # per-point target weights: w = [1, 0, 1] drops the middle point (unweighted these are 2/3 and 5/3)
+    weighted = targets.TargetCurve([0, 1, 2], [1, 1, 2], weight=[1.0, 0.0, 1.0])
+    assert float(losses.curve_loss(jnp.linspace(0, 2, 5), jnp.linspace(0, 2, 5) + 1, weighted)) == pytest.approx((0 + 1) / 2)
+    assert float(losses.multi_curve_loss({"a": p}, {"a": weighted}, kind="mse")) == pytest.approx((0 + 4) / 2)
 
 
 @pytest.mark.parametrize("method", ["lbfgs", "adam"])
@@ -457,6 +471,8 @@ def test_curve_loss_refuses_to_extrapolate_a_concrete_simulated_x():
     curve = targets.TargetCurve(np.array([0.0, 1.0, 2.0]), np.array([1.0, 1.0, 2.0]))
     with pytest.raises(ParameterError, match=r"x_sim\) range \[0, 1\] must cover the target x range \[0, 2\]"):
         losses.curve_loss(jnp.linspace(0, 1, 5), jnp.ones(5), curve)
+    with pytest.raises(ParameterError, match=r"x_sim\) range \[0.5, 2\] must cover the target x range \[0, 2\]"):
+        losses.curve_loss(jnp.linspace(0.5, 2, 5), jnp.ones(5), curve)  # short at the lower end
     with pytest.raises(ParameterError, match=r"x_sim\) must be increasing; it decreases at index 2"):
         losses.curve_loss(jnp.array([0.0, 1.5, 1.0, 2.0]), jnp.ones(4), curve)
     # float32 rounding of the end point is no extrapolation; traced x_sim is not checked

@@ -31,6 +31,12 @@ def test_designs_cover_the_space_as_specified():
     assert sorted(np.floor(v * 16).astype(int)) == list(range(16))
     sob = sweep.design_points(SPACE, "sobol", 32)
     assert np.all((sob["restitution"] >= 0.3) & (sob["restitution"] <= 0.95))
+    assert np.all((sob["normal_stiffness"] >= 5e3) & (sob["normal_stiffness"] <= 1e5))
+    # a scrambled Sobol net of 2^5 points: one point in each of the 32 strata of every axis (a uniform draw is not)
+    u = (sob["restitution"] - 0.3) / 0.65
+    assert sorted(np.floor(u * 32).astype(int)) == list(range(32))
+    v = np.log(sob["normal_stiffness"] / 5e3) / np.log(20.0)
+    assert sorted(np.floor(v * 32).astype(int)) == list(range(32))
     with pytest.raises(ParameterError, match="design"):
         sweep.design_points(SPACE, "random", 4)
 

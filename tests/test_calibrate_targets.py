@@ -82,6 +82,8 @@ def test_target_curve_refuses_bad_weights_and_non_numeric_data():
         targets.TargetCurve(x, y, weight=[0.0, 0.0, 0.0])  # the curve loss was 0/0 = NaN
     with pytest.raises(ParameterError, match=r"target weight must be a scalar or of the shape of x \(3,\); got shape \(2,\)"):
         targets.TargetCurve(x, y, weight=[1.0, 2.0])  # was numpy's raw broadcast error
+    with pytest.raises(ParameterError, match=r"target weights must be finite and >= 0"):
+        targets.TargetCurve(x, y, weight=[1.0, -1.0, 1.0])  # a negative weight makes the weighted loss negative
     for kw, match in [(dict(x=["a", "b"], y=[1.0, 2.0]), r"target curve x must be numbers; got \['a', 'b'\]"),
                       (dict(x=x, y=["a", 1.0, 2.0]), r"target curve y must be numbers"),
                       (dict(x=x, y=y, weight="w"), r"target weight must be numbers; got 'w'")]:

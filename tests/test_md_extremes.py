@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from particlejax import md
-from particlejax.core import ParameterError, SimulationError
+from particlejax.core import ParameterError, SimulationError, replace
 from particlejax.core.runner import run
 from particlejax.md import verification
 
@@ -37,6 +37,12 @@ def test_overlapping_atoms_are_refused_at_init_naming_the_pair():
         md.init(pos, BOX, _params(0.005), kT=1.0)
     with pytest.raises(ParameterError, match="min_separation"):
         md.init(POS, BOX, _params(0.005), kT=1.0, min_separation=-1.0)
+    # the check is in units of sigma: 0.3 apart with sigma = 2 is 0.15 sigma (a lattice scaled by sigma)
+    wide = md.MDParams.create(md.LennardJones.create(sigma=2.0), dt=0.005, cutoff=md.Cutoff(5.0, "truncate"))
+    pos = 2.0 * POS
+    pos[5] = pos[17] + np.array([0.3, 0.0, 0.0])
+    with pytest.raises(ParameterError, match=r"are 0.3 apart = 0.15 sigma \(sigma_ab = 2\)"):
+        md.init(pos, 2.0 * BOX, wide, kT=1.0)
 
 
 def test_overlap_below_the_check_is_a_caught_blowup_not_garbage():
@@ -84,8 +90,6 @@ def test_energy_check_is_off_for_thermostats_and_can_be_reset_or_disabled():
     # Editing velocities on purpose: reset the reference, the check starts again from zero drift.
     nve = _params(0.005)
     state = md.init(POS, BOX, nve, kT=1.0)
-    from particlejax.core import replace
-
     hotter = replace(state, velocity=2.0 * state.velocity)
     assert float(md.energy_drift(hotter)) > 0.1
     assert float(md.energy_drift(md.reset_energy_reference(hotter))) == pytest.approx(0.0, abs=1e-6)
@@ -94,6 +98,18 @@ def test_energy_check_is_off_for_thermostats_and_can_be_reset_or_disabled():
 # ---------------------------------------------------------------- input checks (108 atoms, brute-force pairs)
 POS108, BOX108 = md.fcc_lattice(3, 0.8442)
 N108 = len(POS108)
+
+
+def test_the_default_energy_drift_limit_is_five_percent():
+    # Velocities scaled by f move E by (f^2 - 1) KE0 / (KE0 + |PE0|): 0.038 for f = 1.1, 0.079 for f = 1.2
+    # (108 atoms, kT = 1), so the default limit 0.05 lies between them with a margin of > 0.01 either side.
+    params = md.MDParams.create(md.LennardJones.create(), dt=0.005, cutoff=md.Cutoff(2.5, "truncate"))
+    state = md.init(POS108, BOX108, params, kT=1.0, skin=None)
+    assert state.max_energy_drift == 0.05
+    warmer, hotter = (replace(state, velocity=f * state.velocity) for f in (1.1, 1.2))
+    assert 0.03 < float(md.energy_drift(warmer)) < 0.045 and 0.07 < float(md.energy_drift(hotter)) < 0.09
+    assert float(warmer.health()["energy_conservation"]) == 0.0  # within the limit
+    assert np.isnan(float(hotter.health()["energy_conservation"]))  # the flag the runner stops on
 
 
 def test_saved_observables_include_the_tail_correction():
@@ -266,7 +282,7 @@ def test_non_finite_or_misshapen_inputs_are_refused_naming_the_parameter():
     for n in (np.nan, np.inf):
         with pytest.raises(ParameterError, match=r"n \(repulsive exponent\) must be finite"):
             md.Mie.create(n=n)
-    for r_max in (0.0, -1.0):
+    for r_max in (0.0, -1.0, 0.5 * BOX108[0] + 1e-3):  # the minimum image counts pairs up to box/2 only
         with pytest.raises(ParameterError, match=r"r_max must be in \(0, box/2 = 2.519"):
             md.radial_distribution(POS108, BOX108, r_max)
     from particlejax.core.neighbors import neighbor_list
