@@ -174,8 +174,13 @@ def test_many_steps_in_one_call_equal_single_steps_bit_for_bit(dim, switches):
         assert float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) <= 1e-5 * scale
     # the XLA backend's advance is the scan of its step; bad counts are refused, naming n_steps
     xla_state = _with_backend(state, "xla")
+    xla_roll = jax.jit(lambda s, k: jax.lax.fori_loop(0, k, lambda _, x: dem.step(x, params), s))  # k traced: one compile
     np.testing.assert_array_equal(np.asarray(jax.jit(lambda s: dem.step.advance(s, params, 3))(xla_state).position),
-                                  np.asarray(_roll(xla_state, params, 3).position))
+                                  np.asarray(xla_roll(xla_state, 3).position))
+    # and the kernel's n steps are the XLA step's (with the moving wall; in the last case frictionless
+    # walls and pairs without rotation): F32 tolerances, measured 20-80x below them after 100 steps
+    # (positions <= 6e-7, velocities <= 1.5e-5, histories <= 2.3e-5; chaos needs ~300 steps)
+    _assert_close(xla_roll(xla_state, n), out, F32)
     assert dem.step.advance(state, params, 0) is state
     with pytest.raises(ParameterError, match="n_steps"):
         dem.step.advance(state, params, -1)
@@ -224,7 +229,10 @@ def test_native_equals_xla_float64(dim, contact, damping, predict):
         state, params = _scene(dim=dim, side=4 if dim == 3 else 6, contact=contact, damping=damping, predict=predict,
                                fixed=True)
         ref = _roll(state, params, 150)
+        native.profile(reset=True)
         out = _roll(_with_backend(state, "native"), params, 150)
+        # the kernel ran every step (a silent fallback to the XLA step would match trivially)
+        assert native.profile()["calls"] == 150
         assert out.position.dtype == jnp.float64
         # the fixed particle keeps its prescribed velocity
         assert np.array_equal(np.asarray(out.velocity[0]), np.asarray(state.velocity[0]))
@@ -422,7 +430,9 @@ def test_native_vmap_over_params_equals_loop():
     batched = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (3,) + jnp.shape(v)), params)
     batched = dataclasses.replace(batched, friction=frictions)
     go = jax.jit(lambda s, p: jax.lax.fori_loop(0, 120, lambda _, x: dem.step(x, p), s))
+    native.profile(reset=True)
     out = jax.vmap(go, in_axes=(None, 0))(state, batched)
+    assert native.profile()["calls"] == 3 * 120, "the kernel steps each member (not the XLA step)"
     for b in range(3):
         one = go(state, dataclasses.replace(params, friction=frictions[b]))
         np.testing.assert_array_equal(np.asarray(out.position[b]), np.asarray(one.position))

@@ -151,3 +151,25 @@ def test_hertz_critical_time_step_bounds_a_stiff_rolling_spring():
                                    walls=floor)
         assert dem.timestep.clump_critical_time_step(dimer, stiff, rho) < 0.3 * dem.timestep.clump_critical_time_step(
             loose, gentle, rho)
+
+
+def test_rolling_resistance_does_not_resist_twisting():
+    """rrlinear resists the bend rotation only (its tangent-plane part): a sphere resting on a floor and
+    spinning about the floor normal feels no rolling moment and keeps its spin, while its neighbour
+    rolling in place about a tangent axis (the control: the resistance is on) spins down."""
+    with precision("float64"):
+        radius, density, k_n, g = 0.01, 2500.0, 1.0e5, 9.81
+        mass = density * 4.0 / 3.0 * math.pi * radius**3
+        contact = dem.LinearContact.create(normal_stiffness=k_n, shear_stiffness=2.0 / 7.0 * k_n, normal_damping=0.5,
+                                           gravity=(0.0, 0.0, -g))
+        params = dem.DEMParams(contact, rolling=dem.RollingResistance.create(0.1))
+        walls = dem.make_walls([[0.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])
+        z = radius - mass * g / k_n  # resting overlap
+        state = dem.init([[0.0, 0.0, z], [0.1, 0.0, z]], radius, params, dt=5e-5, density=density, walls=walls,
+                         angular_velocity=[[0.0, 0.0, 5.0], [0.0, 5.0, 0.0]])
+        final = jax.jit(lambda s: jax.lax.fori_loop(0, 400, lambda _, x: dem.step(x, params), s))(state)
+        omega = np.asarray(final.angular_velocity)
+        # no torque acts on the twisting sphere: its spin is unchanged up to float64 roundoff (a twisting
+        # moment capped at mu_r R m g would take 5 mu_r g / (2R) * 0.02 s = 4.9 rad/s off)
+        np.testing.assert_allclose(omega[0], [0.0, 0.0, 5.0], rtol=0, atol=1e-12)
+        assert omega[1, 1] < 4.0, f"the rolling sphere must spin down (omega_y = {omega[1, 1]})"
