@@ -188,3 +188,26 @@ def test_one_particle_traces_no_pair_kernel_nor_neighbour_list():
     # and the lone sphere still feels its wall (the floor it overlaps): the step is not a free fall
     stepped = jax.jit(dem.step)(one, params)
     assert float(stepped.velocity[0, 2]) > -0.19
+
+
+def test_the_specialised_kernels_give_the_general_kernels_physics():
+    """The checks above read shapes and counts only: a frictionless short cut that dropped a term (the normal
+    dashpot, say) kept every field and equation count.  The frictionless kernel (no shear history, no spins) must
+    give the forces of the general one with friction and rotation on at a negligible mu = 1e-9 (its tangential
+    force <= mu |F_n|), on the moving cluster, with the walls."""
+    rng = np.random.default_rng(4)
+    velocity = rng.uniform(-0.5, 0.5, (N, 3))  # closing and opening pairs: the dashpot acts
+    walls = dem.box_walls([-1.0, -1.0, -0.51], [2.5, 2.5, 2.5], open_top=True)  # the floor touches the lower layer
+    kwargs = dict(dt=1e-4, box=[4.0, 4.0, 4.0], origin=[-1.5, -1.5, -1.5], velocity=velocity, walls=walls)
+    plain = _contact()
+    general = dem.LinearContact.create(normal_stiffness=1e4, shear_stiffness=3e3, normal_damping=0.2, friction=1e-9,
+                                       gravity=(0.0, 0.0, -9.81))
+    short = dem.init(POSITION, 0.5, plain, **kwargs)
+    full = dem.init(POSITION, 0.5, general, **kwargs)
+    assert short.shear is None and short.angular_velocity is None and full.shear is not None
+    forces = jax.jit(lambda s, p: dem.forces(s, p)[0])
+    f_short, f_full = np.asarray(forces(short, plain)), np.asarray(forces(full, general))
+    scale = np.max(np.abs(f_short))
+    assert scale > 10.0  # contacts (k delta ~ 1e4 x 0.01) and their dashpots are in the sum
+    # float32 round-off of sums of ~1e2 terms, and the 1e-9 mu: 1e-5 of the largest force
+    np.testing.assert_allclose(f_short, f_full, rtol=0, atol=1e-5 * scale)

@@ -68,6 +68,61 @@ def test_virial_pressure_matches_volume_derivative():
         V = float(np.prod(box))
         dU_ds = float(jax.grad(u_of_scale)(1.0))  # dU/dV = dU/ds / (3 V) at s = 1
         assert abs(float(w) / (3 * V) - (-dU_ds / (3 * V))) < 1e-10 * abs(float(w))
+        # and md.pressure / the saved frame combine it as P = 2 KE / (3 V) - dU/dV: the checks above read the
+        # virial only, so a flipped virial sign or a lost 1/(3 V) in pressure() passed them (float64: 1e-10)
+        st = md.init(pos, box, params, kT=1.0, skin=None)
+        expected = 2.0 * float(md.kinetic_energy(st)) / (3 * V) - dU_ds / (3 * V)
+        assert float(md.pressure(st)) == pytest.approx(expected, rel=1e-10)
+        assert float(st.frame()["observables/pressure"]) == pytest.approx(expected, rel=1e-10)
+
+
+def test_shift_mode_subtracts_the_energy_at_rc_and_truncate_does_not():
+    # LAMMPS pair_modify shift yes: U(r) - U(rc) inside rc, 0 beyond; the other tests with "shift" read only
+    # derivatives (or a gradient against differences of the same code), where the constant does not show
+    with precision("float64"):
+        u = lambda r: 4 * ((1 / r) ** 12 - (1 / r) ** 6)  # noqa: E731
+        R = jnp.array([[0.0, 0, 0], [1.5, 0, 0], [0.0, 2.6, 0]])  # pairs at 1.5 (inside) and 2.6, 3.0 (beyond)
+        idx, sp = md.brute_force_idx(3), jnp.zeros(3, int)
+        for mode, ref in (("shift", u(1.5) - u(2.5)), ("truncate", u(1.5))):
+            params = md.MDParams.create(md.LennardJones.create(), cutoff=md.Cutoff(2.5, mode))
+            assert float(md.energy(R, idx, 10.0, sp, params)) == pytest.approx(ref, rel=1e-12), mode
+
+
+def test_velocity_verlet_step_matches_the_hand_formula():
+    # LAMMPS's order (kick dt/2 with F(x0), drift dt, new forces, kick dt/2 with F(x1)):
+    # x1 = x0 + dt v0 + dt^2/2 a0, v1 = v0 + dt/2 (a0 + a1); a kick with the old force after the drift, a full
+    # kick before it or a half drift each change v1 or x1 at O(dt^2) = 1e-4 relative (float64: 1e-12)
+    with precision("float64"):
+        f = lambda r: 24 * (2 / r**13 - 1 / r**7)  # noqa: E731  -dU/dr of 12-6, repulsive > 0
+        dt, r0, v0, m = 0.01, 1.05, 0.7, 1.3
+        params = md.MDParams.create(md.LennardJones.create(), dt=dt, cutoff=md.Cutoff(2.5, "truncate"))
+        R = np.array([[1.0, 1.0, 1.0], [1.0 + r0, 1.0, 1.0]])
+        V = np.array([[v0, 0.0, 0.0], [-v0, 0.0, 0.0]])  # approaching along x, zero momentum
+        st = md.init(R, 10.0, params, velocity=V, mass=m, skin=None)
+        out = jax.jit(md.step)(st, params)
+        a0 = f(r0) / m  # on particle 1 (+x), particle 0 gets -a0
+        x1 = (1.0 + r0) - v0 * dt + 0.5 * dt**2 * a0
+        r1 = r0 - 2 * v0 * dt + dt**2 * a0
+        v1 = -v0 + 0.5 * dt * (a0 + f(r1) / m)
+        assert float(out.position[1, 0]) == pytest.approx(x1, rel=1e-12)
+        assert float(out.velocity[1, 0]) == pytest.approx(v1, rel=1e-12)
+        assert float(out.velocity[0, 0]) == pytest.approx(-v1, rel=1e-12)
+
+
+def test_neighbour_list_keeps_every_pair_within_rc_through_a_hot_run():
+    # The melt at kT = 3 moves atoms past half the skin within ~10 steps: a list not rebuilt (skin threshold
+    # ignored) misses pairs that came within rc, one rebuilt every step (skin not used) costs a build a step.
+    # The state's energy must equal the all-pairs energy at its positions (float64 round-off: 1e-9 relative).
+    with precision("float64"):
+        pos, box = md.fcc_lattice(4, 0.8442)  # 256 atoms, box 6.72 >= 2 (rc + skin)
+        params = md.MDParams.create(md.LennardJones.create(), dt=0.005, cutoff=md.Cutoff(2.5, "truncate"))
+        st = md.init(pos, box, params, kT=3.0, skin=0.3, capacity_multiplier=1.5, seed=5)
+        n = 150
+        out = rollout(md.step, st, params, n, save_every=n).state
+        assert not bool(out.overflow)
+        assert 1 <= int(out.rebuilds) < n // 3, int(out.rebuilds)
+        every = md.energy(out.position, md.brute_force_idx(pos.shape[0]), out.box, out.species, params)
+        assert float(out.potential_energy) == pytest.approx(float(every), rel=1e-9)
 
 
 # ---------------------------------------------------------------- neighbour lists
