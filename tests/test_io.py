@@ -165,6 +165,10 @@ def test_h5md_layout(reference):
     np.testing.assert_array_equal(traj["position"], result.frames["position"])
     np.testing.assert_array_equal(traj["observables"]["kinetic_energy"], result.frames["observables/kinetic_energy"])
     assert traj["checkpoint_step"] == N_STEPS
+    # the reader's box, not only the file's attributes (the resume test compares two reads, so a reader that dropped
+    # the boundary or the edges passed it)
+    assert traj["box"]["dimension"] == 3 and traj["box"]["boundary"] == ["periodic", "periodic", "none"]
+    np.testing.assert_array_equal(traj["box"]["edges"], np.full((N_STEPS // SAVE_EVERY + 1, 3), 2.0))
 
 
 def test_parameters_round_trip(tmp_path):

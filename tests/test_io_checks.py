@@ -61,9 +61,13 @@ def test_reopening_in_mode_a_keeps_frames_that_no_resumed_run_replaces(tmp_path)
 
 def test_h5md_strings_and_the_units_module(tmp_path):
     path = tmp_path / "u.h5"
-    with H5MDWriter(path, dimension=2, units={"length": "nm", "time": "ps"}, author="A. User", xdmf=False) as w:
+    with H5MDWriter(path, dimension=2, box_edges=[1.0, 1.0], units={"length": "nm", "time": "ps"}, author="A. User",
+                    xdmf=False) as w:
         w.append_frames([0], [0.0], {"position": np.zeros((1, 2, 2))})
     with h5py.File(path, "r") as f:
+        # the box edges are lengths too (MDAnalysis converts the box with their unit): "length" labels them
+        assert f["particles/all/box/edges/value"].attrs["unit"] == "nm"
+        assert f["particles/all/position/time"].attrs["unit"] == "ps"
         assert f["h5md/author"].attrs["name"] == b"A. User"
         assert not f["h5md/author"].attrs.get_id("name").get_type().is_variable_str()
         assert list(f["h5md/modules/units"].attrs["version"]) == [1, 0]

@@ -118,3 +118,22 @@ def test_allocation_on_the_host_equals_counting_then_rebuilding_on_the_device(mo
     grown = nbr.grow(one, pos, factor=1.5)
     assert grown.max_occupancy == 1500 and not bool(grown.did_buffer_overflow)
     np.testing.assert_array_equal(np.asarray(grown.idx)[:, :1000], np.asarray(one.idx))
+
+
+@pytest.mark.parametrize("roomy", ["cells", "table"])
+def test_a_rebuild_sets_the_overflow_bit_of_the_buffer_that_is_too_small(roomy):
+    # The crowding above overflows both buffers at once, so either flag alone passed it.  Here one buffer has
+    # room for everything (cell slots for all N particles, or a table N wide) and the other one does not:
+    # the rebuild must set exactly the bit of the small one (grow() and reallocated() grow only that buffer).
+    pec = partition.PartitionErrorCode
+    n, box = 60, 6.0
+    pos = jnp.asarray(np.random.default_rng(2).uniform(0, box, (n, 3)), jnp.float32)
+    room = dict(min_cell_capacity=n) if roomy == "cells" else dict(min_capacity=n)
+    sparse = nbr.neighbor_list(space.periodic(box)[0], box, 1.0, 0.3, **room).allocate(pos)
+    assert not sparse.did_buffer_overflow
+    crowded = nbr._rebuild_jit(sparse.update_fn, pos * 0.3, sparse)  # all 60 within 1.8: ~every pair within 1.3
+    code = int(crowded.error.code)
+    small, big = ((pec.NEIGHBOR_LIST_OVERFLOW, pec.CELL_LIST_OVERFLOW) if roomy == "cells"
+                  else (pec.CELL_LIST_OVERFLOW, pec.NEIGHBOR_LIST_OVERFLOW))
+    assert code & small and not code & big, code
+    assert crowded.did_buffer_overflow

@@ -41,3 +41,22 @@ def test_float64_state_outside_its_scope_is_refused(make, step):
                    if jnp.issubdtype(leaf.dtype, jnp.floating))
     with pytest.raises(ParameterError, match="precision must be 'float64'"):
         step(state, params)
+
+
+def test_the_scope_ends_with_its_block_even_on_an_exception_and_nested_scopes_restore_the_outer_one():
+    # The test above leaves the scope normally, at the outermost level: a scope that flipped x64 globally and
+    # switched it off on a normal exit passed it, while an exception inside left float64 on for the rest of the
+    # process and an inner precision("float32") block switched the enclosing float64 scope off.
+    from particlejax.core.precision import default_float
+
+    assert default_float() == jnp.float32
+    with pytest.raises(RuntimeError, match="inside"):
+        with precision("float64"):
+            assert default_float() == jnp.float64
+            raise RuntimeError("inside")
+    assert default_float() == jnp.float32
+    with precision("float64"):
+        with precision("float32"):
+            assert default_float() == jnp.float32
+        assert default_float() == jnp.float64, "the inner scope ended the outer float64 scope"
+    assert default_float() == jnp.float32
