@@ -1,6 +1,8 @@
 """SPH tests: kernels, bad input, gradients vs finite differences, and every verification case at size "small"."""
 
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -67,8 +69,6 @@ def test_continuity_density_energy_error_is_second_order_in_dt():
 
 
 def test_continuity_state_without_its_kernel_sums_is_refused():
-    import dataclasses
-
     from particlejax.sph import initialise_forces
 
     state, params = _tiny_dam(density="summation")
@@ -82,6 +82,11 @@ def test_continuity_state_without_its_kernel_sums_is_refused():
     assert ready.kernel_sum.shape == (nf,)
     np.testing.assert_allclose(np.asarray(ready.kernel_sum), np.asarray(state.density[:nf]), rtol=1e-6)
     jax.eval_shape(step, ready, params)  # accepted
+    # ... and they are densities: rho0 where the lattice fills the support (the cubic spline's 2D lattice factor at
+    # h = 1.3 dx: 1.0105).  Without the self term m_a W(0) they were 0.68 rho0; with dW/dr (eq. 33 as printed) < 0.
+    x = np.asarray(state.position[:nf]) + np.asarray(state.config.origin)
+    full = (x[:, 0] < 0.3) & (x[:, 1] < 0.7)  # support (2h = 0.325) inside the fluid and the walls
+    np.testing.assert_allclose(np.asarray(ready.kernel_sum)[full], 1000.0, rtol=0.02)
 
 
 def _tiny_dam(**kw):
@@ -126,6 +131,16 @@ def test_unknown_parameter_and_bad_ranges():
         _tiny_dam(alpha=-1.0)
     with pytest.raises(ParameterError, match="reference_density"):
         _tiny_dam(reference_density=0.0)
+    # each range's bounds, checked by make_params (no build): refused just outside, accepted on an inclusive bound
+    from particlejax.sph.model import make_params
+
+    for name, bad, edge in (("dt", 0.0, 1e-6), ("sound_speed", 0.0, 1e-3), ("viscosity", -1e-6, 0.0), ("delta", 1.01, 1.0),
+                            ("delta", -0.01, 0.0), ("xsph_epsilon", 1.01, 1.0), ("xsph_epsilon", -0.01, 0.0),
+                            ("transport_pressure", -1.0, 0.0), ("gravitational_constant", -1.0, 0.0), ("softening", 0.0, 1e-3),
+                            ("polytropic_constant", 0.0, 1e-3), ("confinement", -1.0, 0.0), ("damping", -1.0, 0.0)):
+        with pytest.raises(ParameterError, match=rf"{name} must be in"):
+            make_params(2, **{name: bad})
+        make_params(2, **{name: edge})
 
 
 def test_features_are_static_and_traced_only_when_used():
@@ -159,11 +174,37 @@ def _widened(state, field, extra):
     """``state`` with ``extra`` more (empty) columns in its neighbour table ``field``: a width that replaying
     ``reallocated()`` (x 1.5 each) from the initial table does not reach, as the runner's growth to what the
     positions of an overflowing chunk needed does not."""
-    import dataclasses
-
     nbrs = getattr(state, field)
     idx = jnp.pad(nbrs.idx, ((0, 0), (0, extra)), constant_values=nbrs.idx.shape[0])
     return replace(state, **{field: dataclasses.replace(nbrs, idx=idx, max_occupancy=idx.shape[1])})
+
+
+def _check_start_walls_and_delta(state, params):
+    """At the hydrostatic start (surface y = 1, p = rho0 g (1 - y)) of ``_tiny_dam``:
+
+    * Adami et al.'s wall pressure p_w = (sum p_f W + g . sum rho_f r_wf W) / sum W continues the hydrostatic line
+      into the wall (measured within 0.1 % of rho0 g H).  With the g term's sign flipped (the seed's eq. 15 slip) it
+      is short by 2 rho0 g (y_f - y_w) >= 12 % of rho0 g H.
+    * The delta-SPH rate (Fourtakas' hydrostatic part removed) is ~0 there, and diffuses a bump: negative on the
+      bumped particle, positive on its neighbours.  Anti-diffusion (the term's sign flipped) raised the bump."""
+    from particlejax.sph.model import _kernel_sum_and_delta
+
+    cfg, nf = state.config, state.config.n_fluid
+    x = np.asarray(state.position) + np.asarray(cfg.origin)
+    rho_g_h = 1000.0 * 9.81 * 1.0
+    gap = np.min(np.linalg.norm(x[nf:, None] - x[None, :nf], axis=-1), 1)
+    wet = gap < cfg.cutoff  # walls with a fluid neighbour (the others hold the background pressure)
+    assert wet.sum() >= 20, wet.sum()
+    p_w = np.asarray(state.pressure[nf:])[wet]
+    np.testing.assert_allclose(p_w, rho_g_h * (1.0 - x[nf:][wet, 1]), atol=0.01 * rho_g_h)
+    delta_cfg, delta_params = dataclasses.replace(cfg, delta_sph=True), replace(params, delta=0.1)
+    rest = np.asarray(_kernel_sum_and_delta(state.position, state.density, state.mass, state.nbrs.idx, delta_params, delta_cfg)[1])
+    k = int(np.argmin(np.linalg.norm(x[:nf] - [0.1875, 0.4375], axis=1)))  # an interior particle
+    bumped = state.density.at[k].multiply(1.01)
+    rate = np.asarray(_kernel_sum_and_delta(state.position, bumped, state.mass, state.nbrs.idx, delta_params, delta_cfg)[1])
+    assert rate[k] < 0 and np.sum(np.delete(rate, k)) > 0, (rate[k], np.sum(np.delete(rate, k)))
+    # the start's residual (float32 densities) is 3e-4 of the bump's rate (measured 0.45 against 1365)
+    assert np.max(np.abs(rest)) < 1e-2 * abs(rate[k]), (np.max(np.abs(rest)), rate[k])
 
 
 def test_runner_protocol_and_walls_hold(tmp_path):
@@ -171,6 +212,7 @@ def test_runner_protocol_and_walls_hold(tmp_path):
     from particlejax.core.runner import run
 
     state, params = _tiny_dam()
+    _check_start_walls_and_delta(state, params)
     res = run(step, state, params, 200, save_every=100)
     assert set(res.state.health()) == {"position", "velocity", "density", "positive_density", "fluid_inside_wall"}
     assert float(np.min(res.state.closest_wall)) > 0.25 * res.state.config.dx
@@ -302,5 +344,57 @@ def test_time_step_limits_have_finite_derivatives_for_a_fluid_at_rest():
     value, tangent = jax.jvp(cfl, (params.sound_speed, jnp.float32(1.0)), (jnp.float32(1.0), jnp.float32(1.0)))
     grad = jax.grad(cfl, argnums=(0, 1))(params.sound_speed, jnp.float32(1.0))
     assert np.isfinite(float(tangent)) and all(np.isfinite(float(g)) for g in grad)
-    # at rest the CFL limit is cfl h / c0: its c0-derivative is -limit / c0
+    # at rest the CFL limit is cfl h / c0 (Config.cfl = 0.25, h = 1.3 dx): its c0-derivative is -limit / c0
+    np.testing.assert_allclose(float(value), 0.25 * 1.3 * 0.125 / float(params.sound_speed), rtol=1e-6)
+    assert state.config.cfl == 0.25
     np.testing.assert_allclose(float(grad[0]), -float(value) / float(params.sound_speed), rtol=1e-5)
+
+
+def test_pair_viscosities_and_xsph_match_their_formulae():
+    """One approaching pair at r = h/4 (p = 0, rho = rho0), against the formulae the docstrings cite:
+    Monaghan's Pi_ab = -alpha c mu / rho, mu = h v_ab.r_ab / (r^2 + 0.01 h^2) (dropping the 0.01 h^2 gives 1.16x here);
+    Morris' m nu (rho_a + rho_b)/(rho_a rho_b) (r.grad W)/(r^2 + 0.01 h^2) v_ab (a factor 2 slip gives 2x);
+    XSPH eps m/rho W (v_b - v_a) (eps = 0.3: ignoring it gives 3.3x).  float32 round-off: rtol 1e-5."""
+    from particlejax.sph.kernels import Kernel
+    from particlejax.sph.model import Config, forces, make_params
+
+    dx, h, rho0, c0, alpha, nu, eps = 0.1, 0.13, 1000.0, 10.0, 0.1, 1e-3, 0.3
+    kernel = Kernel("wendland", 2)
+    cfg = Config(dim=2, n_fluid=2, n_total=2, dx=dx, h=h, box=(1.0, 1.0), periodic=(False, False), kernel=kernel,
+                 gravity=False, artificial_viscosity=True, laminar_viscosity=False, xsph=True)
+    params = make_params(2, sound_speed=c0, reference_density=rho0, alpha=alpha, viscosity=nu, xsph_epsilon=eps)
+    r = 0.25 * h
+    x = jnp.asarray([[0.5, 0.5], [0.5 + 0.6 * r, 0.5 + 0.8 * r]])
+    v = jnp.asarray([[1.0, 0.5], [-0.5, 0.0]])
+    m = rho0 * dx**2
+    args = (x, v, jnp.full(2, rho0), jnp.zeros(2), jnp.full(2, m), jnp.zeros((0, 2)), jnp.asarray([[1], [0]], jnp.int32))
+    d, vab = np.asarray(x[0] - x[1]), np.asarray(v[0] - v[1])
+    assert vab @ d < 0  # approaching: the artificial viscosity acts
+    grad = float(kernel.dw(r, h)) / r * d
+    eta2 = 0.01 * h * h
+    pi = -alpha * c0 * (h * (vab @ d) / (r * r + eta2)) / rho0
+    acc, corr, _ = forces(*args, params, cfg)
+    np.testing.assert_allclose(np.asarray(acc[0]), -m * pi * grad, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(acc[1]), m * pi * grad, rtol=1e-5)  # antisymmetric
+    np.testing.assert_allclose(np.asarray(corr[0]), eps * m / rho0 * float(kernel.w(r, h)) * -vab, rtol=1e-5)
+    lam = dataclasses.replace(cfg, artificial_viscosity=False, laminar_viscosity=True, xsph=False)
+    acc = forces(*args, params, lam)[0]
+    morris = m * nu * 2 * rho0 / rho0**2 * (d @ grad) / (r * r + eta2) * vab
+    np.testing.assert_allclose(np.asarray(acc[0]), morris, rtol=1e-5)
+
+
+def test_tait_pressure_has_sound_speed_c0_for_any_gamma():
+    """Tait p = B ((rho/rho0)^gamma - 1), B = rho0 c0^2 / gamma: dp/drho = c0^2 at rho0 whatever gamma, and the
+    power law itself (gamma 7 hard-coded gave 7/3 c0^2 at gamma = 3; B = rho0 c0^2 gave gamma c0^2)."""
+    from particlejax.sph.kernels import Kernel
+    from particlejax.sph.model import Config, make_params, pressure_of
+
+    params = make_params(2, sound_speed=10.0, reference_density=1000.0)
+    for gamma in (7.0, 3.0):
+        cfg = Config(dim=2, n_fluid=1, n_total=1, dx=0.1, h=0.13, box=(1.0, 1.0), periodic=(False, False),
+                     kernel=Kernel("wendland", 2), gamma=gamma)
+        rho = jnp.asarray([999.0, 1001.0, 1100.0])
+        p = np.asarray(pressure_of(rho, params, dataclasses.replace(cfg, eos="tait")), float)
+        # central difference over +-1 kg/m^3: truncation (gamma-1)(gamma-2)/6 (1e-3)^2 ~ 1e-6 of c0^2; float32 p ~ 1e-4
+        np.testing.assert_allclose((p[1] - p[0]) / 2.0, 100.0, rtol=1e-3, err_msg=gamma)
+        np.testing.assert_allclose(p[2], 1000.0 * 100.0 / gamma * (1.1**gamma - 1.0), rtol=1e-5, err_msg=gamma)

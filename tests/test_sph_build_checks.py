@@ -186,6 +186,11 @@ def test_kernels_refuse_a_smoothing_length_that_is_not_positive():
             with pytest.raises(ParameterError, match=r"h \(the smoothing length\) must be in \(0, inf\)"):
                 kernel.dw(0.1, h)
         assert float(kernel.w(0.1, 0.5)) > 0
+        # grad_i W(r_ij) = dW/dr r_ij / r: along -r_ij (dW/dr < 0: the kernel falls away from j), zero at r = 0
+        rij = np.array([[0.3, -0.4], [0.0, 0.0]])
+        grad = np.asarray(kernel.grad(rij, 0.5))
+        np.testing.assert_allclose(grad[0], float(kernel.dw(0.5, 0.5)) * rij[0] / 0.5, rtol=1e-6)
+        assert grad[0] @ rij[0] < 0 and np.all(grad[1] == 0.0)
 
 
 def test_settings_another_option_reads_are_refused_instead_of_ignored():
