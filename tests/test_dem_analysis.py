@@ -19,14 +19,18 @@ R = 0.5
 
 
 def test_stress_of_a_known_two_contact_configuration():
-    """Disc 0 touches disc 1 along x (overlap d1) and disc 2 along y (overlap d2): sigma_xx = k d1 (2R - d1) / V, ..."""
-    params = dem.LinearContact.create(normal_stiffness=K, gravity=(0.0, 0.0))
+    """Disc 0 touches disc 1 along x (overlap d1) and disc 2 along y (overlap d2): sigma_xx = k d1 (2R - d1) / V, ...
+    Disc 1 slides along y at v: the first step's shear force on it, -k_s dt v (far below mu f_n), enters sigma_xy
+    (a stress without the shear forces had passed: all forces were normal)."""
+    k_s, dt, v = 5e3, 1e-4, 1.0
+    params = dem.LinearContact.create(normal_stiffness=K, shear_stiffness=k_s, friction=0.5, gravity=(0.0, 0.0))
     d1, d2 = 0.02, 0.04
     pos = [[0.0, 0.0], [2 * R - d1, 0.0], [0.0, 2 * R - d2]]
-    state = dem.init(pos, R, params, dt=1e-4)
+    state = dem.init(pos, R, params, dt=dt, velocity=[[0.0, 0.0], [0.0, v], [0.0, 0.0]])
     volume = 7.0
     sigma = analysis.love_weber_stress(state, params, volume=volume)
-    ref = np.diag([K * d1 * (2 * R - d1), K * d2 * (2 * R - d2)]) / volume
+    shear = -0.5 * k_s * dt * v * (2 * R - d1)  # sym(f (x) l): f_y = -k_s dt v on disc 1, l_x = 2R - d1
+    ref = np.array([[K * d1 * (2 * R - d1), shear], [shear, K * d2 * (2 * R - d2)]]) / volume
     np.testing.assert_allclose(sigma, ref, rtol=1e-4, atol=1e-6 * ref.max())
     np.testing.assert_allclose(np.asarray(analysis.love_weber_stress_jax(state, params, volume)), ref, rtol=1e-4, atol=1e-6 * ref.max())
     c = analysis.contact_list(state, params)
@@ -34,6 +38,8 @@ def test_stress_of_a_known_two_contact_configuration():
     np.testing.assert_allclose(np.sort(c["normal_force"]), np.sort([K * d1, K * d2]), rtol=1e-4)
     counts = analysis.contact_counts(state, params)
     assert counts["compressive"] == 2 and counts["tensile"] == 0
+    # force on j = f_n n + shear force (float32 round-off of forces ~ k d2 = 400: atol 1e-5 k d2, the shear force is 0.5)
+    np.testing.assert_allclose(c["force"] - c["normal_force"][:, None] * c["normal"], c["shear_force"], atol=1e-5 * K * d2)
     z = analysis.coordination_number(state, params)
     # 1 and 2 have one contact each: rattlers; then 0 has no non-rattler partner left: a rattler too
     assert z["coordination"] == pytest.approx(4.0 / 3.0) and z["rattlers"] == 3 and z["mechanical_coordination"] == 0.0
@@ -41,16 +47,17 @@ def test_stress_of_a_known_two_contact_configuration():
 
 def test_load_bearing_discs_against_walls_are_not_rattlers():
     """A column of 3 discs squeezed between floor and lid carries the same force in every contact; before, wall
-    contacts were not counted and the result was 2 rattlers and a mechanical Z of 0."""
+    contacts were not counted and the result was 2 rattlers and a mechanical Z of 0.  A fourth, free disc is a
+    rattler: Z = 2 N_c / 4 but the mechanical Z averages over the 3 non-rattlers (dividing by all 4 had passed)."""
     params = dem.LinearContact.create(normal_stiffness=1e3, gravity=(0.0, 0.0))
     d = 0.01
     top = 3.0 - 4 * d
-    state = dem.init([[1.5, 0.5 - d + i * (1 - d)] for i in range(3)], 0.5, params, dt=1e-4,
-                     walls=dem.box_walls([0.0, 0.0], [3.0, top]), friction=False, rotation=False)
+    state = dem.init([[1.5, 0.5 - d + i * (1 - d)] for i in range(3)] + [[3.2, 1.5]], 0.5, params, dt=1e-4,
+                     walls=dem.box_walls([0.0, 0.0], [4.0, top]), friction=False, rotation=False)
     np.testing.assert_allclose(analysis.wall_contact_list(state, params)["normal_force"], 1e3 * d, rtol=1e-3)
     z = analysis.coordination_number(state, params)
-    assert z["rattlers"] == 0 and z["contacts"] == 2
-    assert z["mechanical_coordination"] == pytest.approx(4.0 / 3.0) and z["coordination"] == pytest.approx(4.0 / 3.0)
+    assert z["rattlers"] == 1 and z["contacts"] == 2
+    assert z["mechanical_coordination"] == pytest.approx(4.0 / 3.0) and z["coordination"] == pytest.approx(1.0)
 
 
 def test_porosity_needs_a_volume_in_free_space():
@@ -63,6 +70,9 @@ def test_porosity_needs_a_volume_in_free_space():
     assert analysis.porosity(state, volume=4.0) == pytest.approx(1 - 2 * math.pi * 0.25 / 4.0, rel=1e-6)
     with pytest.raises(ParameterError, match=r"volume must be in \(0, inf\)"):
         analysis.porosity(state, volume=0.0)
+    # 3D: spheres' volume 4/3 pi r^3 (the 2D pi r^2 = 0.785 would give 0.607, not 0.738)
+    sphere = dem.init([[0.0, 0.0, 0.0]], 0.5, dem.LinearContact.create(normal_stiffness=K), dt=1e-4)
+    assert analysis.porosity(sphere, volume=2.0) == pytest.approx(1 - 4.0 / 3.0 * math.pi * 0.125 / 2.0, rel=1e-6)
 
 
 def test_wall_contacts_enter_the_stress_with_their_arms():
@@ -94,11 +104,16 @@ def test_fabric_of_an_isotropic_lattice_and_a_chain():
     # a chain along x: F = diag(1, 0), a = 2 (the largest possible in 2D)
     chain = analysis.fabric(np.array([[1.0, 0.0], [-1.0, 0.0]]))
     assert chain["anisotropy"] == pytest.approx(2.0)
+    assert chain["principal_angle"] == pytest.approx(0.0, abs=1e-12)  # the major direction, not the minor (pi/2)
     # E(theta) ~ 1 + a cos 2 theta sampled densely: the anisotropy is a
     theta = np.linspace(0, 2 * np.pi, 20000, endpoint=False)
     weight = 1 + 0.3 * np.cos(2 * theta)
     a = analysis.fabric(np.stack([np.cos(theta), np.sin(theta)], 1), weight)["anisotropy"]
     assert a == pytest.approx(0.3, rel=1e-6)
+    # rotated to theta_a = 2.5 (> pi/2: folded into [0, pi)), weights of mean 2: the same a, the major direction theta_a
+    tilted = analysis.fabric(np.stack([np.cos(theta), np.sin(theta)], 1), 2 + 0.6 * np.cos(2 * (theta - 2.5)))
+    assert tilted["anisotropy"] == pytest.approx(0.3, rel=1e-6)
+    assert tilted["principal_angle"] == pytest.approx(2.5, abs=1e-6)
     # 3D: isotropic normals (Fibonacci sphere) give a ~ 0; a chain: a_ij = 15/2 diag(-1/3, -1/3, 2/3), sqrt(3/2 a:a) = 7.5
     k = np.arange(4000) + 0.5
     z = 1 - 2 * k / 4000
@@ -146,6 +161,9 @@ def test_bad_analysis_input_is_refused():
     state = dem.init([[0.0, 0.0]], R, params, dt=1e-4)
     with pytest.raises(ParameterError, match="volume is required"):
         analysis.love_weber_stress(state, params)
+    for volume in (0.0, -1.0):  # a zero volume gave an infinite stress, a negative one flipped its sign
+        with pytest.raises(ParameterError, match=rf"volume must be > 0; got {volume}"):
+            analysis.love_weber_stress(state, params, volume=volume)
 
 
 def test_fabric_refuses_weights_it_cannot_average_and_normalises_the_normals():
@@ -161,6 +179,8 @@ def test_fabric_refuses_weights_it_cannot_average_and_normalises_the_normals():
     with pytest.raises(ParameterError, match=r"fabric normals must be finite, non-zero vectors"):
         analysis.fabric(np.array([[1.0, 0.0], [0.0, 0.0]]))
     np.testing.assert_allclose(analysis.fabric(2.0 * normals)["tensor"], np.eye(2) / 2)
+    # weighted: sum w n n / sum w (weights of mean 1 hid a division by the count instead)
+    np.testing.assert_allclose(analysis.fabric(normals, [3.0, 1.0])["tensor"], np.diag([0.75, 0.25]))
 
 
 def test_polar_distribution_needs_at_least_one_bin():
