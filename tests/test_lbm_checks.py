@@ -103,6 +103,10 @@ def test_solid_from_image_uses_the_dtype_full_scale(tmp_path):
     path = tmp_path / "grey16.tif"
     Image.fromarray(img16).save(path)  # matplotlib reads it as uint16
     np.testing.assert_array_equal(solid_from_image(path, 0.5)[0], expected)
+    # "darker than threshold": a pixel exactly at it is fluid (and solid with solid_is_dark=False, the complement)
+    edge = np.array([[0.25, 0.5, 0.75]])
+    np.testing.assert_array_equal(solid_from_image(edge, 0.5)[0], [True, False, False])
+    np.testing.assert_array_equal(solid_from_image(edge, 0.5, solid_is_dark=False)[0], [False, True, True])
     with pytest.raises(ParameterError, match=r"floats in \[0, 1\].*got 255"):
         solid_from_image(_grey_columns(np.uint8, 255).astype(float), 0.5)  # 0..255 as floats: ambiguous, refused
     with pytest.raises(ParameterError, match=r"floats in \[0, 1\].*got nan"):
@@ -175,8 +179,20 @@ def test_kick_checks_delta_velocity():
         lbm.kick(state, p, np.zeros((6, 6)))
     with pytest.warns(UserWarning, match=r"velocity after kick.*Mach"):
         lbm.kick(state, p, (0.2, 0.0))
+    # the bounds sit at c_s = 1/sqrt(3) = 0.577 (refused) and Ma = |u|/c_s = 0.3 (warned), not at c_s^2 = 1/3:
+    # 0.6 is refused, 0.5 (Ma 0.87) only warns, 0.15 (Ma 0.26) is silent (grid Re 0.15/nu = 1.5 with nu = 0.1)
+    with pytest.raises(ParameterError, match=r"velocity after kick.*must be below the lattice sound speed"):
+        lbm.kick(state, p, (0.6, 0.0))
+    with pytest.warns(UserWarning, match=r"velocity after kick.*Mach 0\.866"):
+        lbm.kick(state, p, (0.5, 0.0))
+    # the kicked flow u + du is checked, not du: 0.4 + 0.2 is supersonic though 0.2 alone is not
+    with pytest.warns(UserWarning, match=r"Mach"):
+        moving = lbm.kick(state, p, (0.4, 0.0))
+    with pytest.raises(ParameterError, match=r"velocity after kick \(fastest node\) = \(0\.6.*must be below the lattice sound"):
+        lbm.kick(moving, p, (0.2, 0.0))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
+        lbm.kick(state, p, (0.15, 0.0))
         field = np.zeros((6, 6, 2))
         field[2, 3] = (0.01, -0.02)
         _, u = lbm.macroscopic(lbm.kick(state, p, field), p)
@@ -223,6 +239,8 @@ def test_tau_remedy_points_the_right_way():
     with pytest.raises(ParameterError, match=r"finer dx") as info:
         lbm.UnitConverter.from_viscosity(1e-3, 1e-6, tau=0.5)
     assert "coarser" not in str(info.value)
+    # and the relation itself: dt = (tau - 1/2) dx^2 / (3 nu) = 0.3 * 1e-6 / (3 * 1e-6) = 0.1 s
+    assert lbm.UnitConverter.from_viscosity(1e-3, 1e-6, tau=0.8).dt == pytest.approx(0.1, rel=1e-12)
     with pytest.raises(ParameterError, match=r"finer lattice") as info:
         lbm.make_params(0.5)
     assert "coarser" not in str(info.value)

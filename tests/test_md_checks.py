@@ -137,6 +137,11 @@ def test_non_integer_species_are_refused_not_truncated():
         md.energy(jnp.asarray(R3), IDX3, 10.0, np.array([np.nan, 1.0, 0.0]), params)
     with pytest.raises(ParameterError, match=r"species must be integers in \[0, n_species - 1\]; got 0.999999 at particle 1"):
         md.forces_energy_virial(jnp.asarray(R3), IDX3, 10.0, bad, params)
+    # n_species itself is out of range (the gather would clamp it to the last species)
+    with pytest.raises(ParameterError, match=r"species must be in \[0, 1\]"):
+        md.init(R3, 10.0, params, kT=1.0, skin=None, species=np.array([0, 1, 2]), n_species=2)
+    with pytest.raises(ParameterError, match=r"species must be in \[0, 1\] \(n_species = 2\); got values in \[0, 2\]"):
+        md.energy(jnp.asarray(R3), IDX3, 10.0, np.array([0, 1, 2]), params, 2)
     # integer-valued floats are the species they name
     ints = np.array([0, 1, 0])
     state = md.init(R3, 10.0, params, kT=1.0, skin=None, species=ints.astype(float))
