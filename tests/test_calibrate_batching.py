@@ -65,6 +65,8 @@ def test_sync_rebuild_policies_count_and_match(compression, policy):
     # shift member 1 by more than half the skin: it (alone) needs a rebuild; member 0 moves a little
     states = batching.stack(state, 2)
     states = dataclasses.replace(states, position=states.position.at[1].add(0.3).at[0].add(1e-4))
+    # a distinct tangential history in every slot: a rebuild must carry it with its partner (the slot order changes)
+    states = dataclasses.replace(states, shear=jnp.arange(states.shear.size, dtype=states.shear.dtype).reshape(states.shear.shape) + 1.0)
     updater = state.neighbors.update_fn
     need = jax.vmap(updater.needs_rebuild)(states.position, states.neighbors)
     assert need.tolist() == [False, True]
@@ -74,6 +76,19 @@ def test_sync_rebuild_policies_count_and_match(compression, policy):
     # member 1's rebuilt list equals the unbatched rebuild
     ref = nbr._rebuild_jit(updater, states.position[1], jax.tree_util.tree_map(lambda a: a[1], states.neighbors))  # jitted: op by op ~100 programs
     np.testing.assert_array_equal(synced.neighbors.idx[1], ref.idx)
+    # each member's history followed its pairs (a rebuilt member's new pairs start at 0; a kept one is untouched)
+    n = state.position.shape[0]
+    for b in range(2):
+        old_idx, new_idx = np.asarray(states.neighbors.idx[b]), np.asarray(synced.neighbors.idx[b])
+        old_h, new_h = np.asarray(states.shear[b]), np.asarray(synced.shear[b])
+        if not moved[b]:
+            np.testing.assert_array_equal(new_h, old_h)
+            continue
+        for i in range(n):
+            for slot, j in enumerate(new_idx[i]):
+                was = np.nonzero(old_idx[i] == j)[0] if j < n else []
+                np.testing.assert_array_equal(new_h[:, i, slot], old_h[:, i, was[0]] if len(was) else 0.0)
+    assert not np.array_equal(synced.neighbors.idx[1], states.neighbors.idx[1])  # the slots did move
     with pytest.raises(ParameterError, match="policy"):
         batching.sync_neighbors(states, "sometimes")
 

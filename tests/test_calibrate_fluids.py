@@ -57,6 +57,16 @@ def test_lbm_startup_series_and_recovery():
         ref = fluids.startup_poiseuille(model.x, t, model.setup["width"], model.truth["pressure_gradient"], model.truth["viscosity"],
                                         model.setup["density"])
         assert np.max(np.abs(curves[name] - ref)) < 0.01 * u_max, name
+    # the same away from the truth (at the start: nu x1.5 at tau 0.95, G x0.5): the recovery's target is the model's
+    # own curves, so a lattice conversion exact only at the reference tau (e.g. tau proportional to nu, without the 1/2)
+    # passed everything above
+    start = {k: float(v) for k, v in model.initial.items()}
+    at_start = jax.jit(model.curves)(start)
+    u_max0 = start["pressure_gradient"] * model.setup["width"] ** 2 / (8 * model.setup["density"] * start["viscosity"])
+    for name, t in zip(curves, model.setup["times"]):
+        ref = fluids.startup_poiseuille(model.x, t, model.setup["width"], start["pressure_gradient"], start["viscosity"],
+                                        model.setup["density"])
+        assert np.max(np.abs(np.asarray(at_start[name]) - ref)) < 0.01 * u_max0, name
     # recovery of both parameters from a start 50% off (viscosity x1.5, pressure gradient x0.5)
     assert parameter_error(result.values, model.truth) < TOL, result.values
     # Laplace from the final Jacobian (log parameters: J in z is the relative Jacobian): finite errors and the
@@ -78,6 +88,13 @@ def test_sph_startup_series_and_recovery():
     for name, t in zip(curves, model.setup["times"]):
         ref = fluids.startup_poiseuille(model.x, t, model.setup["width"], model.setup["force"], model.truth["viscosity"])
         assert np.max(np.abs(curves[name] - ref)) < 0.03, name
+    # and at the start (nu x1.5, the driving F fixed at the truth's): a scene exact only at the truth (a force that
+    # followed the trial viscosity) passed the checks above, the recovery's target being its own curves
+    nu0 = float(model.initial["viscosity"])
+    at_start = jax.jit(model.curves)({"viscosity": nu0})
+    for name, t in zip(curves, model.setup["times"]):
+        ref = fluids.startup_poiseuille(model.x, t, model.setup["width"], model.setup["force"], nu0)
+        assert np.max(np.abs(np.asarray(at_start[name]) - ref)) < 0.03, name
     assert parameter_error(result.values, model.truth) < TOL, result.values
 
 

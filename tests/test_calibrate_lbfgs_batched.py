@@ -58,3 +58,31 @@ def test_lbfgs_two_starts_batched_dem_loss_equals_plain_vmap():
     np.testing.assert_array_equal(batched.evaluations, plain.evaluations)
     loss = batched.history["loss"]
     assert np.all(loss[-1] < 0.2 * loss[0]), loss  # progress from both starts (measured ~8x in 6 iterations)
+
+
+def test_lbfgs_vmapped_starts_are_independent_and_stop_early():
+    # an analytic loss (compiles in ~1 s): each start of a vmapped, batch_loss run must follow its own path -- the same
+    # iterates as that start alone (the DEM test above compares two vmapped paths, so state shared between starts, e.g.
+    # start 0's first value and gradient carried into every start, passed it) -- and stop on loss_tol before the cap
+    import math
+
+    from particlejax.calibrate.optimize import calibrate
+    from particlejax.calibrate.spaces import Parameter, ParameterSpace
+
+    space = ParameterSpace([Parameter("a", 0.0, math.inf, "log"), Parameter("b", 0.0, math.inf, "log")])
+
+    def loss(v):
+        x, y = jnp.log(v["a"]) - 0.3, jnp.log(v["b"]) + 0.2
+        return x**2 + 3.0 * y**2 + (x * y) ** 2
+
+    starts = {"a": np.asarray([0.5, 4.0]), "b": np.asarray([2.0, 0.3])}
+    kw = dict(method="lbfgs", loss_tol=1e-12, max_iterations=40, progress=False)
+    both = calibrate(loss, space, starts, batch_loss=jax.vmap(loss), **kw)
+    assert all(r.startswith("loss <=") for r in both.reason), both.reason
+    assert both.iterations < 40 and np.all(both.converged)
+    for s in range(2):
+        alone = calibrate(loss, space, {k: float(v[s]) for k, v in starts.items()}, **kw)
+        rows = alone.history["z"].shape[0] - 1  # its iterates before the final row
+        # float32: the same arithmetic vmapped or not, up to rounding (measured ~1e-7); a shared start is O(1) off
+        np.testing.assert_allclose(both.history["z"][:rows, s], alone.history["z"][:rows, 0], rtol=1e-4, atol=1e-5)
+        assert alone.reason[0].startswith("loss <=") and alone.iterations < 40

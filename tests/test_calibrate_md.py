@@ -50,6 +50,14 @@ def test_fluctuation_jacobian_is_the_derivative_of_the_reweighted_average(config
             f = lambda k: float(vg(z0 + k * e)[0])  # noqa: E731
             fd = (-f(2) + 8 * f(1) - 8 * f(-1) + f(-2)) / (12 * h)
             assert float(grad[i]) == pytest.approx(fd, rel=1e-6)
+        # the epsilon column in closed form, independent of the reweighted estimator above (a sign or beta error made
+        # in both passed it): every energy scales as epsilon (shifted U, truncated u + tail, the virial part of p; the
+        # kinetic rho T does not), so d<A>/dlog eps = <A - A_kin> - cov(A, U) / T, from per-sample observables
+        U, u, p = (np.asarray(a) for a in jax.jit(jax.vmap(lambda x: jnp.stack(cmd.observables(x, edge, z0, SYSTEM, TEMPERATURE))))(R).T)
+        cov = lambda a: np.mean((a - a.mean()) * (U - U.mean()))  # noqa: E731  (the formula's <A U> - <A><U>)
+        kinetic = SYSTEM.n_particles * TEMPERATURE / edge**3
+        assert float(jac[0, 0]) == pytest.approx(u.mean() - cov(u) / TEMPERATURE, rel=1e-9)  # float64 rounding only
+        assert float(jac[1, 0]) == pytest.approx(p.mean() - kinetic - cov(p) / TEMPERATURE, rel=1e-9)
         # the block-average standard error of the Jacobian (12 samples, 3 blocks): finite and positive
         err = cmd.fluctuation_jacobian_error(R, edge, z0, SYSTEM, TEMPERATURE, blocks=3)
         assert err.shape == (2, 2) and np.all(np.isfinite(err)) and np.all(err > 0)
