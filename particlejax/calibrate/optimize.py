@@ -219,28 +219,35 @@ def _is_start_list(initial) -> bool:
     return isinstance(initial, Sequence) and not isinstance(initial, (str, bytes))
 
 
-def _initial_matrix(space: ParameterSpace, initial) -> jax.Array:
-    """Starting points as an unconstrained (S, P) matrix from a dict (scalars or (S,) arrays) or a list of dicts."""
+def _start_dict(space: ParameterSpace, initial) -> Mapping:
+    """``initial`` in its dict form: a non-empty list of dicts (one start each) as a dict of (S,) arrays, a dict as
+    it is; anything else refused."""
     if _is_start_list(initial) and len(initial) > 0:
-        initial = _start_list(space, initial)
+        return _start_list(space, initial)
     if isinstance(initial, Mapping):
-        check_initial_keys(space, initial)
-        try:
-            given = {k: np.asarray(initial[k], dtype=float) for k in space.names}
-        except (TypeError, ValueError):
-            raise ParameterError(f"initial values must be numbers or 1-D arrays over starts; got {dict(initial)!r}") from None
-        shapes = {k: v.shape for k, v in given.items()}
-        lengths = {v.shape[0] for v in given.values() if v.ndim == 1}
-        if any(v.ndim > 1 for v in given.values()) or len(lengths) > 1 or 0 in lengths:
-            raise ParameterError(f"initial values must be scalars or 1-D arrays of one length S >= 1 (the starts); got "
-                                 f"shapes {shapes}")
-        if lengths:  # a scalar is the same value for every start
-            n_starts = lengths.pop()
-            given = {k: np.broadcast_to(v, (n_starts,)) for k, v in given.items()}
-        z = space.inverse(given)
-        return jnp.atleast_2d(z)
+        return initial
     raise ParameterError(f"initial must be a dict of parameter values (scalars or arrays over starts) or a non-empty "
                          f"list of dicts; got {type(initial).__name__}{' (empty)' if _is_start_list(initial) else ''}")
+
+
+def _initial_matrix(space: ParameterSpace, initial) -> jax.Array:
+    """Starting points as an unconstrained (S, P) matrix from a dict (scalars or (S,) arrays) or a list of dicts."""
+    initial = _start_dict(space, initial)
+    check_initial_keys(space, initial)
+    try:
+        given = {k: np.asarray(initial[k], dtype=float) for k in space.names}
+    except (TypeError, ValueError):
+        raise ParameterError(f"initial values must be numbers or 1-D arrays over starts; got {dict(initial)!r}") from None
+    shapes = {k: v.shape for k, v in given.items()}
+    lengths = {v.shape[0] for v in given.values() if v.ndim == 1}
+    if any(v.ndim > 1 for v in given.values()) or len(lengths) > 1 or 0 in lengths:
+        raise ParameterError(f"initial values must be scalars or 1-D arrays of one length S >= 1 (the starts); got "
+                             f"shapes {shapes}")
+    if lengths:  # a scalar is the same value for every start
+        n_starts = lengths.pop()
+        given = {k: np.broadcast_to(v, (n_starts,)) for k, v in given.items()}
+    z = space.inverse(given)
+    return jnp.atleast_2d(z)
 
 
 def _make_optimizer(method: str, learning_rate: float | None, max_linesearch_steps: int | None):
@@ -600,15 +607,8 @@ def calibrate_curves(model, targets: Mapping[str, np.ndarray], initial=None, *, 
     history_path = kwargs.pop("history_path", None)
     if history_path is not None:
         check_output_file("history_path", history_path)
-    start = model.initial if initial is None else initial
-    if _is_start_list(start) and len(start) > 0:
-        # one start per dict, as calibrate takes it (dict(list) made keys of the first two dicts' items)
-        start = _start_list(model.space, start)
-    elif isinstance(start, Mapping):
-        start = dict(start)
-    else:
-        raise ParameterError(f"initial must be a dict of parameter values (scalars or arrays over starts) or a "
-                             f"non-empty list of dicts; got {type(start).__name__}")
+    # one start per dict of a list, as calibrate takes it (dict(list) made keys of the first two dicts' items)
+    start = dict(_start_dict(model.space, model.initial if initial is None else initial))
     results = []
     for fraction in stages:
         window = jnp.asarray((x <= x[0] + fraction * (x[-1] - x[0]) + 1e-12).astype(float))
