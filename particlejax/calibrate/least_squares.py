@@ -94,7 +94,7 @@ def levenberg_marquardt(
     check_setting("damping", damping, 0.0, inclusive=False)
     check_setting("xtol", xtol, 0.0)
     check_setting("ftol", ftol, 0.0)
-    start = _one_start(space, initial)
+    start = one_start(space, initial, "initial", "levenberg_marquardt runs one start")
     if check is not None:
         check_starts(check, [start])
     both = residual_and_jacobian(residual_fn, space)
@@ -186,8 +186,3 @@ def _jacobian_for_laplace(space: ParameterSpace, z, theta, jac_z):
     scale = perturbation_scale(space, theta)
     factor = np.where(slope != 0, scale / np.where(slope != 0, slope, 1.0), np.nan)
     return jac_z * factor
-
-
-def _one_start(space: ParameterSpace, initial) -> dict[str, float]:
-    """``initial`` as one start, a dict of floats over the space's parameters (a missing one was a raw KeyError)."""
-    return one_start(space, initial, "initial", "levenberg_marquardt runs one start")
