@@ -363,8 +363,9 @@ def test_bond_contacts_finds_a_pair_that_approached_since_the_last_list_rebuild(
         params = _params(2)
         state = dem.init(np.array([[0.0, 0.0], [2 * R + 0.25, 0.0]]), R, params, dt=1e-3, skin=0.2, rotation=True,
                          velocity=np.array([[0.9, 0.0], [-0.9, 0.0]]), box=[6.0, 6.0], origin=[-3.0, -3.0])
+        step = jax.jit(dem.step)  # one compiled step: 100 eager calls cost ~0.8 s each on a 2-core CPU
         for _ in range(100):
-            state = dem.step(state, params.contact)
+            state = step(state, params.contact)
         gap = float(jnp.linalg.norm(state.position[1] - state.position[0])) - 2 * R
         assert 0.06 < gap < 0.08
         assert dem.bond_contacts(state, params, gap=0.1, allow_unstable_dt=True).bonds.count == 1
@@ -379,13 +380,14 @@ def test_a_bond_made_on_a_sliding_pair_carries_only_the_shear_of_the_motion_sinc
         speed = 0.3
         state = dem.init(np.array([[0.0, 0.0], [2 * R, 0.0]]), R, params, dt=DT, rotation=True, fixed=[True, True],
                          velocity=np.array([[0.0, 0.0], [0.0, speed]]), box=[6.0, 6.0], origin=[-3.0, -3.0])
+        step = jax.jit(dem.step)  # compiled once per pytree structure (contact only, then with the bond)
         for _ in range(10):  # sliding before it is bonded
-            state = dem.step(state, params.contact)
+            state = step(state, params.contact)
         state = dem.bond_contacts(state, params, gap=1e-6)
         start = float(state.position[1, 1])
         area = 2 * R  # 2D: unit-thickness slab of width 2 R
         for _ in range(3):
-            state = dem.step(state, params)
+            state = step(state, params)
             # the force pass of this step ran at the positions before its move
             displacement = float(state.position[1, 1] - speed * DT) - start
             np.testing.assert_allclose(float(state.bonds.shear_force[1, 0]), K_S * area * displacement, atol=1e-9)
@@ -402,8 +404,9 @@ def test_bond_table_reports_the_shear_at_the_current_positions_like_the_normal_f
         speed = 0.3
         state = _pair(2, params, [0.0, speed])
         start = float(state.position[1, 1])
+        step = jax.jit(dem.step)
         for _ in range(5):
-            state = dem.step(state, params)
+            state = step(state, params)
         area = 2 * R
         expected = K_S * area * (float(state.position[1, 1]) - start)
         assert float(bond_table(state, params)["shear_force"][0, 1]) == pytest.approx(expected, rel=1e-9)

@@ -296,8 +296,9 @@ def test_add_membrane_keeps_the_rolling_and_platen_contact_histories():
         x = np.array([[0.5, 0.49], [1.49, 0.49], [1.0, 1.35]])  # two discs on the floor, touching, one on top
         state = dem.init(x, 0.5, params, dt=1e-4, rotation=True, walls=dem.box_walls([0.0, 0.0], [2.0, 2.0]),
                          velocity=[[0.1, 0.0], [-0.1, 0.0], [0.0, 0.0]])
+        step = jax.jit(dem.step)  # one compiled step: eager calls cost ~0.8 s each on a 2-core CPU
         for _ in range(50):
-            state = dem.step(state, params)
+            state = step(state, params)
         n = state.n_particles
         platens = [2, 3]  # box_walls order: x-lower, x-upper, y-lower, y-upper
         assert np.abs(np.asarray(state.wall_shear)[:, :, platens]).max() > 0
