@@ -321,7 +321,7 @@ def test_candidate_overflow_grows_the_list_and_redoes_the_chunk():
     result = run(dem.step, state, params, 1000, save_every=100, frames_per_chunk=10)
     assert result.reallocations >= 1 and result.state.meshes.capacity > 4
     final = result.state
-    assert int(mesh.active_contact_count(final)[0]) == 1
+    assert int(jax.jit(mesh.active_contact_count)(final)[0]) == 1  # eager: ~100 programs
     mass = 4.0 / 3.0 * np.pi * R**3
     assert float(final.position[0, 2]) == pytest.approx(R - mass * G / 1e4, abs=2e-4)  # at rest on the floor
 
@@ -394,7 +394,8 @@ def test_a_scene_without_meshes_traces_no_mesh_code():
 # -- gradients ------------------------------------------------------------------------------
 
 def test_gradient_of_a_mesh_bounce_matches_finite_differences_float64():
-    """d(height after a bounce on a tilted mesh)/d(normal_stiffness, normal_damping), float64; equals the plane wall's."""
+    """d(height after a bounce on a tilted mesh)/d(normal_stiffness, normal_damping), float64, against central
+    differences (the mesh-against-plane comparisons are the forward tests above)."""
     with precision("float64"):
         theta = np.deg2rad(15.0)
         rotation = np.array([[np.cos(theta), 0, -np.sin(theta)], [0, 1, 0], [np.sin(theta), 0, np.cos(theta)]])
@@ -411,8 +412,10 @@ def test_gradient_of_a_mesh_bounce_matches_finite_differences_float64():
             return end.position[0] @ jnp.asarray(normal)
 
         k0, b0 = jnp.asarray(1e4), jnp.asarray(0.3)
-        f = jax.jit(height)
-        grad = jax.jit(jax.grad(height, argnums=(0, 1)))(k0, b0)
+        # one program for the gradient and the finite differences' values (a separate forward was a second compile)
+        value_and_grad = jax.jit(jax.value_and_grad(height, argnums=(0, 1)))
+        f = lambda k, beta: value_and_grad(k, beta)[0]  # noqa: E731
+        grad = value_and_grad(k0, b0)[1]
         # The rebound is piecewise smooth in k: the step at which the overlap turns negative moves by ~1e-6 s per N/m
         # and the last step's dashpot impulse jumps there; a small k step keeps FD off such a switch.
         h_k, h_b = 1.0, 1e-4

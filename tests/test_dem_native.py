@@ -143,7 +143,7 @@ def test_many_steps_in_one_call_equal_single_steps_bit_for_bit(dim, switches):
     n = 100
     singly = jax.jit(lambda s, p: jax.lax.scan(lambda c, _: (native.native_step(c, p), None), s, None, length=n)[0])
     fused = jax.jit(lambda s, p: dem.step.advance(s, p, n))
-    assert jax.jit(lambda s, p: dem.step.advance(s, p, n)).lower(state, params).as_text().count("particlejax_dem_step") == 1
+    assert fused.lower(state, params).as_text().count("particlejax_dem_step") == 1  # the call below reuses this trace
     ref = singly(state, params)
     native.profile(reset=True)
     out = fused(state, params)
@@ -165,8 +165,9 @@ def test_many_steps_in_one_call_equal_single_steps_bit_for_bit(dim, switches):
 
     elastic = "shear_modulus" if switches.get("contact") == "hertz" else "normal_stiffness"
     args = (getattr(params, elastic), params.normal_damping, state.position, state.velocity)
-    assert _reverse_uses_kernel(loss(lambda s, p: dem.step.advance(s, p, n)), *args)
-    g_fused = loss(lambda s, p: dem.step.advance(s, p, n))(*args)
+    fused_grad = loss(lambda s, p: dem.step.advance(s, p, n))  # one function: its trace is reused by the call
+    assert _reverse_uses_kernel(fused_grad, *args)
+    g_fused = fused_grad(*args)
     g_single = loss(lambda s, p: jax.lax.scan(lambda c, _: (native.native_step(c, p), None), s, None, length=n)[0])(*args)
     for a, b in zip(g_fused, g_single):
         scale = float(np.max(np.abs(np.asarray(b))))
@@ -266,8 +267,9 @@ def test_native_gradient_equals_xla_and_finite_differences_float64():
         x = (params.normal_stiffness, params.normal_damping, params.friction)
         loss_native = _loss_fn(_with_backend(state, "native"))
         loss_xla = _loss_fn(state)
-        assert _reverse_uses_kernel(jax.grad(loss_native, argnums=(0, 1, 2)), *x, params)
-        g_native = jax.jit(jax.grad(loss_native, argnums=(0, 1, 2)))(*x, params)
+        grad_native = jax.grad(loss_native, argnums=(0, 1, 2))  # one function: its trace is reused by the call
+        assert _reverse_uses_kernel(grad_native, *x, params)
+        g_native = jax.jit(grad_native)(*x, params)
         g_xla = jax.jit(jax.grad(loss_xla, argnums=(0, 1, 2)))(*x, params)
         f = jax.jit(loss_native)
         for k, name in enumerate(("normal_stiffness", "normal_damping", "friction")):
@@ -361,13 +363,16 @@ def test_native_reverse_pass_equals_autodiff_of_the_xla_step_float64(dim, contac
         if (dim, contact, damping, predict, mu) == _REVERSE_CASES[0][:5]:
             kept = dataclasses.replace(nb, reference_position=nb.reference_position - 1.0)
             starts.append(dataclasses.replace(state, neighbors=kept))
+        # the starts differ only in the reference positions, which f takes as an argument: one program per backend
+        native_fn = jax.grad(make("native", state), argnums=(0, 1))
+        native_grad = jax.jit(native_fn)
+        xla_grad = jax.jit(jax.grad(make("xla", state), argnums=(0, 1)))
         for start in starts:
             dynamic = {f: getattr(start, f) for f in fields}
             dynamic["reference"] = start.neighbors.reference_position
-            native_fn = jax.grad(make("native", start), argnums=(0, 1))
             assert _reverse_uses_kernel(native_fn, dynamic, values)
-            g_native = jax.jit(native_fn)(dynamic, values)
-            g_xla = jax.jit(jax.grad(make("xla", start), argnums=(0, 1)))(dynamic, values)
+            g_native = native_grad(dynamic, values)
+            g_xla = xla_grad(dynamic, values)
             for part_n, part_x in zip(g_native, g_xla):
                 for key in part_x:
                     a, b = np.asarray(part_n[key]), np.asarray(part_x[key])
@@ -394,9 +399,10 @@ def test_native_gradient_of_a_constant_falls_back_to_autodiff_float64():
             final = rollout(dem.step, dataclasses.replace(s, radius=radius), params, 20, save_every=10).state
             return jnp.sum(final.position * jnp.arange(final.position.size).reshape(final.position.shape))
 
-        assert not _reverse_uses_kernel(jax.grad(loss), state.radius, native_state)
-        g_native = jax.jit(jax.grad(loss))(state.radius, native_state)
-        g_xla = jax.jit(jax.grad(loss))(state.radius, state)
+        grad = jax.jit(jax.grad(loss))  # one function: the lowering's trace is reused by the native call
+        assert not _reverse_uses_kernel(grad, state.radius, native_state)
+        g_native = grad(state.radius, native_state)
+        g_xla = grad(state.radius, state)
         np.testing.assert_allclose(np.asarray(g_native), np.asarray(g_xla), rtol=1e-9)
         assert float(jnp.max(jnp.abs(g_native))) > 0
 
