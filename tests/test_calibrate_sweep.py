@@ -99,18 +99,44 @@ def test_the_csv_holds_each_value_as_its_shortest_exact_text(tmp_path, dtype):
     assert rows[1][0] == "0.1" and rows[3][0] == "0.123456789012"
 
 
-WORKER = textwrap.dedent("""
+# The swept model of the sharding test: a sphere (radius 0.1 m, dropped from 0.12 m) bouncing on a linear
+# spring-dashpot floor, semi-implicit Euler in a lax.scan (400 steps of 2.5e-4 s, every 20th saved).  Pure jax,
+# so the workers import neither particlejax.dem nor jax_md (jax_md's import alone took ~4 s of each worker's ~8 s on
+# one core); what the test checks, the batch axis sharded over the devices and processes, is the fn-independent part
+# of sweep.sweep.  It hits the floor at 0.064 s, so every point's curve depends on both parameters (a mis-paired or
+# mis-gathered row changes the heights; the scenes.bouncing_sphere(duration=0.1) used before never reached the floor).
+MODEL = textwrap.dedent("""
+    import jax, jax.numpy as jnp
+
+    def bounce(values):
+        e, k = values["restitution"], values["normal_stiffness"]
+        m, r, dt = 1000.0 * 4.0 / 3.0 * jnp.pi * 0.1**3, 0.1, 2.5e-4
+        damping = -2.0 * jnp.log(e) / jnp.sqrt(jnp.pi**2 + jnp.log(e) ** 2) * jnp.sqrt(k * m)
+        def step(zv, _):
+            z, v = zv
+            overlap = r - z
+            f = -9.81 * m + jnp.where(overlap > 0, k * overlap - damping * v, 0.0)
+            v = v + dt * f / m
+            return (z + dt * v, v), None
+        def frame(zv, _):
+            zv, _ = jax.lax.scan(step, zv, None, length=20)
+            return zv, zv[0]
+        z0 = jnp.full(jnp.shape(e), 0.12, jnp.result_type(e))
+        _, z = jax.lax.scan(frame, (z0, jnp.zeros_like(z0)), None, length=20)
+        return {"height": jnp.concatenate([z0[None], z])}
+""")
+
+WORKER = MODEL + textwrap.dedent("""
     import sys, json
     import jax
     mode = sys.argv[1]
     if mode == "dist":
         jax.distributed.initialize(coordinator_address="127.0.0.1:" + sys.argv[2], num_processes=2, process_id=int(sys.argv[3]))
     import numpy as np
-    from particlejax.calibrate import scenes, spaces, sweep
+    from particlejax.calibrate import spaces, sweep
     space = spaces.ParameterSpace([spaces.Parameter("restitution", 0.3, 0.95, "logit"),
                                    spaces.Parameter("normal_stiffness", 5e3, 1e5, "log")])
-    model = scenes.bouncing_sphere(duration=0.1, save_every=20)
-    res = sweep.sweep(sweep._model_fn(model), space, "sobol", 16, chunk_size=int(sys.argv[-1]))
+    res = sweep.sweep(bounce, space, "sobol", 16, chunk_size=int(sys.argv[-1]))
     if jax.process_index() == 0:
         print("RESULT" + json.dumps({"n_devices": res.n_devices, "n_processes": res.n_processes,
                                      "height": np.asarray(res.outputs["height"]).tolist()}))
@@ -137,15 +163,16 @@ def _free_port():
 
 def test_sharded_over_4_devices_and_2_processes_equals_one_device():
     # Same per-device batch (2 points) everywhere.  Measured: the sharded programs differ from the
-    # single-device one by at most 1 float32 ulp (1.2e-7 m on a 0.5 m height): XLA's SPMD partitioner
-    # compiles a separately fused program.  Tolerance: 4 ulp relative, nothing looser.
+    # single-device one by at most 1 float32 ulp (1.2e-7 m on a 0.5 m height) with the DEM sphere, by 0 with MODEL:
+    # XLA's SPMD partitioner compiles a separately fused program.  Tolerance: 4 ulp relative, nothing looser.
     four = _run(["local", "8"], 4)
     port = str(_free_port())
     dist = [_run(["dist", port, str(i), "8"], 2) for i in range(2)]
     # the 1-device reference runs here, on this process's first device, as the workers run it
     # (same space, model, design and per-device batch), while they start: one interpreter less to import
-    one = sweep.sweep(sweep._model_fn(scenes.bouncing_sphere(duration=0.1, save_every=20)), SPACE, "sobol", 16,
-                      chunk_size=2, devices=jax.devices()[:1])
+    model = {}
+    exec(MODEL, model)  # the workers' bounce function, from the same source
+    one = sweep.sweep(model["bounce"], SPACE, "sobol", 16, chunk_size=2, devices=jax.devices()[:1])
     r1 = {"n_devices": one.n_devices, "height": np.asarray(one.outputs["height"], np.float64)}
     r4 = _result(four)
     rd = [_result(p) for p in dist]

@@ -385,28 +385,33 @@ def test_thermostat_parameter_gradients_match_finite_differences(integrator, nam
                                   integrator=integrator, kT=1.0, **coupling)
         state = md.init(pos, box, base, kT=2.0, skin=None)
 
-        @jax.jit  # one program for the value and one for the gradient (eager, the pieces compiled one by one)
+        # one jitted rollout of (state, params) for every run below (eager, the pieces compiled one by one)
+        final = jax.jit(lambda s, p: rollout(md.step, s, p, 20, save_every=10).state)
+
         def loss(values):
             changed = dataclasses.replace(base, **{n: jnp.asarray(v) for n, v in zip(names, values)})
-            return md.kinetic_energy(rollout(md.step, state, changed, 20, save_every=10).state)
+            return md.kinetic_energy(final(state, changed))
 
+        # one program for the value and the gradient; the finite differences evaluate it too (its value only)
+        value_and_grad = jax.jit(jax.value_and_grad(loss))
         x0 = [float(getattr(base, n)) for n in names]
-        grads = jax.jit(jax.grad(loss))(x0)
+        value, grads = value_and_grad(x0)
         for i, name in enumerate(names):
             h = 1e-5 * x0[i]
-            fd = _fd(lambda v: float(loss([v if j == i else x for j, x in enumerate(x0)])), x0[i], h)
-            assert abs(float(grads[i])) > 1e-3 * float(loss(x0)), name  # the parameter acts (tau's was exactly 0)
+            fd = _fd(lambda v: float(value_and_grad([v if j == i else x for j, x in enumerate(x0)])[0]), x0[i], h)
+            assert abs(float(grads[i])) > 1e-3 * float(value), name  # the parameter acts (tau's was exactly 0)
             assert float(grads[i]) == pytest.approx(fd, rel=1e-5), name
         if integrator == "nose_hoover":  # stepping a state with a changed tau is stepping one built with it
-            changed = dataclasses.replace(base, tau=jnp.asarray(0.5))
+            changed = dataclasses.replace(base, tau=jnp.asarray(0.5, base.tau.dtype))  # base's dtype: the same program
             fresh = md.init(pos, box, changed, kT=2.0, skin=None)
-            a = rollout(md.step, state, changed, 20, save_every=10).state
-            b = rollout(md.step, fresh, changed, 20, save_every=10).state
+            a = final(state, changed)
+            b = final(fresh, changed)
             np.testing.assert_array_equal(np.asarray(a.velocity), np.asarray(b.velocity))
             # the chain masses are those of the run's kT and tau, Q_0 = dof kT tau^2, Q_i = kT tau^2 (Martyna et al.
             # 1996): stale and fresh states alike would pass the checks above with kT frozen in the masses
-            warm = dataclasses.replace(base, kT=jnp.asarray(1.7))
-            chain = rollout(md.step, state, warm, 10, save_every=10).state.chain
+            # (20 steps, the same rollout program as above; the masses are rebuilt from the params every step)
+            warm = dataclasses.replace(base, kT=jnp.asarray(1.7, base.kT.dtype))
+            chain = final(state, warm).chain
             dof = 3 * pos.shape[0] - 3
             np.testing.assert_allclose(np.asarray(chain.mass), 1.7 * 0.1**2 * np.array([dof, 1.0]), rtol=1e-12)
 

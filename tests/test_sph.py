@@ -287,8 +287,10 @@ def test_grad_matches_central_differences_float64():
             s = out.state
             return jnp.sum(s.position[:nf, 0] * s.velocity[:nf, 0]) + 1e-6 * jnp.sum(s.pressure[:nf])
 
-        grads = jax.jit(jax.grad(loss))(params)
-        f = jax.jit(loss)
+        # one compiled program for the gradient and the finite-difference values (its primal output)
+        value_and_grad = jax.jit(jax.value_and_grad(loss))
+        grads = value_and_grad(params)[1]
+        f = lambda p: value_and_grad(p)[0]  # noqa: E731
         for name in GRAD_PARAMS:
             value = getattr(params, name)
             # Central differences at 1e-4 of each value: truncation O(eps²) ~ 1e-8 of the gradient; the loss's
