@@ -214,7 +214,7 @@ def test_clump_dropped_on_a_tessellated_mesh_floor_equals_the_plane_drop():
     assert np.max(np.abs(np.asarray(l_mesh) - np.asarray(l_plane))) < 1e-4 * np.max(np.abs(np.asarray(l_plane)))
     m = float(end.mass[0])
     np.testing.assert_allclose(x_mesh[-1, :, 2], r - m * g / (2 * k), atol=0.05 * m * g / (2 * k))  # rests on both
-    assert int(jnp.sum(jax.jit(mesh.active_contact_count)(end.pebbles))) == 2  # eager: ~100 programs
+    assert int(jnp.sum(mesh.active_contact_count(end.pebbles))) == 2
 
 
 def test_a_clump_run_refuses_params_the_state_would_ignore_or_cannot_step():

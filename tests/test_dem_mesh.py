@@ -321,7 +321,7 @@ def test_candidate_overflow_grows_the_list_and_redoes_the_chunk():
     result = run(dem.step, state, params, 1000, save_every=100, frames_per_chunk=10)
     assert result.reallocations >= 1 and result.state.meshes.capacity > 4
     final = result.state
-    assert int(jax.jit(mesh.active_contact_count)(final)[0]) == 1  # eager: ~100 programs
+    assert int(mesh.active_contact_count(final)[0]) == 1
     mass = 4.0 / 3.0 * np.pi * R**3
     assert float(final.position[0, 2]) == pytest.approx(R - mass * G / 1e4, abs=2e-4)  # at rest on the floor
 

@@ -278,7 +278,7 @@ def test_candidate_overflow_grows_the_list_and_redoes_the_chunk():
     assert state.meshes.capacity == 4
     result = run(dem.step, state, params, 800, save_every=100, frames_per_chunk=8)
     assert result.reallocations >= 1 and result.state.meshes.capacity > 4
-    assert int(jax.jit(mesh.active_contact_count)(result.state)[0]) == 1  # eager: ~100 programs
+    assert int(mesh.active_contact_count(result.state)[0]) == 1
     assert float(result.state.position[0, 1]) == pytest.approx(R - MASS * G / 1e4, abs=2e-4)
 
 

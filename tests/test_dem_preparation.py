@@ -3,7 +3,6 @@
 import importlib.util
 import pathlib
 
-import jax
 import numpy as np
 import pytest
 
@@ -30,7 +29,7 @@ def prepared():
     with precision("float64"):
         state, params, steps, history, wall_stress = example.prepare(args)
         ufr = unbalanced_force_ratio(state, params)
-        p = float(jax.jit(mean_stress_and_modulus)(state, params.contact)[0])  # eager: 33 programs
+        p = float(mean_stress_and_modulus(state, params.contact)[0])
         # float64 arrays used outside the precision scope would be truncated: evaluate inside it
         critical_dt = float(dem.critical_time_step(state, params))
     return args, state, params, steps, history, wall_stress, ufr, p, critical_dt

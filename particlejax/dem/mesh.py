@@ -839,6 +839,7 @@ def _inherit(histories, active, tri_ids, valid):
     return out
 
 
+@jax.jit  # eagerly, the geometry pass compiles ~100 small programs on the first call
 def active_contact_count(state) -> jax.Array:
     """(N,) number of active mesh contacts per particle (after the no-double-contact rule)."""
     _, _, active, _, _ = _geometry(state.meshes, state.position, state.radius)

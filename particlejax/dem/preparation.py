@@ -128,6 +128,7 @@ class RadiusServo:
     quasi_static: jax.Array  # beta: the servo time constant is at least 1 / beta wave transits of the box
 
 
+@jax.jit  # eagerly, the contact pass compiles ~33 small programs on the first call
 def mean_stress_and_modulus(state: DEMState, params) -> tuple[jax.Array, jax.Array]:
     """Love-Weber mean stress ``p = sum_c f_c l_c / (dim V)`` (pairs and box walls, compression-positive) and
     its derivative under a uniform radius strain, ``D = dp/d eps = sum_c k_c l_c^2 / (dim V)``.
@@ -337,13 +338,12 @@ def install_stress(state: DEMState, params, target_stress: float, *, genesis_por
     # rearrangements of a marginally jammed frictionless one (seen: +-15 % wander over 1e5 steps)
     servo = dataclasses.replace(servo, params=params, radius_limit=jnp.asarray(1.02 * factor * r0.max(), dtype))
     genesis_params = params
-    measure = jax.jit(mean_stress_and_modulus)
     history = []
-    p = float(measure(state, genesis_params)[0])
+    p = float(mean_stress_and_modulus(state, genesis_params)[0])
     while done < max_steps:
         state = run(radius_servo_step, state, servo, int(state.step_count) + chunk, save_every=chunk, keep_frames=False).state
         done += chunk
-        p = float(measure(state, genesis_params)[0])
+        p = float(mean_stress_and_modulus(state, genesis_params)[0])
         history.append(p)
         ufr = unbalanced_force_ratio(state, genesis_params)
         if verbose:
@@ -358,7 +358,7 @@ def install_stress(state: DEMState, params, target_stress: float, *, genesis_por
             held, steps = compact(state, params, target_stress, relaxation=relaxation, tolerance=wall_tolerance,
                                   chunk=chunk, max_steps=max_steps - done, balance_tolerance=balance_tolerance)
             walls = dataclasses.replace(held.walls, velocity=jnp.zeros_like(held.walls.velocity))
-            history.append(float(measure(held, params)[0]))
+            history.append(float(mean_stress_and_modulus(held, params)[0]))
             return _on_backend(dataclasses.replace(held, servo=None, walls=walls), backend), done + steps, history
         if float(np.max(np.asarray(state.radius))) >= float(servo.radius_limit) * (1 - 1e-6):
             raise ParameterError(f"install_stress: the mean stress {p:.4g} is still below target_stress {target_stress:.4g} at the "
