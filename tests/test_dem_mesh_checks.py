@@ -65,6 +65,10 @@ def test_love_weber_stress_counts_mesh_wall_contacts():
     np.testing.assert_allclose(np.abs(listed["force"][:, 1]), k * d, rtol=1e-4)
 
 
+# mesh_contacts with its per-slot details, jitted once (called eagerly it compiled ~330 small programs)
+_contacts = jax.jit(lambda state, contact: mesh.mesh_contacts(state, contact, None, details=True))
+
+
 def test_one_contact_beside_a_t_junction_and_between_abutting_meshes():
     """A sphere over a flat floor 0.07 R from a seam: one face contact, F = k delta along z.  A vertex lying on
     another triangle's edge (T-junction), or two meshes meeting there, gave a second edge contact (F_z +75 %)."""
@@ -75,11 +79,10 @@ def test_one_contact_beside_a_t_junction_and_between_abutting_meshes():
               mesh.grid_mesh([0.0, -1.0, 0.0], [1.0, 1.0, 0.0], (1, 1))]
     contact = dem.LinearContact.create(normal_stiffness=k, gravity=(0.0, 0.0, 0.0))
     centres = np.array([[-0.07 * radius, 0.6, radius - delta], [0.07 * radius, -0.6, radius - delta]])  # either side
-    contacts = jax.jit(lambda state, contact: mesh.mesh_contacts(state, contact, None, details=True))  # eager: 330 programs
     for spec in (t_junction, halves):
         state = dem.init(centres, radius, contact, dt=1e-4, meshes=spec, box=[2.0, 2.0, 2.0], origin=[-1.0, -1.0, -0.5],
                          max_initial_overlap=0.02)
-        force, _, _, info = contacts(state, contact)
+        force, _, _, info = _contacts(state, contact)
         assert np.asarray(info["active"]).sum(axis=1).tolist() == [1, 1]
         np.testing.assert_allclose(np.asarray(force).T, [[0.0, 0.0, k * delta]] * 2, atol=1e-3)
 
@@ -92,6 +95,6 @@ def test_one_contact_beside_the_junction_of_two_polylines():
     contact = dem.LinearContact.create(normal_stiffness=k, gravity=(0.0, 0.0))
     state = dem.init([[-0.07 * radius, radius - delta]], radius, contact, dt=1e-4, meshes=halves, box=[2.0, 2.0],
                      origin=[-1.0, -0.5], max_initial_overlap=0.02)
-    force, _, _, info = jax.jit(lambda s, c: mesh.mesh_contacts(s, c, None, details=True))(state, contact)  # eager: slow
+    force, _, _, info = _contacts(state, contact)
     assert int(np.asarray(info["active"]).sum()) == 1
     np.testing.assert_allclose(np.asarray(force).T, [[0.0, k * delta]], atol=1e-3)

@@ -364,13 +364,12 @@ def test_native_reverse_pass_equals_autodiff_of_the_xla_step_float64(dim, contac
             kept = dataclasses.replace(nb, reference_position=nb.reference_position - 1.0)
             starts.append(dataclasses.replace(state, neighbors=kept))
         # the starts differ only in the reference positions, which f takes as an argument: one program per backend
-        native_fn = jax.grad(make("native", state), argnums=(0, 1))
-        native_grad = jax.jit(native_fn)
+        native_grad = jax.jit(jax.grad(make("native", state), argnums=(0, 1)))
         xla_grad = jax.jit(jax.grad(make("xla", state), argnums=(0, 1)))
         for start in starts:
             dynamic = {f: getattr(start, f) for f in fields}
             dynamic["reference"] = start.neighbors.reference_position
-            assert _reverse_uses_kernel(native_fn, dynamic, values)
+            assert _reverse_uses_kernel(native_grad, dynamic, values)
             g_native = native_grad(dynamic, values)
             g_xla = xla_grad(dynamic, values)
             for part_n, part_x in zip(g_native, g_xla):
