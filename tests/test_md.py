@@ -418,11 +418,21 @@ def test_thermostat_parameter_gradients_match_finite_differences(integrator, nam
 
 def test_states_from_separate_inits_share_one_compilation():
     # The neighbour updater is a static field compared by value (PeriodicDisplacement), not a cached object.
+    # Counted by traces, not by the jit's C++ cache size: after a float64 md.step was jitted earlier in the same
+    # process (test_velocity_verlet_step_matches_the_hand_formula, when one worker runs this whole file), a
+    # fresh jit keeps a second C++ entry even for the same state called twice, without tracing or compiling again
     pos, box = md.fcc_lattice(4, 0.8442)
     params = md.MDParams.create(md.LennardJones.create(), dt=0.005, cutoff=md.Cutoff(2.5, "truncate"))
     a = md.init(pos, box, params, kT=1.0, seed=1)
     b = md.init(pos, box, params, kT=2.0, seed=2)
-    stepped = jax.jit(md.step)
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    traces = []
+
+    def traced_step(state, params):
+        traces.append(1)  # runs only while JAX traces
+        return md.step(state, params)
+
+    stepped = jax.jit(traced_step)
     stepped(a, params)
     stepped(b, params)
-    assert stepped._cache_size() == 1
+    assert len(traces) == 1
