@@ -156,6 +156,9 @@ def test_losses_match_hand_computed_values():
     total = losses.multi_curve_loss({"a": p, "b": p}, {"a": targets.TargetCurve([0, 1, 2], [1, 1, 2]), "b": targets.TargetCurve([0, 1, 2], [1, 1, 2])},
                                     {"a": 1.0, "b": 0.5}, kind="mse")
     assert float(total) == pytest.approx(1.5 * 5 / 3)
+    # the default kind is the relative MSE (the docstring's): each curve's MSE over its target's mean square, 2 here
+    pair = {"a": targets.TargetCurve([0, 1, 2], [1, 1, 2]), "b": targets.TargetCurve([0, 1, 2], [1, 1, 2])}
+    assert float(losses.multi_curve_loss({"a": p, "b": p}, pair, {"a": 1.0, "b": 0.5})) == pytest.approx(1.5 * (5 / 3) / 2)
     # per-point target weights: w = [1, 0, 1] drops the middle point (unweighted these are 2/3 and 5/3)
     weighted = targets.TargetCurve([0, 1, 2], [1, 1, 2], weight=[1.0, 0.0, 1.0])
     assert float(losses.curve_loss(jnp.linspace(0, 2, 5), jnp.linspace(0, 2, 5) + 1, weighted)) == pytest.approx((0 + 1) / 2)
