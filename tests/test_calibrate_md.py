@@ -76,6 +76,10 @@ def test_recovery_from_50_percent_off():
     assert max(err.values()) < verification.TOLERANCE, (res.values, err)
     # the z-scored residuals at the end are statistical: chi^2 of 4 residuals well below a misfit's
     assert float(res.residual @ res.residual) < 50
+    # it stopped early (tol = 0.005): two consecutive Gauss-Newton steps below tol, before the 20 allowed
+    # (history: one row per iteration, then the one precise final step)
+    small = np.abs(np.asarray(res.history["step"][:-1])).max(axis=1) < 0.005
+    assert len(small) < 20 and small[-2:].all() and not (small[:-2] & small[1:-1]).any(), small
 
 
 def test_bad_inputs_raise():
