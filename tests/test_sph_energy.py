@@ -21,13 +21,16 @@ def test_total_energy_includes_the_softened_self_gravity_potential():
         state = replace(state, velocity=state.velocity.at[:nf].set(0.25 * state.position[:nf]))
         m, G, eps = np.asarray(state.mass[:nf]), float(params.gravitational_constant), float(params.softening)
 
-        def by_hand(s):  # numpy: kinetic + internal + the pair sum over a < b
+        def pair_potential(s):  # numpy: the pair sum over a < b
             x = np.asarray(s.position[:nf])
             r = np.sqrt(np.sum((x[:, None] - x[None]) ** 2, -1) + eps**2)
             a, b = np.triu_indices(nf, 1)
-            pair = -G * np.sum(m[a] * m[b] / r[a, b])
+            return -G * np.sum(m[a] * m[b] / r[a, b])
+
+        def by_hand(s):  # kinetic + internal + pair potential
             kinetic = 0.5 * np.sum(m * np.sum(np.asarray(s.velocity[:nf]) ** 2, -1))
-            return kinetic + float(np.sum(m * np.asarray(internal_energy(s.density[:nf], params, s.config)))) + pair
+            internal = float(np.sum(m * np.asarray(internal_energy(s.density[:nf], params, s.config))))
+            return kinetic + internal + pair_potential(s)
 
         e0 = float(total_energy(state, params))
         np.testing.assert_allclose(e0, by_hand(state), rtol=1e-12)
@@ -35,9 +38,10 @@ def test_total_energy_includes_the_softened_self_gravity_potential():
         moved = advance(state)
         e1 = float(total_energy(moved, params))
         np.testing.assert_allclose(e1, by_hand(moved), rtol=1e-12)
-        # conserved to the integrator's error (measured ~1e-6 relative), while the pair potential itself changed
+        # conserved to the integrator's error (measured 3e-5 relative), while the pair potential itself changed
         assert abs(e1 - e0) < 1e-4 * abs(e0), (e0, e1)
-        assert abs(by_hand(moved) - by_hand(state)) < 1e-4 * abs(e0)
+        changed = abs(pair_potential(moved) - pair_potential(state))
+        assert changed > 1e-2 * abs(e0), changed  # measured 0.76 |e0| (drift 3e-5): a total without W would move by this
 
 
 def test_gravity_along_a_periodic_axis_has_no_potential():
