@@ -418,9 +418,9 @@ def test_thermostat_parameter_gradients_match_finite_differences(integrator, nam
 
 def test_states_from_separate_inits_share_one_compilation():
     # The neighbour updater is a static field compared by value (PeriodicDisplacement), not a cached object.
-    # Counted by traces, not by the jit's C++ cache size: after a float64 md.step was jitted earlier in the same
-    # process (test_velocity_verlet_step_matches_the_hand_formula, when one worker runs this whole file), a
-    # fresh jit keeps a second C++ entry even for the same state called twice, without tracing or compiling again
+    # Counted by traces, not by the jit's C++ cache size: once md.step has been jitted earlier in the process (by
+    # test_velocity_verlet_step_matches_the_hand_formula when one worker runs this whole file), a fresh jit of it
+    # keeps a second C++ entry even for the same state called twice, without tracing or compiling again (JAX 0.10.2)
     pos, box = md.fcc_lattice(4, 0.8442)
     params = md.MDParams.create(md.LennardJones.create(), dt=0.005, cutoff=md.Cutoff(2.5, "truncate"))
     a = md.init(pos, box, params, kT=1.0, seed=1)
