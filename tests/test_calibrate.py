@@ -153,11 +153,10 @@ def test_losses_match_hand_computed_values():
     curve = targets.TargetCurve(np.array([0.0, 1.0, 2.0]), np.array([1.0, 1.0, 2.0]))
     # simulated curve on a finer grid, interpolated onto the target's x
     assert float(losses.curve_loss(jnp.linspace(0, 2, 5), jnp.linspace(0, 2, 5) + 1, curve)) == pytest.approx((0 + 1 + 1) / 3)
-    total = losses.multi_curve_loss({"a": p, "b": p}, {"a": targets.TargetCurve([0, 1, 2], [1, 1, 2]), "b": targets.TargetCurve([0, 1, 2], [1, 1, 2])},
-                                    {"a": 1.0, "b": 0.5}, kind="mse")
+    pair = {"a": targets.TargetCurve([0, 1, 2], [1, 1, 2]), "b": targets.TargetCurve([0, 1, 2], [1, 1, 2])}
+    total = losses.multi_curve_loss({"a": p, "b": p}, pair, {"a": 1.0, "b": 0.5}, kind="mse")
     assert float(total) == pytest.approx(1.5 * 5 / 3)
     # the default kind is the relative MSE (the docstring's): each curve's MSE over its target's mean square, 2 here
-    pair = {"a": targets.TargetCurve([0, 1, 2], [1, 1, 2]), "b": targets.TargetCurve([0, 1, 2], [1, 1, 2])}
     assert float(losses.multi_curve_loss({"a": p, "b": p}, pair, {"a": 1.0, "b": 0.5})) == pytest.approx(1.5 * (5 / 3) / 2)
     # per-point target weights: w = [1, 0, 1] drops the middle point (unweighted these are 2/3 and 5/3)
     weighted = targets.TargetCurve([0, 1, 2], [1, 1, 2], weight=[1.0, 0.0, 1.0])
